@@ -18,6 +18,8 @@ from .errors import VolocError
 # Modules that define ``register(subparsers)``. One line per stage.
 COMMAND_MODULES = [
     "voloc.sim.cli",
+    "voloc.mapcli",
+    "voloc.vo.cli",
 ]
 
 

@@ -49,3 +49,15 @@ def require(module: str, extra: str, package: str | None = None):
         raise MissingDependencyError(
             f"{package or module} is needed for this feature: pip install 'voloc[{extra}]'"
         ) from exc
+
+
+class FrameError(VolocError, ValueError):
+    """A frame fed to the visual odometry is unusable (size, dtype or layout); ``index`` names the frame."""
+
+    def __init__(self, message: str, index: int | None = None):
+        super().__init__(f"frame {index}: {message}" if index is not None else message)
+        self.index = index
+
+
+class CalibrationError(VolocError, ValueError):
+    """Camera intrinsics are missing or malformed."""

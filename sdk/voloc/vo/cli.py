@@ -1,0 +1,178 @@
+"""``voloc eval-vo`` (the VO on a KITTI-layout sequence against its ground truth) and ``voloc bench qpc``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..benchcli import bench_subparsers
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval-vo", help="run the VO on a KITTI-layout sequence, compare with ground truth")
+    p.add_argument("seq_dir", metavar="SEQ_DIR", help="sequence folder (image_0/, calib.txt)")
+    p.add_argument("--poses", required=True, help="KITTI pose file (its first len(sequence) poses are used)")
+    p.add_argument("--json", required=True, metavar="OUT", help="write the metrics here")
+    p.add_argument("--plot", metavar="PNG", help="trajectory vs ground truth, top view")
+    p.add_argument("--frames", type=int, help="only the first N frames")
+    p.add_argument("--preset", default="kitti", help="VO preset (kitti, fast, accurate)")
+    p.add_argument("--camera-height", type=float, default=1.65, help="camera height above the road, m")
+    p.add_argument("--tum", metavar="FILE", help="also write the trajectory (TUM format)")
+    p.add_argument("--ply", metavar="FILE", help="also write the map points (PLY)")
+    p.set_defaults(func=_eval_vo)
+
+    q = bench_subparsers(subparsers).add_parser("qpc", help="QPC refine: points before/after and time")
+    q.add_argument("--json", required=True, metavar="OUT")
+    q.add_argument("--png", metavar="PNG", help="plot (default: OUT with .png)")
+    q.add_argument("--points", type=int, default=20000, help="size of the synthetic cloud timed (default 20000)")
+    q.add_argument("--repeat", type=int, default=5)
+    q.add_argument("--seq", metavar="SEQ_DIR", help="also run the VO on this sequence and report its QPCs")
+    q.add_argument("--workers", type=int, default=1, help="kNN threads (default 1: single core)")
+    q.set_defaults(func=_bench_qpc)
+
+
+def _eval_vo(args) -> int:
+    import cv2
+
+    from ..kitti import load_sequence
+    from .evaluate import evaluate_trajectory, plot_trajectory
+    from .io import export_tum_ply
+    from .tracker import VisualOdometry, config_from_preset
+
+    cv2.setNumThreads(1)  # fps is single-threaded; Ceres is set to one thread in the bundle adjustment
+    seq = load_sequence(args.seq_dir, poses=args.poses)
+    n = len(seq) if args.frames is None else min(len(seq), args.frames)
+    config = config_from_preset(args.preset, camera_height_m=args.camera_height)
+    vo = VisualOdometry(seq.calib.K, config)
+    seconds = 0.0
+    for i in range(n):
+        image = seq.image(i)  # reading the PNG is not timed
+        t0 = time.perf_counter()
+        vo.track(image)
+        seconds += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result = vo.result()
+    seconds += time.perf_counter() - t0
+    metrics = evaluate_trajectory(result.world_from_cam, seq.poses[:n], result.valid)
+    metrics["fps"] = n / seconds if seconds > 0 else None
+    out = {k: metrics[k] for k in ("frames", "tracked_fraction", "path_length_m", "ate_rmse_m", "ate_percent",
+                                   "scale_error_percent", "drift_percent", "fps")}
+    out["details"] = {"sequence": seq.name, "sim3_scale": metrics.get("sim3_scale"),
+                      "keyframes": int(len(result.keyframes)), "map_points": int(len(result.points)),
+                      "segments": result.info.get("segments"),
+                      "status_counts": {s.name: int(sum(1 for x in result.status if x is s))
+                                        for s in set(result.status)},
+                      "fps_note": "single-threaded (cv2.setNumThreads(1), Ceres 1 thread), image reading excluded",
+                      "config": config.to_dict()}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    if args.plot:
+        plot_trajectory(result.world_from_cam, seq.poses[:n], args.plot, title=f"KITTI {seq.name}: VO vs ground truth")
+    if args.tum or args.ply:
+        export_tum_ply(result, args.tum or Path(args.json).with_suffix(".tum"),
+                       args.ply or Path(args.json).with_suffix(".ply"),
+                       timestamps=seq.times[:n] if seq.times is not None else None)
+
+    def fmt(v, spec):
+        return "n/a" if v is None else format(v, spec)
+
+    print(f"{seq.name}: {n} frames, tracked {out['tracked_fraction']:.3f}, path {out['path_length_m']:.1f} m, "
+          f"ATE {fmt(out['ate_rmse_m'], '.3f')} m ({fmt(out['ate_percent'], '.2f')} %), "
+          f"scale error {fmt(out['scale_error_percent'], '.2f')} %, drift {fmt(out['drift_percent'], '.2f')} %, "
+          f"{fmt(out['fps'], '.1f')} fps")
+    return 0
+
+
+def synthetic_street_cloud(n: int, rng: np.random.Generator, outlier_fraction: float = 0.02) -> np.ndarray:
+    """A VO-like sparse cloud in a 40 x 40 x 15 m box: road, two facades, poles, noise and far outliers."""
+    n_out = int(n * outlier_fraction)
+    n_in = n - n_out
+    parts = []
+    road = rng.uniform([-20, -6, 0], [20, 6, 0], (n_in // 3, 3))
+    parts.append(road)
+    for side in (-8.0, 8.0):
+        wall = np.column_stack([rng.uniform(-20, 20, n_in // 4), np.full(n_in // 4, side), rng.uniform(0, 10, n_in // 4)])
+        parts.append(wall)
+    rest = n_in - sum(len(p) for p in parts)
+    poles = np.column_stack([rng.choice(np.arange(-18, 19, 6), rest) + rng.normal(0, 0.1, rest),
+                             rng.choice([-6.5, 6.5], rest) + rng.normal(0, 0.1, rest), rng.uniform(0, 6, rest)])
+    parts.append(poles)
+    cloud = np.vstack(parts) + rng.normal(0, 0.05, (n_in, 3))
+    cloud[:, 2] -= 5.65  # box centre 4 m above a camera 1.65 m above the road
+    outliers = rng.uniform([-20, -20, -7.5], [20, 20, 7.5], (n_out, 3))
+    return np.vstack([cloud, outliers])
+
+
+def _bench_qpc(args) -> int:
+    from ..qpc import QPCConfig, chunk, refine
+
+    import os
+
+    config = QPCConfig(workers=args.workers)
+    rng = np.random.default_rng(0)
+    cloud = synthetic_street_cloud(args.points, rng)
+    times, stats = [], None
+    for _ in range(max(1, args.repeat)):
+        refined, stats = refine(cloud, config)
+        times.append(stats["refine_ms"])
+    report = {"synthetic": {"points_before": int(len(cloud)), "points_after": int(len(refined)),
+                            "after_outliers": stats["after_outliers"], "after_densify": stats["after_densify"],
+                            "refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
+                            "stage_ms": {k: stats[k] for k in ("outlier_ms", "densify_ms", "voxel_ms")},
+                            "repeat": len(times)},
+              "config": config.to_dict(), "target_refine_ms": 50.0, "qpcs": [],
+              "machine": {"cpus": os.cpu_count(),
+                          "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}}
+    shown = (cloud, refined, "synthetic street cloud")
+    if args.seq:
+        import cv2
+
+        from ..kitti import load_sequence
+        from .tracker import VisualOdometry
+
+        cv2.setNumThreads(1)
+        seq = load_sequence(args.seq)
+        vo = VisualOdometry(seq.calib.K)
+        for i in range(len(seq)):
+            vo.track(seq.image(i))
+        for q in chunk(vo.result(), config):
+            report["qpcs"].append({"frames": list(q.frames), "points_before": q.raw_points,
+                                   "points_after": int(len(q.points)), "refine_ms": q.refine_ms,
+                                   "after_outliers": q.stats["after_outliers"]})
+            if shown[2] == "synthetic street cloud":
+                shown = (None, q.points, f"KITTI {seq.name} QPC, frames {q.frames[0]}-{q.frames[1]}")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    _plot_qpc(shown, args.png or str(Path(args.json).with_suffix(".png")))
+    s = report["synthetic"]
+    print(f"refine {s['points_before']} -> {s['points_after']} points in {s['refine_ms']:.1f} ms "
+          f"(outliers {s['stage_ms']['outlier_ms']:.1f}, densify {s['stage_ms']['densify_ms']:.1f}, "
+          f"voxel {s['stage_ms']['voxel_ms']:.1f} ms); {len(report['qpcs'])} QPCs from the sequence")
+    return 0
+
+
+def _plot_qpc(shown, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    before, after, title = shown
+    cols = 2 if before is not None else 1
+    fig, axes = plt.subplots(1, cols, figsize=(6 * cols, 6), squeeze=False)
+    panels = ([("before refine", before)] if before is not None else []) + [("after refine", after)]
+    for ax, (name, pts) in zip(axes[0], panels):
+        ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=0.3, cmap="viridis")
+        ax.set_title(f"{name}: {len(pts)} points")
+        ax.set_aspect("equal")
+        ax.set_xlim(-20, 20)
+        ax.set_ylim(-20, 20)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

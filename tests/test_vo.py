@@ -1,0 +1,217 @@
+"""Visual odometry: the real KITTI excerpt, bad input, metrics, and the TUM + PLY round trip."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from voloc.errors import CalibrationError, FrameError
+from voloc.vo import FrameStatus, MapPoints, VOResult, VisualOdometry, run_vo
+from voloc.vo.evaluate import evaluate_trajectory, kitti_drift, umeyama
+from voloc.vo.io import export_tum_ply, import_tum_ply, matrix_to_quaternion, quaternion_to_matrix, read_ply
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
+SEQ04 = KITTI / "sequences" / "04"
+needs_kitti = pytest.mark.skipif(not (SEQ04 / "image_0").is_dir(), reason="KITTI excerpt not present")
+
+
+@pytest.fixture(scope="module")
+def seq04():
+    from voloc.kitti import load_sequence
+
+    return load_sequence(SEQ04, poses=KITTI / "poses" / "04.txt")
+
+
+@pytest.fixture(scope="module")
+def frames04(seq04):
+    return [seq04.image(i) for i in range(30)]
+
+
+@needs_kitti
+def test_vo_recovers_kitti04_trajectory_and_metric_scale(seq04, frames04):
+    cv2.setNumThreads(1)
+    result = run_vo(frames04, seq04.calib.K)
+    assert len(result) == 30
+    metrics = evaluate_trajectory(result.world_from_cam, seq04.poses[:30], result.valid)
+    assert metrics["tracked_fraction"] >= 0.95
+    assert metrics["ate_percent"] <= 1.0, metrics
+    assert metrics["scale_error_percent"] <= 8.0, metrics  # issue target on 51 frames: 5 %
+    # Our own metric scale, without any alignment: the 30-frame path length (about 40 m) within 8 %.
+    est_len = np.sum(np.linalg.norm(np.diff(result.positions[result.valid], axis=0), axis=1))
+    assert est_len == pytest.approx(metrics["path_length_m"], rel=0.08)
+    # Map points with their bookkeeping; the road normal points up (-y in KITTI's camera frame).
+    assert len(result.points) > 500
+    assert np.all(result.points.observations >= 2)
+    assert np.nanmedian(result.points.reprojection_error) < 1.5
+    assert result.up_world is not None and result.up_world[1] < -0.98
+    assert result.keyframes[0] == 0 and np.all(np.diff(result.keyframes) > 0)
+
+
+@needs_kitti
+def test_black_and_blurred_frames_give_statuses_and_tracking_recovers(seq04, frames04):
+    frames = [f.copy() for f in frames04[:16]]
+    frames[8] = np.zeros_like(frames[8])
+    frames[11] = cv2.GaussianBlur(frames[11], (0, 0), 12)
+    vo = VisualOdometry(seq04.calib.K)
+    statuses = [vo.track(f) for f in frames]
+    assert statuses[8] is FrameStatus.BAD_IMAGE
+    assert statuses[11] in (FrameStatus.BAD_IMAGE, FrameStatus.LOST)
+    assert all(s.has_pose for s in statuses[12:])
+    result = vo.result()
+    metrics = evaluate_trajectory(result.world_from_cam, seq04.poses[:16], result.valid)
+    assert metrics["ate_percent"] < 2.0
+
+
+@needs_kitti
+def test_static_camera_waits_then_initialises(seq04, frames04):
+    frames = [frames04[0]] * 5 + frames04[1:12]
+    vo = VisualOdometry(seq04.calib.K)
+    statuses = [vo.track(f) for f in frames]
+    assert statuses[1] is FrameStatus.NOT_ENOUGH_MOTION
+    assert all(s.has_pose for s in statuses[-6:])
+
+
+@needs_kitti
+def test_colour_frames_are_converted(seq04, frames04):
+    colour = [cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) for f in frames04[:6]]
+    result = run_vo(colour, seq04.calib.K)
+    assert result.valid[-1]
+
+
+def test_frames_of_differing_size_or_dtype_name_the_first_bad_index():
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    good = rng.integers(0, 255, (240, 320), dtype=np.uint8)
+    vo = VisualOdometry(K)
+    vo.track(good)
+    vo.track(good)
+    with pytest.raises(FrameError, match="frame 2") as info:
+        vo.track(good[:200])
+    assert info.value.index == 2 and isinstance(info.value, ValueError)
+    vo = VisualOdometry(K)
+    vo.track(good)
+    with pytest.raises(FrameError, match="frame 1.*dtype"):
+        vo.track(good.astype(np.float32) / 255)
+    with pytest.raises(FrameError, match="frame 0"):
+        VisualOdometry(K).track(np.zeros((240, 320), dtype=np.int64))
+
+
+def test_missing_intrinsics_and_too_few_frames_are_clear_errors():
+    with pytest.raises(CalibrationError, match="intrinsics"):
+        VisualOdometry(None)
+    with pytest.raises(CalibrationError):
+        VisualOdometry(np.eye(2))
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    with pytest.raises(FrameError, match="at least two frames"):
+        run_vo([np.zeros((240, 320), np.uint8)], K)
+
+
+def test_black_frames_only_give_statuses_not_exceptions():
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    result = run_vo([np.zeros((240, 320), np.uint8)] * 4, K)
+    assert result.status == [FrameStatus.BAD_IMAGE] * 4
+    assert result.tracked_fraction == 0.0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# metrics
+
+
+def _random_rotation(rng):
+    q = rng.normal(size=4)
+    return quaternion_to_matrix(q / np.linalg.norm(q))
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(50, 3))
+    R, s, t = _random_rotation(rng), 2.5, np.array([1.0, -2.0, 3.0])
+    sim = umeyama(x, s * x @ R.T + t)
+    assert sim.scale == pytest.approx(s)
+    np.testing.assert_allclose(sim.R, R, atol=1e-9)
+    np.testing.assert_allclose(sim.t, t, atol=1e-9)
+
+
+def test_metrics_of_a_scaled_trajectory_and_kitti_drift():
+    n = 120
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    gt[:, 2, 3] = np.arange(n) * 1.5  # 178.5 m straight
+    est = gt.copy()
+    est[:, :3, 3] *= 1.04
+    m = evaluate_trajectory(est, gt)
+    assert m["ate_rmse_m"] < 1e-9
+    assert m["scale_error_percent"] == pytest.approx(100 * (1 / 1.04 - 1) * -1, rel=1e-6)
+    assert m["drift_percent"] == pytest.approx(4.0, rel=0.01)  # KITTI divides by the nominal length
+    assert kitti_drift(gt[:50], gt[:50]) is None  # 73.5 m: no 100 m segment
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# external import
+
+
+def test_quaternions_round_trip():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        R = _random_rotation(rng)
+        np.testing.assert_allclose(quaternion_to_matrix(matrix_to_quaternion(R)), R, atol=1e-12)
+
+
+def test_tum_ply_round_trip(tmp_path):
+    rng = np.random.default_rng(3)
+    n = 12
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(n):
+        poses[i, :3, :3] = _random_rotation(rng)
+        poses[i, :3, 3] = rng.normal(size=3) * 10
+    status = [FrameStatus.OK] * n
+    poses[5] = np.nan
+    status[5] = FrameStatus.LOST
+    points = MapPoints(rng.normal(size=(100, 3)) * 20, rng.integers(2, 9, 100), rng.uniform(0, 2, 100))
+    original = VOResult(poses, status, points, np.arange(0, n, 3))
+    stamps = 1000.0 + 0.1 * np.arange(n)
+    export_tum_ply(original, tmp_path / "run.tum", tmp_path / "run.ply", timestamps=stamps)
+
+    loaded = import_tum_ply(tmp_path / "run.tum", tmp_path / "run.ply", frame_timestamps=stamps)
+    assert loaded.status == status
+    ok = original.valid
+    np.testing.assert_allclose(loaded.world_from_cam[ok], poses[ok], atol=1e-8)
+    assert np.isnan(loaded.world_from_cam[5]).all()
+    np.testing.assert_allclose(loaded.points.xyz, points.xyz, atol=1e-12)
+    np.testing.assert_array_equal(loaded.points.observations, points.observations)
+    np.testing.assert_allclose(loaded.points.reprojection_error, points.reprojection_error, rtol=1e-6)
+    # Without frame timestamps every TUM line is a frame (an ORB-SLAM3 keyframe trajectory).
+    plain = import_tum_ply(tmp_path / "run.tum", tmp_path / "run.ply")
+    assert len(plain) == n - 1 and plain.tracked_fraction == 1.0
+
+
+def test_ascii_ply_with_only_xyz(tmp_path):
+    path = tmp_path / "cloud.ply"
+    path.write_text("ply\nformat ascii 1.0\ncomment from DSO\nelement vertex 2\nproperty float x\n"
+                    "property float y\nproperty float z\nproperty uchar red\nend_header\n1 2 3 255\n4 5 6 0\n")
+    pts = read_ply(path)
+    np.testing.assert_allclose(pts.xyz, [[1, 2, 3], [4, 5, 6]])
+    assert np.isnan(pts.reprojection_error).all()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the command
+
+
+@needs_kitti
+def test_eval_vo_command_writes_the_metrics(tmp_path):
+    from voloc.cli import main
+
+    out = tmp_path / "m.json"
+    rc = main(["eval-vo", str(SEQ04), "--poses", str(KITTI / "poses" / "04.txt"), "--json", str(out),
+               "--frames", "12", "--plot", str(tmp_path / "m.png")])
+    assert rc == 0
+    m = json.loads(out.read_text())
+    for key in ("frames", "tracked_fraction", "path_length_m", "ate_rmse_m", "ate_percent", "scale_error_percent",
+                "drift_percent", "fps"):
+        assert key in m
+    assert m["frames"] == 12 and m["drift_percent"] is None and m["tracked_fraction"] >= 0.9
+    assert (tmp_path / "m.png").stat().st_size > 1000
