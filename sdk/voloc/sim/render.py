@@ -1,0 +1,300 @@
+"""What KITTI's grey camera and HDL-64E would see in a synthetic world: a ray caster (Embree) and a shader.
+
+The camera is a pinhole with the sequence's P0. Each pixel ray is shaded by its material with textures fixed
+in world coordinates, lambertian sun light with cast shadows (traced at half resolution), sky light, a slight
+optical blur (which also anti-aliases edges) and sensor noise. The LiDAR casts 64 beams (two blocks, like the
+HDL-64E: +2.0..-8.33 deg and -8.83..-24.9 deg) x 2000 azimuth steps, with 2 cm range noise, 120 m range and
+a reflectance per material.
+
+Randomness per frame (sensor noise) is seeded by (world seed, frame index), so output is reproducible.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import numpy as np
+
+from ..errors import require
+from . import world as W
+from .textures import hash01, make_textures, soft_box
+
+LIDAR_MAX_RANGE = 120.0
+LIDAR_MIN_RANGE = 2.5  # returns from the ego vehicle are cut, as in KITTI
+LIDAR_AZIMUTH_STEPS = 2000
+LIDAR_RANGE_NOISE = 0.02
+
+
+def hdl64_elevations() -> np.ndarray:
+    """Beam elevations (radians), top to bottom: 32 beams over +2.0..-8.33 deg, 32 over -8.83..-24.9 deg."""
+    return np.deg2rad(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]))
+
+
+# Reflectance per material (LiDAR intensity), before texture-dependent variation.
+_GAMMA_LUT = (255.0 * np.linspace(0, 1, 4096) ** (1 / 1.6)).astype(np.float32)
+_REFLECTANCE = np.array([0.25, 0.35, 0.35, 0.2, 0.35, 0.45, 0.3, 0.2, 0.5, 0.9, 0.3, 0.05], np.float32)
+
+
+class Renderer:
+    """Renders camera images and LiDAR scans of one world. Build once per world; thread-safe per call."""
+
+    def __init__(self, world: W.World, threads: int = 2):
+        embree_scene = require("embreex.rtcore_scene", "sim", "embreex")
+        mesh_construction = require("embreex.mesh_construction", "sim", "embreex")
+        self.world = world
+        self.scene = embree_scene.EmbreeScene()
+        mesh_construction.TriangleMesh(self.scene, world.triangles)
+        self.textures = make_textures(np.random.default_rng([world.seed, 0x7E47]))
+        self.threads = threads
+        self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
+
+    # ---------------------------------------------------------------- ray casting
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest hit distance (inf on a miss) and triangle index (-1) per ray."""
+        origins = np.ascontiguousarray(origins, np.float32)
+        dirs = np.ascontiguousarray(dirs, np.float32)
+
+        def run(sl):
+            r = self.scene.run(origins[sl], dirs[sl], output=1)
+            return r["tfar"], r["primID"]
+
+        n = len(origins)
+        if self._pool is None or n < 20000:
+            t, prim = run(slice(0, n))
+        else:
+            bounds = np.linspace(0, n, self.threads * 2 + 1).astype(int)
+            parts = list(self._pool.map(run, [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]))
+            t = np.concatenate([p[0] for p in parts])
+            prim = np.concatenate([p[1] for p in parts])
+        prim = prim.astype(np.int64)
+        t = np.where(prim >= 0, t, np.inf).astype(np.float32)
+        return t, prim
+
+    # ---------------------------------------------------------------- camera
+
+    def camera(self, map_from_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], frame: int = 0) -> np.ndarray:
+        """An 8-bit grey image (H, W) seen from camera pose ``map_from_cam`` (x right, y down, z forward)."""
+        width, height = size
+        rays_cam, ray_len, vignette = self._camera_rays(K, size)
+        R = map_from_cam[:3, :3].astype(np.float32)
+        dirs = rays_cam @ R.T
+        origin = map_from_cam[:3, 3].astype(np.float32)
+        t, prim = self.cast(np.broadcast_to(origin, dirs.shape), dirs)
+        hit = np.flatnonzero(prim >= 0)
+        miss = np.flatnonzero(prim < 0)
+        radiance = np.empty(len(dirs), np.float32)
+        radiance[miss] = self._sky(dirs[miss])
+        prim_h, d_h, t_h = prim[hit], dirs[hit], t[hit]
+        p = origin + d_h * t_h[:, None]
+        n = self.world.normals[prim_h]
+        cos_signed = np.einsum("ij,ij->i", n, d_h)
+        # Metres per pixel on the surface (the pixel ray is ray_len longer than its depth), for filtering.
+        footprint = t_h * (1.0 / (K[0, 0] * ray_len[hit])) * ray_len[hit] / np.sqrt(np.maximum(np.abs(cos_signed), 0.05))
+        albedo = self._albedo(prim_h, p, footprint)
+        n = np.where((cos_signed > 0)[:, None], -n, n)
+        shadow = self._shadow(p, n, hit, (height, width))
+        lambert = np.maximum(n @ self.world.sun, 0)
+        radiance[hit] = albedo * (0.28 + 0.12 * n[:, 2] + 0.9 * lambert * shadow)
+        img = radiance.reshape(height, width)
+        # Optics: a slight blur (anti-aliasing), vignetting, then a gamma response (a LUT) and sensor noise.
+        img = cv2.GaussianBlur(img, (0, 0), 0.65) * vignette
+        code = np.clip(img * 4095, 0, 4095).astype(np.uint16)
+        out = _GAMMA_LUT[code]
+        noise = np.empty(out.shape, np.float32)
+        cv2.setRNGSeed(int(self.world.seed * 100003 + frame) & 0x7FFFFFFF)
+        cv2.randn(noise, 0.0, 1.6)
+        return np.clip(np.rint(out + noise), 0, 255).astype(np.uint8)
+
+    def _camera_rays(self, K: np.ndarray, size: tuple[int, int]):
+        key = (tuple(np.round(K.ravel(), 6)), tuple(size))
+        cached = getattr(self, "_rays_cache", None)
+        if cached is None or cached[0] != key:
+            width, height = size
+            u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+            rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+            length = np.linalg.norm(rays, axis=1)
+            rays = (rays / length[:, None]).astype(np.float32)
+            r2 = ((u - K[0, 2]) / width) ** 2 + ((v - K[1, 2]) / width) ** 2
+            vignette = (1.0 - 0.5 * r2).astype(np.float32)
+            self._rays_cache = (key, (rays, length.astype(np.float32), vignette))
+        return self._rays_cache[1]
+
+    def _sky(self, dirs: np.ndarray) -> np.ndarray:
+        elevation = np.clip(dirs[:, 2], 0, 1)
+        cloud = self.textures["large"].sample(dirs[:, 0] / (dirs[:, 2] + 0.05) * 40, dirs[:, 1] / (dirs[:, 2] + 0.05) * 40,
+                                              np.full(len(dirs), 8.0, np.float32))
+        return 1.08 - 0.35 * elevation + 0.04 * cloud
+
+    def _shadow(self, p: np.ndarray, n: np.ndarray, hit: np.ndarray, shape) -> np.ndarray:
+        """1 where the sun reaches the point, 0 in shadow; traced on every second pixel, then upsampled."""
+        height, width = shape
+        idx_img = np.full(height * width, -1, np.int64)
+        idx_img[hit] = np.arange(len(hit))
+        sub = idx_img.reshape(height, width)[::2, ::2].ravel()
+        valid = sub >= 0
+        lit = np.ones(sub.shape, np.float32)
+        q = sub[valid]
+        origins = p[q] + n[q] * 0.05
+        t, _ = self.cast(origins, np.broadcast_to(self.world.sun, origins.shape))
+        lit[valid] = (~np.isfinite(t)).astype(np.float32)
+        small = lit.reshape((height + 1) // 2, (width + 1) // 2)
+        full = cv2.resize(small, (width, height), interpolation=cv2.INTER_LINEAR)
+        return full.ravel()[hit]
+
+    # ---------------------------------------------------------------- materials
+
+    def _albedo(self, prim: np.ndarray, p: np.ndarray, fp: np.ndarray) -> np.ndarray:
+        world, tex = self.world, self.textures
+        mat = world.material[prim]
+        out = np.empty(len(prim), np.float32)
+        for m in np.unique(mat):
+            idx = np.flatnonzero(mat == m)
+            pm, tri = p[idx], prim[idx]
+            uu, vv = world.uv_u[tri], world.uv_v[tri]
+            u = np.einsum("ij,ij->i", uu[:, :3], pm) + uu[:, 3]
+            v = np.einsum("ij,ij->i", vv[:, :3], pm) + vv[:, 3]
+            out[idx] = _SHADERS[m](self, pm, u, v, world.params[world.obj[tri]], fp[idx], tex)
+        return np.clip(out, 0.02, 1.0)
+
+    # ---------------------------------------------------------------- LiDAR
+
+    def lidar(self, map_from_velo: np.ndarray, frame: int = 0) -> np.ndarray:
+        """One HDL-64E-like sweep: (N, 4) float32 x, y, z, reflectance in the velodyne frame."""
+        el = hdl64_elevations()
+        az = np.linspace(np.pi, -np.pi, LIDAR_AZIMUTH_STEPS, endpoint=False)
+        E, A = np.meshgrid(el, az, indexing="ij")
+        local = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3).astype(np.float32)
+        R = map_from_velo[:3, :3].astype(np.float32)
+        origin = map_from_velo[:3, 3].astype(np.float32)
+        t, prim = self.cast(np.broadcast_to(origin, local.shape), local @ R.T)
+        rng = np.random.default_rng([self.world.seed, frame, 0x11D])
+        rng_noisy = t + rng.normal(0, LIDAR_RANGE_NOISE, t.shape).astype(np.float32)
+        ok = (prim >= 0) & (rng_noisy < LIDAR_MAX_RANGE) & (rng_noisy > LIDAR_MIN_RANGE)
+        mat = self.world.material[np.where(ok, prim, 0)]
+        refl = _REFLECTANCE[mat]
+        # Glass mostly lets the beam through; very dark or grazing returns are sometimes lost.
+        ok &= ~((mat == W.GLASS) & (rng.random(t.shape) < 0.7))
+        ok &= rng.random(t.shape) > 0.02 + 0.1 * (rng_noisy / LIDAR_MAX_RANGE) ** 2
+        hit_p = origin + (local @ R.T) * t[:, None]
+        road, _, mark = self.world.surface.sample(hit_p[:, :2])
+        ground = mat == W.GROUND
+        refl = np.where(ground, 0.25 + 0.05 * road + 0.45 * mark, refl)
+        refl = np.clip(refl + rng.normal(0, 0.04, t.shape).astype(np.float32), 0, 1)
+        pts = local[ok] * rng_noisy[ok, None]
+        return np.concatenate([pts, refl[ok, None]], 1).astype(np.float32)
+
+
+# ---------------------------------------------------------------- shaders: albedo per material
+
+
+def _shade_ground(r: Renderer, p, u, v, par, fp, tex):
+    road, walk, mark = r.world.surface.sample(p[:, :2])
+    x, y = p[:, 0], p[:, 1]
+    large = tex["large"].sample(x, y, fp)
+    med = tex["medium"].sample(x, y, fp)
+    paved = np.flatnonzero(road + walk > 0.02)
+    rest = np.clip(1 - road - walk, 0, 1)
+    unpaved = np.flatnonzero(rest > 0.02)
+    grain = np.zeros(len(x), np.float32)
+    grain[paved] = tex["fine"].sample(x[paved], y[paved], fp[paved])
+    leaf = np.zeros(len(x), np.float32)
+    leaf[unpaved] = tex["leaf"].sample(x[unpaved], y[unpaved], fp[unpaved])
+    asphalt = 0.30 + 0.15 * grain + 0.05 * med + 0.06 * np.clip(large, -1, 0)
+    # Paving slabs of 0.3 m with dark joints.
+    jx = soft_box(np.mod(x, 0.3), 0.0, 0.27, fp)
+    jy = soft_box(np.mod(y, 0.3), 0.0, 0.27, fp)
+    slab = hash01(np.floor(x / 0.3), np.floor(y / 0.3)) * 0.08
+    paving = (0.42 + slab + 0.09 * grain) * (0.65 + 0.35 * jx * jy)
+    verge = 0.22 + 0.15 * leaf + 0.08 * med + 0.08 * large
+    a = road * asphalt + walk * paving + rest * verge
+    return a + mark * (0.85 - a)
+
+
+def _shade_curb(r, p, u, v, par, fp, tex):
+    return 0.5 + 0.05 * tex["fine"].sample(u, v, fp)
+
+
+def _shade_facade(r, p, u, v, par, fp, tex):
+    base, floor_h, spacing, win_w, win_h, kind, win_a, height = (par[:, i] for i in range(8))
+    fine = tex["fine"].sample(u, v, fp)
+    med = tex["medium"].sample(u, v, fp)
+    wall = base + 0.09 * fine + 0.08 * med
+    # Brick courses (kind 1): 6.5 cm rows with staggered 24 cm bricks; panels (kind 2): 1.2 m joints.
+    row = np.floor(v / 0.065)
+    brick_u = u + 0.12 * (row % 2)
+    brick = soft_box(np.mod(v, 0.065), 0.0, 0.055, fp) * soft_box(np.mod(brick_u, 0.24), 0.0, 0.22, fp)
+    brick_tone = 0.85 + 0.3 * hash01(row, np.floor(brick_u / 0.24))
+    panel = soft_box(np.mod(u, 1.2), 0.0, 1.16, fp) * soft_box(np.mod(v, floor_h / 2), 0.0, floor_h / 2 - 0.04, fp)
+    wall = np.where(kind == 1, wall * (0.7 + 0.3 * brick) * brick_tone, wall)
+    wall = np.where(kind == 2, wall * (0.8 + 0.2 * panel), wall)
+    # Windows on a grid, none on the ground floor of most buildings nor in the top 0.8 m.
+    cu, cv = np.floor(u / spacing), np.floor(v / floor_h)
+    wu = soft_box(u - cu * spacing, (spacing - win_w) / 2, (spacing + win_w) / 2, fp)
+    wv = soft_box(v - cv * floor_h, 0.3 * floor_h, 0.3 * floor_h + win_h, fp)
+    inside = (v > floor_h) & (v < height - 0.8)
+    w = wu * wv * inside
+    frame = soft_box(u - cu * spacing, (spacing - win_w) / 2 - 0.08, (spacing + win_w) / 2 + 0.08, fp) * soft_box(
+        v - cv * floor_h, 0.3 * floor_h - 0.08, 0.3 * floor_h + win_h + 0.08, fp) * inside
+    pane = win_a * (0.6 + 0.8 * hash01(cu, cv, par[:, 2] * 1000)) + 0.05 * fine
+    # Half-drawn blinds in some windows.
+    blind = hash01(cu + 7, cv, par[:, 0] * 1000) < 0.3
+    blind_line = (v - cv * floor_h - 0.3 * floor_h) > win_h * (1 - 0.6 * hash01(cu, cv + 3))
+    pane = np.where(blind & blind_line, 0.55 + 0.1 * fine, pane)
+    a = wall * (1 - frame) + 0.75 * frame
+    return a * (1 - w) + pane * w
+
+
+def _shade_roof(r, p, u, v, par, fp, tex):
+    return 0.22 + 0.05 * tex["medium"].sample(u, v, fp) + 0.03 * tex["fine"].sample(u, v, fp)
+
+
+def _shade_wall(r, p, u, v, par, fp, tex):
+    base, kind = par[:, 0], par[:, 1]
+    fine = tex["fine"].sample(u, v, fp)
+    block = soft_box(np.mod(u + 0.2 * (np.floor(v / 0.2) % 2), 0.4), 0, 0.38, fp) * soft_box(np.mod(v, 0.2), 0, 0.185, fp)
+    return base + 0.05 * fine + np.where(kind > 0.5, -0.12 * (1 - block), 0.04 * tex["medium"].sample(u, v, fp))
+
+
+def _shade_fence(r, p, u, v, par, fp, tex):
+    bars = soft_box(np.mod(u, 0.15), 0.0, 0.035, fp) + soft_box(np.mod(v, 1.0), 0.0, 0.05, fp)
+    behind = 0.3 + 0.15 * tex["leaf"].sample(u, v, fp)
+    return behind * (1 - np.clip(bars, 0, 1)) + par[:, 0] * np.clip(bars, 0, 1)
+
+
+def _shade_foliage(r, p, u, v, par, fp, tex):
+    leaf = tex["leaf"].sample(u, v, fp)
+    return (0.15 + 0.2 * leaf + 0.05 * tex["medium"].sample(u, v, fp)) * par[:, 0]
+
+
+def _shade_bark(r, p, u, v, par, fp, tex):
+    return par[:, 0] + 0.05 * tex["fine"].sample(u * 3, v, fp)
+
+
+def _shade_pole(r, p, u, v, par, fp, tex):
+    return par[:, 0] + 0.02 * tex["fine"].sample(u, v, fp)
+
+
+def _shade_sign(r, p, u, v, par, fp, tex):
+    # A bright face with a dark border ring; the plate's (u, v) origin is arbitrary, so use local fractions.
+    fu, fv = np.mod(u, 1.0), np.mod(v, 1.0)
+    rad = np.hypot(fu - 0.5, fv - 0.5)
+    ring = soft_box(rad, 0.3, 0.42, fp)
+    return 0.85 - 0.65 * ring + 0.2 * par[:, 1] * soft_box(fv, 0.45, 0.55, fp)
+
+
+def _shade_car(r, p, u, v, par, fp, tex):
+    lower = soft_box(v, -1.0, 0.35, fp)
+    return par[:, 0] * (1 - 0.7 * lower) + 0.02 * tex["fine"].sample(u, v, fp)
+
+
+def _shade_glass(r, p, u, v, par, fp, tex):
+    return 0.08 + 0.06 * tex["large"].sample(u * 4, v * 4, fp)
+
+
+_SHADERS = {
+    W.GROUND: _shade_ground, W.CURB: _shade_curb, W.FACADE: _shade_facade, W.ROOF: _shade_roof,
+    W.WALL: _shade_wall, W.FENCE: _shade_fence, W.FOLIAGE: _shade_foliage, W.BARK: _shade_bark,
+    W.POLE: _shade_pole, W.SIGN: _shade_sign, W.CAR: _shade_car, W.GLASS: _shade_glass,
+}

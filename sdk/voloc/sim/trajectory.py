@@ -1,0 +1,127 @@
+"""Trajectories a synthetic world is laid along: a KITTI ground-truth pose file, or a procedural loop.
+
+Frames (see DESIGN.md): the *map* frame is metric and z up; for a KITTI sequence it is the velodyne frame of
+the first scan. KITTI pose files hold ``world_from_cam`` where the world is the first camera-0 frame; with
+``Tr = cam_from_velo`` the velodyne poses in the map frame are ``map_from_velo = inv(Tr) @ pose @ Tr``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+
+# Camera intrinsics and image sizes of the KITTI odometry sequences (P0 of each group's calib.txt).
+_KITTI_CAMERAS = {
+    "00-02": ((718.856, 607.1928, 185.2157), (1241, 376)),
+    "03": ((721.5377, 609.5593, 172.854), (1242, 375)),
+    "04-10": ((707.0912, 601.8873, 183.1104), (1226, 370)),
+}
+# Tr (cam0_from_velo) of sequence 04; used for every twin so that all twins share one rig.
+KITTI_TR = np.array(
+    [
+        [-1.857739385241e-03, -9.999659513510e-01, -8.039975204516e-03, -4.784029760483e-03],
+        [-6.481465826011e-03, 8.051860151134e-03, -9.999466081774e-01, -7.337429464231e-02],
+        [9.999773098287e-01, -1.805528627661e-03, -6.496203536139e-03, -3.339968064433e-01],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+VELODYNE_HEIGHT = 1.73  # metres above the road (KITTI setup); the camera sits 1.65 m above it
+
+
+def kitti_camera(sequence: str) -> tuple[np.ndarray, tuple[int, int]]:
+    """P0 (3x4) and image size (width, height) of a KITTI odometry sequence ('00'..'21')."""
+    n = int(sequence)
+    group = "00-02" if n <= 2 else "03" if n == 3 else "04-10"
+    (f, cx, cy), size = _KITTI_CAMERAS[group]
+    P0 = np.array([[f, 0, cx, 0], [0, f, cy, 0], [0, 0, 1, 0]], dtype=np.float64)
+    return P0, size
+
+
+@dataclass
+class Trajectory:
+    """A drive: one velodyne pose per frame in the map frame, plus the KITTI camera poses it corresponds to."""
+
+    name: str
+    map_from_velo: np.ndarray  # (N, 4, 4)
+    cam_from_velo: np.ndarray  # Tr (4, 4)
+
+    @property
+    def kitti_poses(self) -> np.ndarray:
+        """KITTI pose-file poses: ``world_from_cam`` with the world = the first camera frame of the drive."""
+        Tr, Tr_inv = self.cam_from_velo, np.linalg.inv(self.cam_from_velo)
+        return Tr @ self.map_from_velo @ Tr_inv
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.map_from_velo[:, :3, 3]
+
+    def __len__(self) -> int:
+        return len(self.map_from_velo)
+
+
+def from_kitti_poses(poses: np.ndarray, name: str, cam_from_velo: np.ndarray = KITTI_TR) -> Trajectory:
+    """Wrap KITTI camera poses (N,4,4) as a trajectory of velodyne poses in the map frame."""
+    Tr_inv = np.linalg.inv(cam_from_velo)
+    return Trajectory(name, Tr_inv @ poses @ cam_from_velo, cam_from_velo.copy())
+
+
+def kitti_twin_trajectory(pose_file: str | Path, name: str | None = None) -> Trajectory:
+    """The trajectory of a KITTI ground-truth pose file (e.g. ``poses/07.txt``)."""
+    from ..kitti import read_poses
+
+    pose_file = Path(pose_file)
+    if not pose_file.is_file():
+        raise DatasetError("pose file not found", pose_file)
+    return from_kitti_poses(read_poses(pose_file), name or pose_file.stem)
+
+
+def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_m: float = 1.0) -> Trajectory:
+    """A closed, wobbly road loop driven ``laps`` times, so its start is revisited.
+
+    The loop is a smooth closed curve through random control points around a circle; the drive advances
+    ``step_m`` metres per frame (10 m/s at KITTI's 10 Hz) with a gentle hill profile.
+    """
+    rng = np.random.default_rng(seed)
+    radius = length_m / (2 * np.pi)
+    n_ctrl = 9
+    angles = np.linspace(0, 2 * np.pi, n_ctrl, endpoint=False) + rng.uniform(-0.15, 0.15, n_ctrl)
+    radii = radius * rng.uniform(0.8, 1.2, n_ctrl)
+    ctrl = np.stack([radii * np.cos(angles), radii * np.sin(angles)], 1)
+    # Periodic Catmull-Rom spline, densely sampled, then resampled by arc length.
+    dense = []
+    for i in range(n_ctrl):
+        p0, p1, p2, p3 = (ctrl[(i + k) % n_ctrl] for k in (-1, 0, 1, 2))
+        t = np.linspace(0, 1, 200, endpoint=False)[:, None]
+        dense.append(
+            0.5 * ((2 * p1) + (-p0 + p2) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * t**3)
+        )
+    dense = np.concatenate(dense)
+    seg = np.linalg.norm(np.diff(dense, axis=0, append=dense[:1]), axis=1)
+    s_dense = np.concatenate([[0], np.cumsum(seg)])
+    loop_len = s_dense[-1]
+    closed = np.concatenate([dense, dense[:1]])
+    s = np.arange(0, laps * loop_len, step_m)
+    s_mod = s % loop_len
+    xy = np.stack([np.interp(s_mod, s_dense, closed[:, k]) for k in range(2)], 1)
+    # Hills as a function of the place on the loop, so a revisit is at the same height.
+    phase = 2 * np.pi * s_mod / loop_len
+    z = 1.5 * np.sin(phase * 2 + rng.uniform(0, 6.3)) + 0.8 * np.sin(phase * 3 + rng.uniform(0, 6.3))
+    ahead = np.roll(xy, -1, axis=0)
+    ahead[-1] = xy[-1] + (xy[-1] - xy[-2])
+    yaw = np.arctan2(ahead[:, 1] - xy[:, 1], ahead[:, 0] - xy[:, 0])
+    slope = np.gradient(z, step_m)
+    pitch = -np.arctan(slope)  # nose up when climbing (rotation about the left-pointing y axis)
+    poses = np.tile(np.eye(4), (len(s), 1, 1))
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    # R = Rz(yaw) @ Ry(pitch)
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 0, 2] = cy * cp, -sy, cy * sp
+    poses[:, 1, 0], poses[:, 1, 1], poses[:, 1, 2] = sy * cp, cy, sy * sp
+    poses[:, 2, 0], poses[:, 2, 1], poses[:, 2, 2] = -sp, 0.0, cp
+    poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3] = xy[:, 0], xy[:, 1], z + VELODYNE_HEIGHT
+    # Express in the frame of the first scan, as a KITTI map frame would be.
+    poses = np.linalg.inv(poses[0]) @ poses
+    return Trajectory(f"loop{seed}", poses, KITTI_TR.copy())
