@@ -17,6 +17,7 @@ from .errors import VolocError
 
 # Modules that define ``register(subparsers)``. One line per stage.
 COMMAND_MODULES = [
+    "voloc.demo",
     "voloc.sim.cli",
     "voloc.mapcli",
     "voloc.vo.cli",

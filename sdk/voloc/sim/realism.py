@@ -43,7 +43,10 @@ def _essential_inliers(kp_a, des_a, kp_b, des_b, K: np.ndarray, matcher) -> tupl
         return len(good), 0
     pts_a = np.float64([kp_a[m.queryIdx].pt for m in good])
     pts_b = np.float64([kp_b[m.trainIdx].pt for m in good])
-    E, mask = cv2.findEssentialMat(pts_a, pts_b, K, cv2.RANSAC, RANSAC_CONFIDENCE, RANSAC_THRESHOLD_PX)
+    try:
+        E, mask = cv2.findEssentialMat(pts_a, pts_b, K, cv2.RANSAC, RANSAC_CONFIDENCE, RANSAC_THRESHOLD_PX)
+    except cv2.error:  # degenerate samples (e.g. unrelated frames) can make the polynomial solver assert
+        return len(good), 0
     if E is None or mask is None:
         return len(good), 0
     return len(good), int(np.count_nonzero(mask))

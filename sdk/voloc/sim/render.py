@@ -90,12 +90,12 @@ class Renderer:
         p = origin + d_h * t_h[:, None]
         n = self.world.normals[prim_h]
         cos_signed = np.einsum("ij,ij->i", n, d_h)
-        # Metres per pixel on the surface (the pixel ray is ray_len longer than its depth), for filtering.
-        footprint = t_h * (1.0 / (K[0, 0] * ray_len[hit])) * ray_len[hit] / np.sqrt(np.maximum(np.abs(cos_signed), 0.05))
+        # Metres per pixel on the surface (stretched on oblique surfaces), for texture filtering.
+        footprint = t_h * np.float32(1.0 / K[0, 0]) / np.sqrt(np.maximum(np.abs(cos_signed), 0.05))
         albedo = self._albedo(prim_h, p, footprint)
-        n = np.where((cos_signed > 0)[:, None], -n, n)
-        shadow = self._shadow(p, n, hit, (height, width))
+        n *= np.where(cos_signed > 0, np.float32(-1), np.float32(1))[:, None]
         lambert = np.maximum(n @ self.world.sun, 0)
+        shadow = self._shadow(p, n, lambert > 0, hit, (height, width))
         radiance[hit] = albedo * (0.28 + 0.12 * n[:, 2] + 0.9 * lambert * shadow)
         img = radiance.reshape(height, width)
         # Optics: a slight blur (anti-aliasing), vignetting, then a gamma response (a LUT) and sensor noise.
@@ -105,7 +105,8 @@ class Renderer:
         noise = np.empty(out.shape, np.float32)
         cv2.setRNGSeed(int(self.world.seed * 100003 + frame) & 0x7FFFFFFF)
         cv2.randn(noise, 0.0, 1.6)
-        return np.clip(np.rint(out + noise), 0, 255).astype(np.uint8)
+        out += noise
+        return cv2.convertScaleAbs(out)  # rounds and saturates to 0..255
 
     def _camera_rays(self, K: np.ndarray, size: tuple[int, int]):
         key = (tuple(np.round(K.ravel(), 6)), tuple(size))
@@ -127,13 +128,15 @@ class Renderer:
                                               np.full(len(dirs), 8.0, np.float32))
         return 1.08 - 0.35 * elevation + 0.04 * cloud
 
-    def _shadow(self, p: np.ndarray, n: np.ndarray, hit: np.ndarray, shape) -> np.ndarray:
-        """1 where the sun reaches the point, 0 in shadow; traced on every second pixel, then upsampled."""
+    def _shadow(self, p: np.ndarray, n: np.ndarray, facing: np.ndarray, hit: np.ndarray, shape) -> np.ndarray:
+        """1 where the sun reaches the point, 0 in shadow; traced on every second pixel (only for surfaces
+        that face the sun), then upsampled."""
         height, width = shape
         idx_img = np.full(height * width, -1, np.int64)
         idx_img[hit] = np.arange(len(hit))
         sub = idx_img.reshape(height, width)[::2, ::2].ravel()
         valid = sub >= 0
+        valid[valid] = facing[sub[valid]]
         lit = np.ones(sub.shape, np.float32)
         q = sub[valid]
         origins = p[q] + n[q] * 0.05
@@ -162,10 +165,7 @@ class Renderer:
 
     def lidar(self, map_from_velo: np.ndarray, frame: int = 0) -> np.ndarray:
         """One HDL-64E-like sweep: (N, 4) float32 x, y, z, reflectance in the velodyne frame."""
-        el = hdl64_elevations()
-        az = np.linspace(np.pi, -np.pi, LIDAR_AZIMUTH_STEPS, endpoint=False)
-        E, A = np.meshgrid(el, az, indexing="ij")
-        local = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3).astype(np.float32)
+        local = _lidar_directions()
         R = map_from_velo[:3, :3].astype(np.float32)
         origin = map_from_velo[:3, 3].astype(np.float32)
         t, prim = self.cast(np.broadcast_to(origin, local.shape), local @ R.T)
@@ -177,13 +177,27 @@ class Renderer:
         # Glass mostly lets the beam through; very dark or grazing returns are sometimes lost.
         ok &= ~((mat == W.GLASS) & (rng.random(t.shape) < 0.7))
         ok &= rng.random(t.shape) > 0.02 + 0.1 * (rng_noisy / LIDAR_MAX_RANGE) ** 2
-        hit_p = origin + (local @ R.T) * t[:, None]
-        road, _, mark = self.world.surface.sample(hit_p[:, :2])
-        ground = mat == W.GROUND
-        refl = np.where(ground, 0.25 + 0.05 * road + 0.45 * mark, refl)
+        ground = np.flatnonzero(ok & (mat == W.GROUND))
+        hit_xy = origin[:2] + (local[ground] @ R[:2].T) * t[ground, None]
+        road, _, mark = self.world.surface.sample(hit_xy)
+        refl[ground] = 0.25 + 0.05 * road + 0.45 * mark
         refl = np.clip(refl + rng.normal(0, 0.04, t.shape).astype(np.float32), 0, 1)
         pts = local[ok] * rng_noisy[ok, None]
         return np.concatenate([pts, refl[ok, None]], 1).astype(np.float32)
+
+
+_LIDAR_DIRS: list = []
+
+
+def _lidar_directions() -> np.ndarray:
+    """Unit beam directions in the velodyne frame, beam-major (64 x 2000), computed once."""
+    if not _LIDAR_DIRS:
+        el = hdl64_elevations()
+        az = np.linspace(np.pi, -np.pi, LIDAR_AZIMUTH_STEPS, endpoint=False)
+        E, A = np.meshgrid(el, az, indexing="ij")
+        dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+        _LIDAR_DIRS.append(dirs.astype(np.float32))
+    return _LIDAR_DIRS[0]
 
 
 # ---------------------------------------------------------------- shaders: albedo per material
@@ -192,8 +206,8 @@ class Renderer:
 def _shade_ground(r: Renderer, p, u, v, par, fp, tex):
     road, walk, mark = r.world.surface.sample(p[:, :2])
     x, y = p[:, 0], p[:, 1]
-    large = tex["large"].sample(x, y, fp)
     med = tex["medium"].sample(x, y, fp)
+    large = med  # the medium tile's coarse octaves stand in for large-scale patches on the ground
     paved = np.flatnonzero(road + walk > 0.02)
     rest = np.clip(1 - road - walk, 0, 1)
     unpaved = np.flatnonzero(rest > 0.02)

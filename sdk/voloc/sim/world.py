@@ -42,25 +42,31 @@ class SurfaceRasters:
     road: np.ndarray
     mark: np.ndarray  # painted markings
 
+    def __post_init__(self):
+        # One interleaved (H, W, 3) raster, so a lookup gathers all three masks at once; the named
+        # attributes become views into it.
+        self.packed = np.ascontiguousarray(np.stack([self.road, self.walk, self.mark], -1))
+        self.road, self.walk, self.mark = self.packed[..., 0], self.packed[..., 1], self.packed[..., 2]
+
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bilinear road, sidewalk-only and marking weights in [0, 1] at map points (M, 2)."""
-        g = (xy - self.origin) / self.res - 0.5
+        g = (xy - self.origin) * (1.0 / self.res) - 0.5
         h, w = self.road.shape
         x = np.clip(g[:, 0], 0, w - 1.001)
         y = np.clip(g[:, 1], 0, h - 1.001)
         x0 = x.astype(np.int64)
         y0 = y.astype(np.int64)
-        fx = (x - x0).astype(np.float32)
-        fy = (y - y0).astype(np.float32)
-
-        def bl(a):
-            a00, a01, a10, a11 = a[y0, x0], a[y0, x0 + 1], a[y0 + 1, x0], a[y0 + 1, x0 + 1]
-            top = a00 + (a01.astype(np.float32) - a00) * fx
-            bottom = a10 + (a11.astype(np.float32) - a10) * fx
-            return (top + (bottom - top) * fy) / 255.0
-
-        road = bl(self.road)
-        return road, np.clip(bl(self.walk) - road, 0, 1), bl(self.mark)
+        fx = (x - x0).astype(np.float32)[:, None]
+        fy = (y - y0).astype(np.float32)[:, None]
+        flat = self.packed.reshape(-1, 3)
+        i00 = y0 * w + x0
+        a00, a01 = flat[i00].astype(np.float32), flat[i00 + 1].astype(np.float32)
+        a10, a11 = flat[i00 + w].astype(np.float32), flat[i00 + w + 1].astype(np.float32)
+        top = a00 + (a01 - a00) * fx
+        bottom = a10 + (a11 - a10) * fx
+        m = (top + (bottom - top) * fy) * np.float32(1 / 255.0)
+        road = m[:, 0]
+        return road, np.clip(m[:, 1] - road, 0, 1), m[:, 2]
 
 
 @dataclass

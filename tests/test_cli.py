@@ -1,0 +1,27 @@
+"""The command line: versions, help, and errors turned into an exit status with a message."""
+
+from __future__ import annotations
+
+from voloc import __version__
+from voloc.cli import main
+
+
+def test_version_names_the_runtime_libraries(capsys):
+    assert main(["--version"]) == 0
+    out = capsys.readouterr().out
+    assert f"voloc {__version__}" in out
+    for lib in ("numpy", "cv2", "onnxruntime"):
+        assert f"\n{lib} " in out
+
+
+def test_no_command_prints_help_and_fails(capsys):
+    assert main([]) == 2
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_library_errors_become_exit_status_1_with_the_file_named(tmp_path, capsys):
+    missing = tmp_path / "nope.txt"
+    assert main(["sim", "twin", "07", "--poses", str(missing), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "voloc: error:" in err and str(missing) in err
+    assert not (tmp_path / "o").exists()
