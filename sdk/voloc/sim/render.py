@@ -79,7 +79,7 @@ class Renderer:
         width, height = size
         rays_cam, ray_len, vignette = self._camera_rays(K, size)
         R = map_from_cam[:3, :3].astype(np.float32)
-        dirs = rays_cam @ R.T
+        dirs = cv2.transform(rays_cam.reshape(-1, 1, 3), R).reshape(-1, 3)  # no BLAS threads in workers
         origin = map_from_cam[:3, 3].astype(np.float32)
         t, prim = self.cast(np.broadcast_to(origin, dirs.shape), dirs)
         hit = np.flatnonzero(prim >= 0)
@@ -168,7 +168,8 @@ class Renderer:
         local = _lidar_directions()
         R = map_from_velo[:3, :3].astype(np.float32)
         origin = map_from_velo[:3, 3].astype(np.float32)
-        t, prim = self.cast(np.broadcast_to(origin, local.shape), local @ R.T)
+        dirs = cv2.transform(local.reshape(-1, 1, 3), R).reshape(-1, 3)
+        t, prim = self.cast(np.broadcast_to(origin, local.shape), dirs)
         rng = np.random.default_rng([self.world.seed, frame, 0x11D])
         rng_noisy = t + rng.normal(0, LIDAR_RANGE_NOISE, t.shape).astype(np.float32)
         ok = (prim >= 0) & (rng_noisy < LIDAR_MAX_RANGE) & (rng_noisy > LIDAR_MIN_RANGE)
@@ -178,7 +179,7 @@ class Renderer:
         ok &= ~((mat == W.GLASS) & (rng.random(t.shape) < 0.7))
         ok &= rng.random(t.shape) > 0.02 + 0.1 * (rng_noisy / LIDAR_MAX_RANGE) ** 2
         ground = np.flatnonzero(ok & (mat == W.GROUND))
-        hit_xy = origin[:2] + (local[ground] @ R[:2].T) * t[ground, None]
+        hit_xy = origin[:2] + dirs[ground, :2] * t[ground, None]
         road, _, mark = self.world.surface.sample(hit_xy)
         refl[ground] = 0.25 + 0.05 * road + 0.45 * mark
         refl = np.clip(refl + rng.normal(0, 0.04, t.shape).astype(np.float32), 0, 1)
@@ -204,26 +205,33 @@ def _lidar_directions() -> np.ndarray:
 
 
 def _shade_ground(r: Renderer, p, u, v, par, fp, tex):
+    """Asphalt with markings, paving slabs, or grass and dirt, weighted by the road-surface rasters; each
+    surface is shaded only where it has weight."""
     road, walk, mark = r.world.surface.sample(p[:, :2])
     x, y = p[:, 0], p[:, 1]
     med = tex["medium"].sample(x, y, fp)
-    large = med  # the medium tile's coarse octaves stand in for large-scale patches on the ground
-    paved = np.flatnonzero(road + walk > 0.02)
-    rest = np.clip(1 - road - walk, 0, 1)
-    unpaved = np.flatnonzero(rest > 0.02)
-    grain = np.zeros(len(x), np.float32)
-    grain[paved] = tex["fine"].sample(x[paved], y[paved], fp[paved])
-    leaf = np.zeros(len(x), np.float32)
-    leaf[unpaved] = tex["leaf"].sample(x[unpaved], y[unpaved], fp[unpaved])
-    asphalt = 0.30 + 0.15 * grain + 0.05 * med + 0.06 * np.clip(large, -1, 0)
-    # Paving slabs of 0.3 m with dark joints.
-    jx = soft_box(np.mod(x, 0.3), 0.0, 0.27, fp)
-    jy = soft_box(np.mod(y, 0.3), 0.0, 0.27, fp)
-    slab = hash01(np.floor(x / 0.3), np.floor(y / 0.3)) * 0.08
-    paving = (0.42 + slab + 0.09 * grain) * (0.65 + 0.35 * jx * jy)
-    verge = 0.22 + 0.15 * leaf + 0.08 * med + 0.08 * large
-    a = road * asphalt + walk * paving + rest * verge
+    a = np.zeros(len(x), np.float32)
+    on = np.flatnonzero(road > 0.01)
+    if len(on):
+        grain = tex["fine"].sample(x[on], y[on], fp[on])
+        a[on] += road[on] * (0.30 + 0.15 * grain + 0.05 * med[on] + 0.06 * np.minimum(med[on], 0))
+    on = np.flatnonzero(walk > 0.01)
+    if len(on):
+        xs, ys, f = x[on], y[on], fp[on]
+        grain = tex["fine"].sample(xs, ys, f)
+        # Paving slabs of 0.3 m with dark joints and a tone per slab.
+        joints = soft_box(np.mod(xs, 0.3), 0.0, 0.27, f) * soft_box(np.mod(ys, 0.3), 0.0, 0.27, f)
+        slab = _SLAB_TONE[(xs * (1 / 0.3)).astype(np.int64) & 255, (ys * (1 / 0.3)).astype(np.int64) & 255]
+        a[on] += walk[on] * (0.42 + slab + 0.09 * grain) * (0.65 + 0.35 * joints)
+    rest = 1 - road - walk
+    on = np.flatnonzero(rest > 0.01)
+    if len(on):
+        leaf = tex["leaf"].sample(x[on], y[on], fp[on])
+        a[on] += rest[on] * (0.22 + 0.15 * leaf + 0.16 * med[on])
     return a + mark * (0.85 - a)
+
+
+_SLAB_TONE = np.random.default_rng(0x51AB).uniform(0, 0.08, (256, 256)).astype(np.float32)
 
 
 def _shade_curb(r, p, u, v, par, fp, tex):
@@ -279,7 +287,7 @@ def _shade_fence(r, p, u, v, par, fp, tex):
 
 def _shade_foliage(r, p, u, v, par, fp, tex):
     leaf = tex["leaf"].sample(u, v, fp)
-    return (0.15 + 0.2 * leaf + 0.05 * tex["medium"].sample(u, v, fp)) * par[:, 0]
+    return (0.15 + 0.2 * leaf) * par[:, 0]
 
 
 def _shade_bark(r, p, u, v, par, fp, tex):
