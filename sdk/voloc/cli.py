@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "voloc.sim.cli",
     "voloc.mapcli",
     "voloc.vo.cli",
+    "voloc.gpccli",
 ]
 
 

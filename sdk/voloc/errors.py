@@ -61,3 +61,7 @@ class FrameError(VolocError, ValueError):
 
 class CalibrationError(VolocError, ValueError):
     """Camera intrinsics are missing or malformed."""
+
+
+class ModelError(VolocError, ValueError):
+    """An ONNX model file is missing, unreadable or does not have the inputs the stage expects."""

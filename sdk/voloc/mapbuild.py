@@ -1,0 +1,268 @@
+"""Cut a LiDAR sequence into sub-maps: the map side's first stage (paper, Sec. IV-A; Wiesmann et al. 2021).
+
+A sub-map is every point of the accumulated map inside an axis-aligned 40 x 40 x 15 m box around a key position
+on the trajectory, voxelised at 0.1 m and stored relative to the box centre. Key positions are placed every 20 m
+of travelled distance, starting with the first frame (a 69 m drive gives keys at 0, 20, 40 and 60 m).
+
+**Vertical placement of the box.** The box centre is the key velodyne position raised by ``z_offset``:
+
+    centre z = velodyne z - sensor_height + box_z / 2 - ground_margin = velodyne z + 3.92 m   (defaults)
+
+with ``sensor_height`` = 1.73 m (KITTI's HDL-64E above the road) and ``ground_margin`` = 1.85 m: the road lies
+1.85 m above the floor of the box and the centre 5.65 m above the road, which is KITTI's camera (1.65 m) + 4 m,
+the box that ``voloc.qpc`` puts around the camera for query clouds ("key pose + 4 m" in the deep-compression
+code). On the real 04 excerpt the LiDAR points span 2.9 m below to 2.6 m above the scanner (0.1 / 100
+percentiles; the HDL-64E looks at most 2 degrees up), i.e. 1.2 m below the road to 4.3 m above it: well inside
+the 1.85 m under and 13.15 m over the road that the box holds (the upper part is for the camera's view of
+facades in query clouds and for hills).
+
+**Accumulation** streams over the scans once and keeps memory bounded: from the poses alone it knows, for every
+box, which scans can reach it (sensor within ``max_range`` of the box), so a box is open only from its first to
+its last reaching scan, and is yielded (and forgotten) as soon as no later scan can add to it. Each open box holds
+a sparse voxel hash at ``voxel`` m (sum of coordinates and count per voxel); each point is the barycentre of its
+voxel. Points farther than ``max_range`` from their scanner (sparse, noisy) and nearer than ``min_range`` (the
+car itself) are dropped. With ``revisits=True`` a box also takes the scans of a later pass through it (loops),
+which keeps the box open until then; ``revisits=False`` uses only the pass that contains the key frame.
+
+Segments are yielded in the order they are completed (by their last reaching scan, which is key order on a
+drive without loops); ``Segment.id`` is the key index, so ``sorted(..., key=lambda s: s[0].id)`` restores it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .mapfile import Segment
+
+log = logging.getLogger("voloc.mapbuild")
+
+KITTI_SENSOR_HEIGHT = 1.73  # m, HDL-64E above the road on the KITTI car
+
+ProgressFn = Callable[[int, int], None]  # (scans done, scans in total)
+
+
+@dataclass(frozen=True)
+class SubmapConfig:
+    """How a sequence is cut into sub-maps. ``asdict(config)`` is written next to every result."""
+
+    box_size: tuple[float, float, float] = (40.0, 40.0, 15.0)
+    key_spacing: float = 20.0  # m of travelled distance between key positions
+    voxel: float = 0.1  # m
+    max_range: float = 50.0  # m, points farther from their scanner are dropped
+    min_range: float = 3.0  # m, the car and its roof rack
+    sensor_height: float = KITTI_SENSOR_HEIGHT
+    ground_margin: float = 1.85  # m of box below the road
+    revisits: bool = True
+    min_points: int = 1  # boxes with fewer voxels are skipped (with a warning naming them)
+
+    @property
+    def z_offset(self) -> float:
+        """Box centre z minus key velodyne z (3.92 m by default): puts the road ``ground_margin`` above the floor."""
+        return -self.sensor_height + self.box_size[2] / 2 - self.ground_margin
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "z_offset": self.z_offset}
+
+
+PRESETS: dict[str, SubmapConfig] = {
+    "kitti": SubmapConfig(),
+}
+
+
+# ---------------------------------------------------------------------------------------------- key positions
+
+
+def key_frames(positions: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices of the key frames: frame 0, then the first frame at or past each further ``spacing`` m travelled."""
+    positions = np.asarray(positions, dtype=np.float64)
+    if len(positions) == 0:
+        return np.zeros(0, dtype=np.int64)
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    marks = np.arange(0.0, travelled[-1] + 1e-9, spacing)
+    return np.unique(np.searchsorted(travelled, marks - 1e-9, side="left")).astype(np.int64)
+
+
+def box_centers(map_from_velo: np.ndarray, keys: np.ndarray, config: SubmapConfig) -> np.ndarray:
+    """(K, 3) box centres in the map frame: key velodyne positions raised by ``config.z_offset``."""
+    centers = np.asarray(map_from_velo, dtype=np.float64)[keys, :3, 3].copy()
+    centers[:, 2] += config.z_offset
+    return centers
+
+
+def reach_mask(sensor_positions: np.ndarray, centers: np.ndarray, config: SubmapConfig) -> np.ndarray:
+    """(n_frames, K) bool: scan i can put points into box k (its range sphere meets the box)."""
+    half = np.asarray(config.box_size, dtype=np.float64) / 2
+    gap = np.maximum(np.abs(sensor_positions[:, None, :] - centers[None, :, :]) - half, 0.0)
+    return np.linalg.norm(gap, axis=2) <= config.max_range
+
+
+# -------------------------------------------------------------------------------------------- voxel accumulator
+
+
+class _VoxelBox:
+    """Sparse voxel hash of one box: per occupied voxel the sum of its points (box-relative) and their count."""
+
+    def __init__(self, center: np.ndarray, config: SubmapConfig):
+        self.center = center
+        self.half = np.asarray(config.box_size, dtype=np.float64) / 2
+        self.voxel = config.voxel
+        self.dims = np.ceil(2 * self.half / self.voxel).astype(np.int64)
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.sums = np.zeros((0, 3), dtype=np.float32)  # box-relative, |x| < 20 m: float32 sums are exact enough
+        self.counts = np.zeros(0, dtype=np.int32)
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending_n = 0
+
+    def add(self, local: np.ndarray, origin: np.ndarray) -> None:
+        """Add points given as ``local`` (n, 3) float32 offsets from ``origin`` (the scanner, map frame)."""
+        shift = (origin - self.center).astype(np.float32)
+        hx, hy, hz = self.half.astype(np.float32)
+        x, y, z = local[:, 0] + shift[0], local[:, 1] + shift[1], local[:, 2] + shift[2]
+        inside = (np.abs(x) < hx) & (np.abs(y) < hy) & (np.abs(z) < hz)
+        if not inside.any():
+            return
+        rel = np.stack([x[inside], y[inside], z[inside]], axis=1)
+        idx = np.floor((rel + self.half.astype(np.float32)) / np.float32(self.voxel)).astype(np.int64)
+        np.minimum(idx, self.dims - 1, out=idx)  # float rounding just below the far face
+        keys = (idx[:, 0] * self.dims[1] + idx[:, 1]) * self.dims[2] + idx[:, 2]
+        self._pending.append((keys, rel))
+        self._pending_n += len(keys)
+        if self._pending_n > max(4 * len(self.keys), 1 << 21):  # amortised: merge when the buffer outgrows the hash
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        keys = np.concatenate([self.keys] + [k for k, _ in self._pending])
+        sums = np.concatenate([self.sums] + [p for _, p in self._pending])
+        counts = np.concatenate([self.counts, np.ones(self._pending_n, dtype=np.int32)])
+        self._pending, self._pending_n = [], 0
+        order = np.argsort(keys)
+        keys = keys[order]
+        first = np.empty(len(keys), dtype=bool)
+        first[:1] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        self.keys = keys[starts]
+        self.sums = np.add.reduceat(sums[order], starts, axis=0)
+        self.counts = np.add.reduceat(counts[order], starts)
+
+    def points(self) -> np.ndarray:
+        """(N, 3) float32 voxel barycentres relative to the box centre, in voxel-key order."""
+        self._merge()
+        pts = self.sums.astype(np.float64) / self.counts[:, None]
+        return np.clip(pts, -self.half, self.half).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------- the stage
+
+
+def submaps_from_scans(
+    scan: Callable[[int], np.ndarray],
+    map_from_velo: np.ndarray,
+    sequence: str = "",
+    config: SubmapConfig | None = None,
+    progress: ProgressFn | None = None,
+) -> Iterator[tuple[Segment, np.ndarray]]:
+    """Sub-maps of a drive given ``scan(i)`` -> (N, >=3) points in velodyne frame i and (n, 4, 4) ``map_from_velo``.
+
+    Yields ``(Segment, points)`` with points (N, 3) float32 relative to the box centre, each box as soon as it is
+    complete (see the module docstring); boxes with fewer than ``config.min_points`` voxels are skipped with a
+    warning. ``progress(done, total)`` is called after every scan.
+    """
+    config = config or SubmapConfig()
+    map_from_velo = np.asarray(map_from_velo, dtype=np.float64)
+    if map_from_velo.ndim != 3 or map_from_velo.shape[1:] != (4, 4):
+        raise ValueError(f"map_from_velo must be (n, 4, 4), got {map_from_velo.shape}")
+    if not np.all(np.isfinite(map_from_velo)):
+        raise ValueError("map_from_velo contains nan or inf")
+    n = len(map_from_velo)
+    sensors = map_from_velo[:, :3, 3]
+
+    # 1. Key positions every key_spacing m of travel, boxes around them, and which scans reach which box.
+    keys = key_frames(sensors, config.key_spacing)
+    centers = box_centers(map_from_velo, keys, config)
+    reach = reach_mask(sensors, centers, config) if len(keys) else np.zeros((n, 0), dtype=bool)
+    if not config.revisits:
+        reach = _same_pass(reach, keys)
+    first = np.where(reach.any(axis=0), reach.argmax(axis=0), n)
+    last = np.where(reach.any(axis=0), n - 1 - reach[::-1].argmax(axis=0), -1)
+    log.info("sequence %s: %d scans, %d key positions", sequence, n, len(keys))
+
+    # 2. Stream the scans once: each goes into the open boxes it reaches; a box is emitted after its last scan.
+    open_boxes: dict[int, _VoxelBox] = {}
+    for i in range(n):
+        for k in np.flatnonzero(first == i):
+            open_boxes[int(k)] = _VoxelBox(centers[k], config)
+        targets = [k for k in open_boxes if reach[i, k]]
+        if targets:
+            local = _scan_local(scan(i), map_from_velo[i], config)
+            for k in targets:
+                open_boxes[k].add(local, sensors[i])
+        for k in np.flatnonzero(last == i):
+            yield from _emit(int(k), open_boxes.pop(int(k)), keys, sequence, config)
+        if progress is not None:
+            progress(i + 1, n)
+
+
+def submaps(seq, config: SubmapConfig | None = None,
+            progress: ProgressFn | None = None) -> Iterator[tuple[Segment, np.ndarray]]:
+    """Sub-maps of a :class:`voloc.kitti.KittiSequence` (velodyne scans + poses + Tr); see :func:`submaps_from_scans`."""
+    if not seq.velodyne_paths:
+        from .errors import DatasetError
+
+        raise DatasetError("sequence has no Velodyne scans (velodyne/)", seq.seq_dir)
+    yield from submaps_from_scans(seq.scan, seq.map_from_velo, seq.name, config, progress)
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+
+
+def _scan_local(scan: np.ndarray, map_from_velo: np.ndarray, config: SubmapConfig) -> np.ndarray:
+    """The scan's points within range, rotated into the map frame but still relative to the scanner (float32:
+    small numbers, so no precision is lost far from the map origin). NaN and inf fail the range test."""
+    scan = np.asarray(scan)
+    x, y, z = (scan[:, d].astype(np.float32) for d in range(3))
+    r2 = x * x + y * y + z * z
+    keep = (r2 <= np.float32(config.max_range ** 2)) & (r2 >= np.float32(config.min_range ** 2))
+    x, y, z = x[keep], y[keep], z[keep]
+    rot = map_from_velo[:3, :3].astype(np.float32)
+    out = np.empty((len(x), 3), dtype=np.float32)
+    for d in range(3):  # three axpy's: much faster than a (n, 3) @ (3, 3) matmul in numpy
+        out[:, d] = rot[d, 0] * x + rot[d, 1] * y + rot[d, 2] * z
+    return out
+
+
+def _emit(k: int, box: _VoxelBox, keys: np.ndarray, sequence: str, config: SubmapConfig):
+    points = box.points()
+    segment = Segment(id=k, sequence=sequence, frame=int(keys[k]), center=tuple(box.center))
+    if len(points) < config.min_points:
+        log.warning("skipping sub-map %d (sequence %s, frame %d): %d points, fewer than %d",
+                    k, sequence, segment.frame, len(points), config.min_points)
+        return
+    yield segment, points
+
+
+def _same_pass(reach: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Keep, per box, only the contiguous run of reaching scans that contains its key frame."""
+    out = np.zeros_like(reach)
+    for k, key in enumerate(keys):
+        col = reach[:, k]
+        lo = key
+        while lo > 0 and col[lo - 1]:
+            lo -= 1
+        hi = key
+        while hi + 1 < len(col) and col[hi + 1]:
+            hi += 1
+        out[lo:hi + 1, k] = True
+    return out
+
+
+def collect(items: Iterable[tuple[Segment, np.ndarray]]) -> tuple[list[Segment], list[np.ndarray]]:
+    """Gather an iterator of sub-maps into (segments, points) lists in id order."""
+    pairs = sorted(items, key=lambda item: item[0].id)
+    return [s for s, _ in pairs], [p for _, p in pairs]

@@ -1,0 +1,172 @@
+"""Sub-map cutting: key positions every 20 m, boxes around them, points voxelised and relative to the box centre,
+box bounds respected, streaming over the scans; on a synthetic street and on the real KITTI 04 excerpt."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voloc.kitti import Calib, load_sequence, write_sequence_meta, write_velodyne
+from voloc.mapbuild import SubmapConfig, box_centers, key_frames, submaps, submaps_from_scans
+
+HALF = np.array([20.0, 20.0, 7.5])
+SENSOR_HEIGHT = 1.73
+FACADE_Y = 7.03  # off the 0.1 m voxel faces, so that every voxel barycentre is unambiguous
+
+
+def yaw_pose(x, y, yaw, z=0.0):
+    c, s = np.cos(yaw), np.sin(yaw)
+    pose = np.eye(4)
+    pose[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    pose[:3, 3] = [x, y, z]
+    return pose
+
+
+def street(rng, n=100_000, length=90.0):
+    """Points of a straight street in the map frame: road at z = -1.73 (under the first scanner), two facades."""
+    road = np.c_[rng.uniform(-10, length, n), rng.uniform(-7, 7, n), np.full(n, -SENSOR_HEIGHT)]
+    m = n // 3
+    left = np.c_[rng.uniform(-10, length, m), np.full(m, FACADE_Y), rng.uniform(-SENSOR_HEIGHT, 4.0, m)]
+    right = np.c_[rng.uniform(-10, length, m), np.full(m, -FACADE_Y), rng.uniform(-SENSOR_HEIGHT, 4.0, m)]
+    return np.concatenate([road, left, right])
+
+
+def drive(n_frames=71, step=1.0):
+    """map_from_velo of a car driving along +x at ``step`` m per frame with a little yaw wobble."""
+    return np.stack([yaw_pose(i * step, 0.2 * np.sin(i / 7), 0.05 * np.sin(i / 5)) for i in range(n_frames)])
+
+
+def make_scans(world, map_from_velo, rng, per_scan=5_000):
+    """Each scan: a random sample of the world points within 50 m, in its velodyne frame."""
+    def scan(i):
+        pose = map_from_velo[i]
+        near = world[np.linalg.norm(world - pose[:3, 3], axis=1) < 49.0]
+        pick = near[rng.integers(0, len(near), per_scan)]
+        velo = (pick - pose[:3, 3]) @ pose[:3, :3]  # inv(pose) applied to points
+        return np.c_[velo, np.zeros(len(velo))].astype(np.float32)
+    return scan
+
+
+def test_key_frames_every_20_m_of_travel():
+    positions = np.c_[np.arange(71.0), np.zeros(71), np.zeros(71)]
+    assert key_frames(positions, 20.0).tolist() == [0, 20, 40, 60]
+    # uneven speed: 0.5 m per frame for 40 frames then 2 m per frame
+    steps = np.r_[np.full(40, 0.5), np.full(30, 2.0)]
+    positions = np.c_[np.r_[0, np.cumsum(steps)], np.zeros(71), np.zeros(71)]
+    assert key_frames(positions, 20.0).tolist() == [0, 40, 50, 60, 70]  # 80 m in all
+    assert key_frames(np.zeros((5, 3)), 20.0).tolist() == [0]  # standing still: one key
+
+
+def test_vertical_placement_is_documented_value():
+    config = SubmapConfig()
+    # road 1.85 m above the floor of the 15 m box, i.e. the box centre 5.65 m above the road (camera + 4 m)
+    assert config.z_offset == pytest.approx(-1.73 + 7.5 - 1.85)
+    centers = box_centers(drive(3), np.array([0, 2]), config)
+    assert centers[1, :2] == pytest.approx(drive(3)[2, :2, 3])
+    assert centers[:, 2] == pytest.approx(drive(3)[[0, 2], 2, 3] + config.z_offset)
+
+
+def test_synthetic_street_submaps():
+    rng = np.random.default_rng(0)
+    world = street(rng)
+    poses = drive()
+    calls = []
+    out = list(submaps_from_scans(make_scans(world, poses, rng), poses, "syn",
+                                  progress=lambda done, total: calls.append((done, total))))
+    assert calls[-1] == (71, 71) and len(calls) == 71
+    segments = [s for s, _ in out]
+    assert [s.id for s in segments] == [0, 1, 2, 3]  # a drive without loops completes boxes in key order
+    keys = key_frames(poses[:, :3, 3], 20.0)
+    assert [s.frame for s in segments] == keys.tolist()
+    config = SubmapConfig()
+    for segment, points in out:
+        center = np.array(segment.center)
+        assert center == pytest.approx(poses[segment.frame, :3, 3] + [0, 0, config.z_offset])
+        assert points.dtype == np.float32 and points.shape[1] == 3
+        assert np.all(np.abs(points) <= HALF)  # box bounds, relative to the centre
+        # one point per 0.1 m voxel of the box
+        voxels = np.floor((points + HALF) / 0.1).astype(np.int64)
+        assert len(np.unique(voxels, axis=0)) == len(points)
+        # relative to the box centre: back in the map frame the points lie on the street's surfaces
+        world_pts = points + center
+        on_road = np.abs(world_pts[:, 2] + SENSOR_HEIGHT) < 0.06
+        on_facade = np.abs(np.abs(world_pts[:, 1]) - FACADE_Y) < 0.06
+        assert np.mean(on_road | on_facade) > 0.99
+        # the road sits 1.85 m above the floor of the box
+        assert np.median(points[on_road, 2]) == pytest.approx(-7.5 + 1.85, abs=0.05)
+        # the box is full across its 40 m (the scanner sees 50 m): road points near both x faces
+        assert points[on_road, 0].min() < -19.0 and points[on_road, 0].max() > 19.0 or segment.id in (0, 3)
+
+
+def test_range_limits_and_bad_points_are_dropped():
+    poses = np.stack([np.eye(4)])
+    scan = np.array([[1.0, 0, 0, 0],        # nearer than min_range (the car)
+                     [60.0, 0, 0, 0],       # beyond max_range
+                     [np.nan, 0, 0, 0],     # not finite
+                     [10.0, 2.0, 0.5, 0]], dtype=np.float32)
+    ((segment, points),) = list(submaps_from_scans(lambda i: scan, poses, "r"))
+    assert len(points) == 1
+    assert points[0] + np.array(segment.center) == pytest.approx([10.0, 2.0, 0.5], abs=0.1)
+
+
+def test_empty_boxes_are_skipped_with_a_warning(caplog):
+    poses = np.stack([yaw_pose(0, 0, 0), yaw_pose(100, 0, 0), yaw_pose(200, 0, 0)])
+    scan = lambda i: np.zeros((0, 4), np.float32)  # noqa: E731
+    with caplog.at_level("WARNING", logger="voloc.mapbuild"):
+        assert list(submaps_from_scans(scan, poses, "empty")) == []
+    assert "sub-map 0" in caplog.text and "sequence empty" in caplog.text
+
+
+def test_revisits_keep_a_box_open_until_the_return_pass():
+    rng = np.random.default_rng(1)
+    world = street(rng, n=60_000, length=70.0)
+    out_and_back = np.r_[np.arange(0.0, 60.0, 3.0), np.arange(60.0, -1.0, -3.0)]  # 120 m: keys 0..6
+    poses = np.stack([yaw_pose(x, 0, 0) for x in out_and_back])
+    scans = make_scans(world, poses, rng, per_scan=2_000)
+    short = {"max_range": 15.0}  # so that box 0 is out of reach from the far end of the drive
+    with_revisits = list(submaps_from_scans(scans, poses, "loop", SubmapConfig(revisits=True, **short)))
+    first_pass = list(submaps_from_scans(scans, poses, "loop", SubmapConfig(revisits=False, **short)))
+    order = [s.id for s, _ in with_revisits]
+    assert sorted(order) == list(range(7))  # the way back gets its own keys (the places seen twice)
+    assert order.index(0) > order.index(3)  # box 0 waits for the return pass
+    assert [s.id for s, _ in first_pass][:2] == [0, 1]  # without revisits box 0 is done on the way out
+    n_with = {s.id: len(p) for s, p in with_revisits}
+    n_first = {s.id: len(p) for s, p in first_pass}
+    assert n_with[0] > n_first[0]
+
+
+def test_through_kitti_layout_files(tmp_path):
+    """Sequence files (calib Tr, world_from_cam0 poses, velodyne .bin) -> the same sub-maps as the poses say."""
+    rng = np.random.default_rng(2)
+    world = street(rng, n=80_000, length=50.0)
+    map_from_velo = drive(31)
+    tr = np.array([[0, -1, 0, -0.01], [0, 0, -1, -0.07], [1, 0, 0, -0.27], [0, 0, 0, 1]], dtype=np.float64)
+    poses = tr @ map_from_velo @ np.linalg.inv(tr)  # world_from_cam0 = Tr . map_from_velo . Tr^-1
+    p0 = np.array([[700, 0, 600, 0], [0, 700, 180, 0], [0, 0, 1, 0]], dtype=np.float64)
+    seq_dir = write_sequence_meta(tmp_path, "77", Calib(P={"P0": p0}, Tr=tr), None, poses)
+    scans = make_scans(world, map_from_velo, rng, per_scan=4000)
+    for i in range(31):
+        write_velodyne(seq_dir / "velodyne" / f"{i:06d}.bin", scans(i))
+    seq = load_sequence(seq_dir)
+    out = list(submaps(seq))
+    assert [s.id for s, _ in out] == [0, 1]
+    assert all(s.sequence == "77" for s, _ in out)
+    for segment, points in out:
+        world_pts = points + np.array(segment.center)
+        assert np.mean((np.abs(world_pts[:, 2] + SENSOR_HEIGHT) < 0.06)
+                       | (np.abs(np.abs(world_pts[:, 1]) - FACADE_Y) < 0.06)) > 0.99
+
+
+def test_real_kitti_04_excerpt(kitti_root):
+    seq = load_sequence(kitti_root / "sequences" / "04")
+    out = list(submaps(seq))
+    # 51 frames, about 69 m of travel: keys at 0, 20, 40 and 60 m
+    assert [s.id for s, _ in out] == [0, 1, 2, 3]
+    assert [s.frame for s, _ in out] == key_frames(seq.map_from_velo[:, :3, 3], 20.0).tolist()
+    for segment, points in out:
+        assert segment.sequence == "04"
+        assert 100_000 < len(points) < 1_000_000
+        assert np.all(np.abs(points) <= HALF)
+        # the road (densest height band) lies about 1.85 m above the floor of the box
+        hist, edges = np.histogram(points[:, 2], bins=np.arange(-7.5, 7.6, 0.1))
+        assert edges[np.argmax(hist)] == pytest.approx(-7.5 + 1.85, abs=0.4)
