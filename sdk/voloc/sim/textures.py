@@ -19,10 +19,18 @@ class Texture:
     texel: float  # metres per texel at level 0
 
     def __post_init__(self):
-        # All levels in one flat atlas so a pixel's level is just an offset: no per-level masking.
-        self._atlas = np.concatenate([lv.ravel() for lv in self.levels]).astype(np.float32)
-        self._offset = np.cumsum([0] + [lv.size for lv in self.levels[:-1]]).astype(np.int64)
-        self._size = np.array([lv.shape[0] for lv in self.levels], np.int64)
+        # All levels side by side in one atlas, each with a one-texel wrapped border on the right and
+        # bottom, so a single bilinear remap serves every pixel whatever its level.
+        sizes = [lv.shape[0] for lv in self.levels]
+        self._atlas = np.zeros((sizes[0] + 1, sum(n + 1 for n in sizes)), np.float32)
+        x0 = 0
+        offsets = []
+        for lv, n in zip(self.levels, sizes):
+            self._atlas[: n + 1, x0 : x0 + n + 1] = np.pad(lv, ((0, 1), (0, 1)), mode="wrap")
+            offsets.append(x0)
+            x0 += n + 1
+        self._offset = np.array(offsets, np.float32)
+        self._size = np.array(sizes, np.float32)
         self._inv_texel = np.array([1.0 / (self.texel * 2**i) for i in range(len(self.levels))], np.float32)
 
     def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
@@ -41,24 +49,15 @@ class Texture:
         return a
 
     def _bilinear(self, level: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        inv = self._inv_texel[level]
-        size = self._size[level]
-        mask = size - 1
-        x = u * inv
-        y = v * inv
-        x0 = np.floor(x)
-        y0 = np.floor(y)
-        fx = x - x0
-        fy = y - y0
-        xi = x0.astype(np.int64) & mask
-        yi = y0.astype(np.int64) & mask
-        xj = (xi + 1) & mask
-        row0 = self._offset[level] + yi * size
-        row1 = self._offset[level] + ((yi + 1) & mask) * size
-        t = self._atlas
-        top = t.take(row0 + xi) * (1 - fx) + t.take(row0 + xj) * fx
-        bottom = t.take(row1 + xi) * (1 - fx) + t.take(row1 + xj) * fx
-        return top + (bottom - top) * fy
+        """Bilinear, wrapping lookups at a per-pixel mip level."""
+        inv, size = self._inv_texel[level], self._size[level]
+        # Wrap into the tile first (remap keeps coordinates in 16-bit fixed point internally).
+        x = np.mod(u * inv, size) + self._offset[level]
+        y = np.mod(v * inv, size)
+        return remap_points(self._atlas, x.astype(np.float32), y.astype(np.float32))
+
+
+_REMAP_COLS = 1024
 
 
 def _pyramid(tile: np.ndarray) -> list[np.ndarray]:
@@ -114,3 +113,18 @@ def hash01(*keys: np.ndarray) -> np.ndarray:
         h = (h * np.uint64(0x85EBCA6B)) & np.uint64(0xFFFFFFFF)
         h ^= h >> np.uint64(13)
     return (h & np.uint64(0xFFFFFF)).astype(np.float32) / np.float32(0x1000000)
+
+
+def remap_points(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``image`` sampled bilinearly at pixel coordinates (x, y) (float32, 1-D), edges clamped: (N,) for a
+    one-channel image, (N, C) float32 otherwise.
+
+    cv2.remap limits both image sides to 32767, so the lookups are laid out as rows of 1024."""
+    n = len(x)
+    rows = -(-n // _REMAP_COLS)
+    pad = rows * _REMAP_COLS - n
+    X = np.concatenate([x, np.zeros(pad, np.float32)]).reshape(rows, _REMAP_COLS)
+    Y = np.concatenate([y, np.zeros(pad, np.float32)]).reshape(rows, _REMAP_COLS)
+    out = cv2.remap(image, X, Y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = out.reshape(rows * _REMAP_COLS, -1)[:n] if out.ndim == 3 else out.reshape(-1)[:n]
+    return out.astype(np.float32, copy=False)

@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import OutputExistsError
-from ..kitti import Calib, frame_paths, write_sequence_meta, write_velodyne
+from ..kitti import Calib, frame_paths, write_sequence_meta
 from .trajectory import Trajectory, kitti_camera
 from .world import World, build_world
 
@@ -87,14 +87,15 @@ def _render_frame(job: tuple[int, int]) -> tuple[int, dict]:
         image = renderer.camera(map_from_cam, P0[:, :3], size, frame=src_index)
         timings["camera_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        cv2.imwrite(str(image_path), image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        cv2.imwrite(str(image_path), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         timings["write_s"] = time.perf_counter() - t0
     if spec.lidar:
         t0 = time.perf_counter()
         scan = renderer.lidar(map_from_velo, frame=src_index)
         timings["lidar_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        write_velodyne(velo_path, scan)
+        # The whole sequence folder is temporary until it is complete, so no per-file atomic write here.
+        np.ascontiguousarray(scan, dtype="<f4").tofile(velo_path)
         timings["write_s"] = timings.get("write_s", 0.0) + time.perf_counter() - t0
     return out_index, timings
 

@@ -52,6 +52,13 @@ class SurfaceRasters:
         """Bilinear road, sidewalk-only and marking weights in [0, 1] at map points (M, 2)."""
         g = (xy - self.origin) * (1.0 / self.res) - 0.5
         h, w = self.road.shape
+        if max(h, w) < 32000:  # cv2.remap's limit; it interpolates all three masks in one C++ pass
+            from .textures import remap_points
+
+            m = remap_points(self.packed, g[:, 0].astype(np.float32), g[:, 1].astype(np.float32))
+            m *= np.float32(1 / 255.0)
+            road = m[:, 0]
+            return road, np.clip(m[:, 1] - road, 0, 1), m[:, 2]
         x = np.clip(g[:, 0], 0, w - 1.001)
         y = np.clip(g[:, 1], 0, h - 1.001)
         x0 = x.astype(np.int64)
