@@ -55,7 +55,10 @@ PYRAMID_KEYS = ENCODER_INPUTS  # what a cached pyramid holds: exactly the encode
 
 
 def cache_submaps(seq_dir: Path, cache: Path, config: SubmapConfig) -> list[Path]:
-    """Cut a sequence into sub-maps once; returns the cached files (one per sub-map)."""
+    """Cut a sequence into sub-maps once; returns the cached files (one per sub-map). A folder written by
+    ``make_submaps.py`` (sub-maps of a rendered twin, with a DONE marker) is used as it is."""
+    if (seq_dir / "DONE").is_file():
+        return sorted(seq_dir.glob("*.npz"))
     tag = hashlib.sha256(json.dumps([str(seq_dir.resolve()), config.to_dict()], sort_keys=True).encode())
     folder = cache / "submaps" / f"{seq_dir.name}-{tag.hexdigest()[:10]}"
     done = folder / "DONE"
@@ -168,7 +171,7 @@ def validate(model: GPCAutoencoder, files: list[Path], cache: Path) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", nargs="+", type=Path, required=True, help="KITTI-layout sequence folders to train on")
+    ap.add_argument("--data", nargs="+", type=Path, required=True, help="KITTI-layout sequence folders (or make_submaps.py output folders) to train on")
     ap.add_argument("--val", nargs="*", type=Path, default=[], help="sequence folders to validate on (full sub-maps)")
     ap.add_argument("--out", type=Path, required=True, help="run folder (config, log, checkpoints)")
     ap.add_argument("--cache", type=Path, default=None, help="cache folder (default: RUN/../gpc_cache)")
