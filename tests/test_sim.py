@@ -136,13 +136,14 @@ def test_failed_run_leaves_nothing_behind(tmp_path, loop, monkeypatch):
 
 
 def test_twin_of_04_is_as_textured_and_trackable_as_the_real_excerpt(tmp_path, kitti_root):
-    """The realism thresholds of the issue ([0.7, 1.4] for every ratio) on the first 12 frames."""
+    """The realism thresholds of the issue ([0.7, 1.4] for every ratio): the default twin (seed 0) of the
+    51-frame real excerpt of 04, camera and LiDAR."""
     from voloc.sim.realism import compare_sequences
     from voloc.sim.trajectory import kitti_twin_trajectory
 
     traj = kitti_twin_trajectory(kitti_root / "poses" / "04.txt", "04")
-    write_sequence(SimSpec(traj, 1, frames=slice(0, 12)), tmp_path, "04", previews=False)
+    write_sequence(SimSpec(traj, 0, frames=slice(0, 51)), tmp_path, "04", previews=False)
     ratios = compare_sequences(kitti.load_sequence(tmp_path / "sequences" / "04"),
-                               kitti.load_sequence(kitti_root / "sequences" / "04"), frames=12)
+                               kitti.load_sequence(kitti_root / "sequences" / "04"))
     for key in ("orb_keypoints_ratio", "orb_track_ratio", "lidar_points_ratio", "far_returns_ratio"):
         assert 0.7 <= ratios[key] <= 1.4, (key, ratios[key])

@@ -36,7 +36,7 @@ def register(subparsers) -> None:
 
     bench = sub.add_parser("bench", help="rendering + writing speed at KITTI size")
     bench.add_argument("--frames", type=int, default=40, help="frames to render (default 40)")
-    bench.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    bench.add_argument("--workers", type=int, default=None, help="worker processes (default: cores + 1)")
     bench.add_argument("--json", type=Path, required=True)
     bench.add_argument("--plot", type=Path, default=None, help="PNG of the per-frame stage times")
     bench.set_defaults(func=_bench)
@@ -47,7 +47,7 @@ def _common(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output root: OUT/sequences/NAME, OUT/poses/NAME.txt")
     p.add_argument("--overwrite", action="store_true", help="replace an existing sequence")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores + 1)")
     p.add_argument("--no-lidar", action="store_true", help="camera only")
     p.add_argument("--no-camera", action="store_true", help="LiDAR only")
 

@@ -72,6 +72,12 @@ class Renderer:
         t = np.where(prim >= 0, t, np.inf).astype(np.float32)
         return t, prim
 
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """True per ray that hits anything (any-hit query: cheaper than the closest hit)."""
+        origins = np.ascontiguousarray(origins, np.float32)
+        dirs = np.ascontiguousarray(dirs, np.float32)
+        return self.scene.run(origins, dirs, query="OCCLUDED") >= 0
+
     # ---------------------------------------------------------------- camera
 
     def camera(self, map_from_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], frame: int = 0) -> np.ndarray:
@@ -129,20 +135,20 @@ class Renderer:
         return 1.08 - 0.35 * elevation + 0.04 * cloud
 
     def _shadow(self, p: np.ndarray, n: np.ndarray, facing: np.ndarray, hit: np.ndarray, shape) -> np.ndarray:
-        """1 where the sun reaches the point, 0 in shadow; traced on every second pixel (only for surfaces
-        that face the sun), then upsampled."""
+        """1 where the sun reaches the point, 0 in shadow; traced on every third pixel (only for surfaces
+        that face the sun), then upsampled: shadow edges come out soft, as a penumbra would."""
         height, width = shape
         idx_img = np.full(height * width, -1, np.int64)
         idx_img[hit] = np.arange(len(hit))
-        sub = idx_img.reshape(height, width)[::2, ::2].ravel()
+        grid = idx_img.reshape(height, width)[::3, ::3]
+        sub = grid.ravel()
         valid = sub >= 0
         valid[valid] = facing[sub[valid]]
         lit = np.ones(sub.shape, np.float32)
         q = sub[valid]
         origins = p[q] + n[q] * 0.05
-        t, _ = self.cast(origins, np.broadcast_to(self.world.sun, origins.shape))
-        lit[valid] = (~np.isfinite(t)).astype(np.float32)
-        small = lit.reshape((height + 1) // 2, (width + 1) // 2)
+        lit[valid] = ~self.occluded(origins, np.broadcast_to(self.world.sun, origins.shape))
+        small = lit.reshape(grid.shape)
         full = cv2.resize(small, (width, height), interpolation=cv2.INTER_LINEAR)
         return full.ravel()[hit]
 
@@ -155,6 +161,9 @@ class Renderer:
         for m in np.unique(mat):
             idx = np.flatnonzero(mat == m)
             pm, tri = p[idx], prim[idx]
+            if m == W.GROUND:  # shaded from map xy alone: skip the surface coordinates and parameters
+                out[idx] = _shade_ground(self, pm, None, None, None, fp[idx], tex)
+                continue
             uu, vv = world.uv_u[tri], world.uv_v[tri]
             u = np.einsum("ij,ij->i", uu[:, :3], pm) + uu[:, 3]
             v = np.einsum("ij,ij->i", vv[:, :3], pm) + vv[:, 3]
@@ -222,7 +231,7 @@ def _shade_ground(r: Renderer, p, u, v, par, fp, tex):
         # Paving slabs of 0.3 m with dark joints and a tone per slab.
         joints = soft_box(np.mod(xs, 0.3), 0.0, 0.27, f) * soft_box(np.mod(ys, 0.3), 0.0, 0.27, f)
         slab = _SLAB_TONE[(xs * (1 / 0.3)).astype(np.int64) & 255, (ys * (1 / 0.3)).astype(np.int64) & 255]
-        a[on] += walk[on] * (0.42 + slab + 0.09 * grain) * (0.65 + 0.35 * joints)
+        a[on] += walk[on] * (0.42 + slab + 0.14 * grain) * (0.6 + 0.4 * joints)
     rest = 1 - road - walk
     on = np.flatnonzero(rest > 0.01)
     if len(on):
@@ -235,14 +244,14 @@ _SLAB_TONE = np.random.default_rng(0x51AB).uniform(0, 0.08, (256, 256)).astype(n
 
 
 def _shade_curb(r, p, u, v, par, fp, tex):
-    return 0.5 + 0.05 * tex["fine"].sample(u, v, fp)
+    return 0.5 + 0.12 * tex["fine"].sample(u, v, fp)
 
 
 def _shade_facade(r, p, u, v, par, fp, tex):
     base, floor_h, spacing, win_w, win_h, kind, win_a, height = (par[:, i] for i in range(8))
     fine = tex["fine"].sample(u, v, fp)
     med = tex["medium"].sample(u, v, fp)
-    wall = base + 0.09 * fine + 0.08 * med
+    wall = base * (0.8 + 0.2 * np.tanh(med)) + 0.16 * fine
     # Brick courses (kind 1): 6.5 cm rows with staggered 24 cm bricks; panels (kind 2): 1.2 m joints.
     row = np.floor(v / 0.065)
     brick_u = u + 0.12 * (row % 2)
@@ -269,14 +278,14 @@ def _shade_facade(r, p, u, v, par, fp, tex):
 
 
 def _shade_roof(r, p, u, v, par, fp, tex):
-    return 0.22 + 0.05 * tex["medium"].sample(u, v, fp) + 0.03 * tex["fine"].sample(u, v, fp)
+    return 0.22 + 0.06 * tex["medium"].sample(u, v, fp) + 0.1 * tex["fine"].sample(u, v, fp)
 
 
 def _shade_wall(r, p, u, v, par, fp, tex):
     base, kind = par[:, 0], par[:, 1]
     fine = tex["fine"].sample(u, v, fp)
     block = soft_box(np.mod(u + 0.2 * (np.floor(v / 0.2) % 2), 0.4), 0, 0.38, fp) * soft_box(np.mod(v, 0.2), 0, 0.185, fp)
-    return base + 0.05 * fine + np.where(kind > 0.5, -0.12 * (1 - block), 0.04 * tex["medium"].sample(u, v, fp))
+    return base + 0.14 * fine + np.where(kind > 0.5, -0.15 * (1 - block), 0.08 * tex["medium"].sample(u, v, fp))
 
 
 def _shade_fence(r, p, u, v, par, fp, tex):
@@ -287,11 +296,11 @@ def _shade_fence(r, p, u, v, par, fp, tex):
 
 def _shade_foliage(r, p, u, v, par, fp, tex):
     leaf = tex["leaf"].sample(u, v, fp)
-    return (0.15 + 0.2 * leaf) * par[:, 0]
+    return (0.16 + 0.28 * leaf) * par[:, 0]
 
 
 def _shade_bark(r, p, u, v, par, fp, tex):
-    return par[:, 0] + 0.05 * tex["fine"].sample(u * 3, v, fp)
+    return par[:, 0] + 0.12 * tex["fine"].sample(u * 3, v, fp)
 
 
 def _shade_pole(r, p, u, v, par, fp, tex):

@@ -50,11 +50,14 @@ class Texture:
 
     def _bilinear(self, level: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Bilinear, wrapping lookups at a per-pixel mip level."""
-        inv, size = self._inv_texel[level], self._size[level]
+        inv, size = self._inv_texel.take(level), self._size.take(level)
         # Wrap into the tile first (remap keeps coordinates in 16-bit fixed point internally).
-        x = np.mod(u * inv, size) + self._offset[level]
-        y = np.mod(v * inv, size)
-        return remap_points(self._atlas, x.astype(np.float32), y.astype(np.float32))
+        x = (u * inv).astype(np.float32)
+        y = (v * inv).astype(np.float32)
+        x -= np.floor(x / size) * size
+        y -= np.floor(y / size) * size
+        x += self._offset.take(level)
+        return remap_points(self._atlas, x, y)
 
 
 _REMAP_COLS = 1024
@@ -121,6 +124,8 @@ def remap_points(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
     cv2.remap limits both image sides to 32767, so the lookups are laid out as rows of 1024."""
     n = len(x)
+    if n == 0:
+        return np.zeros((0,) + image.shape[2:], np.float32)
     rows = -(-n // _REMAP_COLS)
     pad = rows * _REMAP_COLS - n
     X = np.concatenate([x, np.zeros(pad, np.float32)]).reshape(rows, _REMAP_COLS)

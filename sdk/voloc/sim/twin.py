@@ -181,7 +181,9 @@ def write_sequence(
 
 
 def _render_all(spec, world, tmp_root, name, indices, workers, progress) -> dict:
-    workers = max(1, min(workers or os.cpu_count() or 1, len(indices) or 1))
+    # One worker more than cores: each worker idles between frames (handing results back, writing files),
+    # and the spare one fills those gaps (5.0 -> 5.7 frames/s on 2 cores).
+    workers = max(1, min(workers or (os.cpu_count() or 1) + 1, len(indices) or 1))
     jobs = list(enumerate(indices))
     per_stage: dict[str, list[float]] = {}
     t0 = time.perf_counter()

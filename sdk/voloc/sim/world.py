@@ -338,8 +338,11 @@ def _ground(mesh: _Mesh, cl: Centerline, traj: Trajectory, lo, hi, rng) -> "_Hei
     Z = (cl.z[idx] + slope[idx] * np.clip(along, -5, 5)).reshape(X.shape).astype(np.float32)
     Z = cv2.GaussianBlur(Z, (0, 0), 3.0)
     hills = _place_field(rng, 90.0)(grid).reshape(X.shape) - 0.5
-    away = np.clip((dist.reshape(X.shape) - 25.0) / 40.0, 0, 1)
-    Z = Z + (3.0 * hills * away).astype(np.float32)
+    d = dist.reshape(X.shape)
+    away = np.clip((d - 25.0) / 40.0, 0, 1)
+    # Roads run in gentle valleys: the land rises ~3% beyond 30 m, so the near-horizontal beams find ground
+    # far away as they do in real scans, and hills vary it.
+    Z = Z + (1.5 * hills * away + 0.03 * np.maximum(d - 30.0, 0.0)).astype(np.float32)
     # Keep only cells within LiDAR range of the drive.
     keep_v = dist.reshape(X.shape) < MARGIN
     ny, nx = X.shape
@@ -490,55 +493,29 @@ def _populate(mesh: _Mesh, cl: Centerline, placer: _Placer, rng) -> dict:
             elif r < p_build + 0.2:
                 # Wall, fence or hedge along the plot line, with trees behind.
                 length = rng.uniform(8, 30)
-                kind = rng.choice(["wall", "fence", "hedge"])
-                depth = {"wall": 0.3, "fence": 0.08, "hedge": rng.uniform(0.8, 1.5)}[kind]
-                centre = cl.xy[k] + t * length / 2 + n * (front + 0.5 + depth / 2)
-                if placer.try_place(_rect(centre, t, n, length, depth)):
-                    z0 = placer.heights(centre)[0]
-                    yaw = np.arctan2(t[1], t[0])
-                    if kind == "hedge":
-                        obj = mesh.new_object([rng.uniform(0.7, 1.3)], "hedge")
-                        mesh.box(centre, yaw, length, depth, z0, rng.uniform(1.0, 2.2), FOLIAGE, obj)
-                    elif kind == "wall":
-                        obj = mesh.new_object([rng.uniform(0.35, 0.7), float(rng.random() < 0.5)], "wall")
-                        mesh.box(centre, yaw, length, depth, z0, rng.uniform(1.0, 2.5), WALL, obj)
-                    else:
-                        obj = mesh.new_object([rng.uniform(0.08, 0.2)], "fence")
-                        mesh.box(centre, yaw, length, depth, z0, rng.uniform(1.1, 2.0), FENCE, obj)
+                kind = str(rng.choice(["wall", "fence", "hedge"]))
+                built = _plot_line(mesh, rng, cl, placer, s, length, side, kind)
+                if built:
                     counts[kind + "s"] += 1
-                    for _ in range(int(length // 7)):
-                        off = rng.uniform(0, length)
-                        pos = cl.xy[k] + t * off + n * (front + rng.uniform(3, 9))
+                    for _ in range(int(built // 7)):
+                        pos = cl.xy[k] + t * rng.uniform(0, built) + n * (front + rng.uniform(3, 9))
                         counts["trees"] += _tree(mesh, rng, placer, pos)
-                s += length + rng.uniform(1, 6)
+                s += max(built, 3.0) + rng.uniform(1, 6)
             else:
                 # Open ground: a stand of trees and bushes, or nothing.
                 length = rng.uniform(10, 40)
-                if rng.random() < 0.8:
+                if rng.random() < 0.92:
                     for _ in range(int(length * rng.uniform(0.3, 0.8))):
                         pos = cl.xy[k] + t * rng.uniform(0, length) + n * (front + rng.uniform(1, 20))
                         counts["trees"] += _tree(mesh, rng, placer, pos)
                 s += length
-        # Second row, 20-70 m back: buildings and woods that give the far returns and the skyline.
-        s = rng.uniform(0, 20)
-        while s < L - 3:
-            k = int(s)
-            t, n = cl.tangent[k], left[k] * side
-            back = cl.width[k] / 2 + cl.walk[k] + rng.uniform(18, 70)
-            if rng.random() < 0.3 + 0.5 * cl.zone[k]:
-                W, D = rng.uniform(10, 45), rng.uniform(10, 25)
-                H = float(np.clip(rng.lognormal(np.log(8 + 14 * cl.zone[k]), 0.5), 3, 35))
-                centre = cl.xy[k] + t * W / 2 + n * (back + D / 2)
-                if placer.try_place(_rect(centre, t, n, W, D)):
-                    _building(mesh, rng, centre, np.arctan2(t[1], t[0]), W, D, H, placer.heights(centre)[0])
-                    counts["buildings"] += 1
-                s += W + rng.uniform(0, 10)
-            else:
-                length = rng.uniform(10, 50)
-                for _ in range(int(length * rng.uniform(0.2, 0.5))):
-                    pos = cl.xy[k] + t * rng.uniform(0, length) + n * (back + rng.uniform(0, 25))
-                    counts["trees"] += _tree(mesh, rng, placer, pos)
-                s += length
+        # Rows behind, 18-70 m and 60-110 m back: buildings and woods that give the far returns and the
+        # skyline.
+        for near, far, density in ((18, 70, 1.0), (60, 110, 0.5)):
+            counts_row = _back_row(mesh, cl, placer, rng, side, near, far, density)
+            for key, value in counts_row.items():
+                counts[key] += value
+
         # Street furniture on this side.
         s = rng.uniform(0, 20)
         while s < L - 1:
@@ -547,10 +524,10 @@ def _populate(mesh: _Mesh, cl: Centerline, placer: _Placer, rng) -> dict:
             edge = cl.width[k] / 2
             r = rng.random()
             if r < 0.45:
-                pos = cl.xy[k] + n * (edge + 0.5)
+                pos = cl.xy[k] + n * (edge + 0.8)
                 counts["poles"] += _pole(mesh, rng, placer, pos, n, cl.z[k])
             elif r < 0.65:
-                pos = cl.xy[k] + n * (edge + 0.4)
+                pos = cl.xy[k] + n * (edge + 0.75)
                 counts["signs"] += _sign(mesh, rng, placer, pos, t, cl.z[k])
             else:
                 pos = cl.xy[k] + n * (edge + cl.walk[k] - 0.7)
@@ -565,6 +542,72 @@ def _populate(mesh: _Mesh, cl: Centerline, placer: _Placer, rng) -> dict:
                 pos = cl.xy[k] + n * (cl.width[k] / 2 - 1.05)
                 counts["cars"] += _car(mesh, rng, placer, pos, t, n, cl.z[k])
             s += rng.uniform(5.5, 9)
+    return counts
+
+
+def _plot_line(mesh: _Mesh, rng, cl: Centerline, placer: _Placer, s0: float, length: float, side: int,
+               kind: str) -> float:
+    """A wall, fence or hedge 1 m behind the sidewalk from arc length ``s0``, built from 4 m pieces that follow
+    the road's curve; it ends at the first piece that would collide. Returns the length built."""
+    depth = {"wall": 0.3, "fence": 0.08, "hedge": rng.uniform(0.8, 1.5)}[kind]
+    height = {"wall": rng.uniform(1.0, 2.5), "fence": rng.uniform(1.1, 2.0), "hedge": rng.uniform(1.0, 2.2)}[kind]
+    material = {"wall": WALL, "fence": FENCE, "hedge": FOLIAGE}[kind]
+    params = {"wall": [rng.uniform(0.35, 0.7), float(rng.random() < 0.5)], "fence": [rng.uniform(0.08, 0.2)],
+              "hedge": [rng.uniform(0.7, 1.3)]}[kind]
+    obj = None
+    built = 0.0
+    left = cl.left
+    while built < length:
+        k0 = int(s0 + built)
+        k1 = min(k0 + 4, len(cl.xy) - 1)
+        if k1 <= k0:
+            break
+        off0 = cl.width[k0] / 2 + cl.walk[k0] + 1.0 + depth / 2
+        off1 = cl.width[k1] / 2 + cl.walk[k1] + 1.0 + depth / 2
+        p0 = cl.xy[k0] + left[k0] * side * off0
+        p1 = cl.xy[k1] + left[k1] * side * off1
+        piece = np.linalg.norm(p1 - p0)
+        if piece < 0.5:
+            break
+        t = (p1 - p0) / piece
+        n = np.array([-t[1], t[0]])
+        centre = (p0 + p1) / 2
+        if not placer.try_place(_rect(centre, t, n, piece, depth)):
+            break
+        if obj is None:
+            obj = mesh.new_object(params, kind)
+        mesh.box(centre, np.arctan2(t[1], t[0]), piece + 0.05, depth, placer.heights(centre)[0], height, material, obj)
+        built += k1 - k0
+    return built
+
+
+def _back_row(mesh: _Mesh, cl: Centerline, placer: _Placer, rng, side: int, near: float, far: float,
+              density: float) -> dict:
+    """Buildings and stands of trees ``near``-``far`` m behind the sidewalk on one side of the road, covering
+    about ``density`` of its length."""
+    counts = {"buildings": 0, "trees": 0}
+    left = cl.left
+    s = rng.uniform(0, 20)
+    while s < cl.s[-1] - 3:
+        k = int(s)
+        t, n = cl.tangent[k], left[k] * side
+        back = cl.width[k] / 2 + cl.walk[k] + rng.uniform(near, far)
+        if rng.random() > density:
+            s += rng.uniform(10, 40)
+        elif rng.random() < 0.3 + 0.5 * cl.zone[k]:
+            W, D = rng.uniform(10, 45), rng.uniform(10, 25)
+            H = float(np.clip(rng.lognormal(np.log(8 + 14 * cl.zone[k]), 0.5), 3, 35))
+            centre = cl.xy[k] + t * W / 2 + n * (back + D / 2)
+            if placer.try_place(_rect(centre, t, n, W, D)):
+                _building(mesh, rng, centre, np.arctan2(t[1], t[0]), W, D, H, placer.heights(centre)[0])
+                counts["buildings"] += 1
+            s += W + rng.uniform(0, 10)
+        else:
+            length = rng.uniform(10, 50)
+            for _ in range(int(length * rng.uniform(0.2, 0.5))):
+                pos = cl.xy[k] + t * rng.uniform(0, length) + n * (back + rng.uniform(0, 25))
+                counts["trees"] += _tree(mesh, rng, placer, pos)
+            s += length
     return counts
 
 
