@@ -27,14 +27,13 @@ from __future__ import annotations
 import logging
 import os
 import re
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from .atomic import write_atomic
 from .errors import DatasetError
 
 log = logging.getLogger("voloc.kitti")
@@ -49,23 +48,11 @@ _TR_ALIASES = ("Tr", "Tr_velo_to_cam")
 # helpers
 
 
-def _atomic_write(path: PathLike, write: Callable[[object], None], binary: bool = False) -> Path:
-    """Write a file through ``write(fileobj)`` into a temporary file beside it, then move it into place."""
+def _atomic_write(path: PathLike, data: str | bytes) -> Path:
+    """Write text or bytes so that ``path`` is either the old file or the whole new one (parents created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", encoding=None if binary else "utf-8") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_atomic(path, [data.encode("utf-8") if isinstance(data, str) else data])
     return path
 
 
@@ -131,7 +118,7 @@ def write_poses(path: PathLike, poses: np.ndarray) -> Path:
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses contain nan or inf")
     text = "".join(_fmt_row(p[:3, :]) + "\n" for p in poses)
-    return _atomic_write(path, lambda f: f.write(text))
+    return _atomic_write(path, text)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -195,7 +182,7 @@ def write_calib(path: PathLike, calib: Calib) -> Path:
             raise ValueError(f"calib.Tr must be 4x4 or 3x4, got {tr.shape}")
         lines.append(f"Tr: {_fmt_row(tr[:3, :])}\n")
     text = "".join(lines)
-    return _atomic_write(path, lambda f: f.write(text))
+    return _atomic_write(path, text)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -211,7 +198,7 @@ def write_times(path: PathLike, times: np.ndarray) -> Path:
     """Write times.txt, one timestamp (s) per line."""
     times = np.asarray(times, dtype=np.float64).ravel()
     text = "".join(f"{t:.12e}\n" for t in times)
-    return _atomic_write(path, lambda f: f.write(text))
+    return _atomic_write(path, text)
 
 
 def read_velodyne(path: PathLike) -> np.ndarray:
@@ -232,7 +219,7 @@ def write_velodyne(path: PathLike, points: np.ndarray) -> Path:
     if points.ndim != 2 or points.shape[1] != 4:
         raise ValueError(f"points must be (N, 4) x, y, z, reflectance, got {points.shape}")
     data = np.ascontiguousarray(points, dtype="<f4").tobytes()
-    return _atomic_write(path, lambda f: f.write(data), binary=True)
+    return _atomic_write(path, data)
 
 
 def read_image(path: PathLike) -> np.ndarray:

@@ -75,7 +75,6 @@ import json
 import logging
 import math
 import os
-import secrets
 import struct
 import threading
 from dataclasses import dataclass, field
@@ -86,6 +85,7 @@ import numpy as np
 import zstandard
 
 from . import __version__
+from .atomic import write_atomic
 from .errors import MapFormatError
 
 log = logging.getLogger("voloc.mapfile")
@@ -281,50 +281,9 @@ def write_map(
     preamble = PREAMBLE.pack(MAGIC, FORMAT_VERSION, 0, len(header_bytes))
     digest = hashlib.sha256(preamble + header_bytes).digest()
 
-    size = _atomic_write(path, [preamble, digest, header_bytes] + [b[2] for b in blobs])
+    size = write_atomic(path, [preamble, digest, header_bytes] + [b[2] for b in blobs])
     return MapWriteReport(path=path, bytes=size, segments=len(segments), points=header["counts"]["points"],
                           skipped=skipped)
-
-
-def _atomic_write(path: Path, parts: list[bytes]) -> int:
-    """Write ``parts`` to a temporary file beside ``path``, fsync it, then rename it over ``path``.
-
-    The temporary file is created with mode 0666 minus the umask (as ``open`` would), not mkstemp's 0600, so
-    that a map written by one user stays readable by a server running as another.
-    """
-    directory = path.parent if str(path.parent) else Path(".")
-    tmp = directory / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            for part in parts:
-                f.write(part)
-            f.flush()
-            os.fsync(f.fileno())
-            size = f.tell()
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_directory(directory)
-    return size
-
-
-def _fsync_directory(directory: Path) -> None:
-    """Make the rename durable where the platform allows it (POSIX); best effort."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _encode_points(pts: np.ndarray, origin, step, f_offset, f_step, coding: str) -> bytes:

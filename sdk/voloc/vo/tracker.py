@@ -10,7 +10,8 @@ The frame loop (:meth:`VisualOdometry.track`), per frame:
 4. initialised: PnP RANSAC against the map points the corners carry, refined by Levenberg-Marquardt;
 5. keyframe when the map points seen drop or enough frames passed: triangulate corners first seen in earlier
    keyframes (parallax, cheirality and reprojection checks), detect new corners in empty grid cells, bundle-adjust
-   the recent keyframes, and measure the camera height over the road plane (scale, gravity);
+   the recent keyframes (at every ``ba_every``-th keyframe, over at most ``ba_max_points`` points: the adjustment
+   is most of the cost), and measure the camera height over the road plane (scale, gravity);
 6. tracking failed: LOST; the next frames try again from the last good frame (relocalisation against the map
    that frame saw); after ``reinit_after_lost`` failures a new segment is initialised and chained on.
 
@@ -58,13 +59,15 @@ class VOConfig:
     min_tracks: int = 60                 # fewer live corners: re-detect (and, initialising, restart)
     keyframe_max_gap: int = 3            # frames between keyframes at most
     keyframe_min_flow_px: float = 4.0    # ... and at least this median motion since the last keyframe
-    keyframe_tracked_ratio: float = 0.7  # or: map points seen fell below this fraction of the last keyframe's
+    keyframe_tracked_ratio: float = 0.6  # or: map points seen fell below this fraction of the last keyframe's
     min_triangulation_deg: float = 1.0
     max_reprojection_px: float = 2.0
     ba_window: int = 6
     ba_fixed: int = 3
     ba_iterations: int = 10
     ba_outlier_px: float = 4.0
+    ba_max_points: int = 800             # points per adjustment at most (0: all)
+    ba_every: int = 2                    # adjust at every n-th keyframe (the others only triangulate)
     scale_window: int = 9
     plane_keyframes: int = 4             # keyframes whose points feed a road-plane fit
     min_brightness: float = 8.0          # mean grey below this: black frame
@@ -80,7 +83,8 @@ class VOConfig:
 PRESETS: dict[str, dict] = {
     "kitti": {},
     "fast": {"max_features": 700, "keyframe_max_gap": 4, "ba_window": 5, "ba_iterations": 6},
-    "accurate": {"max_features": 1500, "klt_window": 21, "keyframe_max_gap": 2, "ba_iterations": 20},
+    "accurate": {"max_features": 1500, "klt_window": 21, "keyframe_max_gap": 2, "keyframe_tracked_ratio": 0.7,
+                 "ba_iterations": 20, "ba_every": 1, "ba_max_points": 0},
 }
 
 
@@ -143,6 +147,7 @@ class VisualOdometry:
         self.progress = progress
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
+        self._ba_rng = np.random.default_rng(cfg.seed + 1)
         self._detector = GridDetector(cfg.max_features, cfg.grid_rows, cfg.grid_cols, cfg.fast_threshold)
         self._klt = dict(winSize=(cfg.klt_window, cfg.klt_window), maxLevel=cfg.klt_levels,
                          criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
@@ -456,7 +461,6 @@ class VisualOdometry:
         return len(d) == 0 or float(np.median(d)) >= cfg.keyframe_min_flow_px
 
     def _make_keyframe(self, grey, index, cam_from_world) -> None:
-        cfg = self.config
         kf = _Keyframe(len(self.keyframes), index, len(self.segments) - 1, cam_from_world.copy())
         self.keyframes.append(kf)
         self.frames[-1] = _Frame(self.frames[-1].status, kf.id, np.eye(4))
@@ -469,7 +473,8 @@ class VisualOdometry:
                 self._obs[int(pid[k])].append((kf.id, uv))
         pid = self._triangulate_new(kf, pts, tid, pid)
         self._kf_pids[kf.id] = pid[pid >= 0].copy()
-        self._bundle_adjust(kf)
+        if kf.id % max(self.config.ba_every, 1) == 0:
+            self._bundle_adjust(kf)
         pid = np.array([p if (p >= 0 and int(p) in self._xyz) else -1 for p in pid], dtype=np.int64)
         # Forget the observation histories of finished tracks, then top the corners up.
         pts, tid, pid = self._new_tracks(grey, pts, tid, pid)
@@ -550,6 +555,17 @@ class VisualOdometry:
         observations = {p: o for p, o in observations.items() if len(o) >= 2}
         if len(observations) < 20:
             return
+        if cfg.ba_max_points and len(observations) > cfg.ba_max_points:
+            # The adjustment's cost (building the problem in Python, solving it) grows with its points, and a few
+            # hundred fix the poses about as well as all of them. Kept first: the points the new keyframe sees
+            # (the newest pose and the points just triangulated need the adjustment most), then the longest
+            # tracks; ties in random order.
+            cand = np.fromiter(observations, dtype=np.int64, count=len(observations))
+            obs = [observations[int(p)] for p in cand]
+            n_obs = np.fromiter(map(len, obs), dtype=np.int64, count=len(cand))
+            seen_now = np.fromiter((o[-1][0] == kf.id for o in obs), dtype=bool, count=len(cand))
+            order = np.lexsort((self._ba_rng.random(len(cand)), -n_obs, ~seen_now))[:cfg.ba_max_points]
+            observations = {int(p): observations[int(p)] for p in cand[order]}
         poses = {i: k.cam_from_world for i, k in kfs.items()}
         new_poses, new_points = bundle_adjust(self.K, (self._shape[1], self._shape[0]), poses, variable,
                                               observations, {p: self._xyz[p] for p in observations},
@@ -560,13 +576,13 @@ class VisualOdometry:
         # over all observations of the problem).
         pids = list(new_points)
         X = np.array([new_points[p] for p in pids]).reshape(-1, 3)
-        row, kfi, uv = [], [], []
-        for j, p in enumerate(pids):
-            for o in self._obs[p]:
-                row.append(j)
-                kfi.append(o[0])
-                uv.append(o[1])
-        row, kfi, uv = np.array(row), np.array(kfi), np.array(uv).reshape(-1, 2)
+        obs_lists = [self._obs[p] for p in pids]
+        lens = np.fromiter(map(len, obs_lists), dtype=np.int64, count=len(pids))
+        flat = [o for ol in obs_lists for o in ol]
+        kfi = np.fromiter((o[0] for o in flat), dtype=np.int64, count=len(flat))
+        uv = np.array([o[1] for o in flat]).reshape(-1, 2)
+        row = np.repeat(np.arange(len(pids)), lens)
+        offsets = np.concatenate([[0], np.cumsum(lens)])
         in_problem = np.isin(kfi, list(kfs))
         err = np.zeros(len(row))
         ids = kfi[in_problem]
@@ -591,8 +607,8 @@ class VisualOdometry:
                 continue
             self._xyz[p] = X[j]
             if not all_kept[j]:
-                sel = np.flatnonzero(row == j)
-                self._obs[p] = [o for o, k in zip(self._obs[p], keep[sel]) if k]
+                k_sel = keep[offsets[j]:offsets[j + 1]]
+                self._obs[p] = [o for o, k in zip(obs_lists[j], k_sel) if k]
             self._err[p] = float(err_sum[j] / n_err[j])
 
     def _delete_point(self, p: int) -> None:
