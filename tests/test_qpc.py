@@ -1,4 +1,5 @@
-"""Query point clouds: refinement as the paper specifies, chunking by travelled distance, the stream, the bench."""
+"""Query point clouds: the exact kNN search, refinement as the paper specifies, chunking by travelled distance,
+the stream, the bench. No scipy: the references are brute force."""
 
 from __future__ import annotations
 
@@ -7,11 +8,169 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("scipy")
-
-from voloc.qpc import (QPCConfig, QPCStream, build_qpc, chunk, densify_midpoints, refine,
-                       remove_statistical_outliers, voxel_deduplicate)
+from voloc.neighbors import NeighborIndex, knn
+from voloc.qpc import (QPCConfig, QPCStream, _distinct_pairs, _nearest_among, build_qpc, chunk, densify_midpoints,
+                       refine, remove_statistical_outliers, voxel_deduplicate)
 from voloc.vo import FrameStatus, MapPoints, VOResult
+
+
+def _brute_distances(queries, points):
+    return np.sqrt(((queries[:, None, :] - points[None, :, :]) ** 2).sum(axis=2))
+
+
+def _brute_knn_self(points, k):
+    d = _brute_distances(points, points)
+    np.fill_diagonal(d, np.inf)
+    idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(d, idx, axis=1), idx
+
+
+def _street_like(rng, n):
+    """A plane, a wall, a dense cluster and scattered points: densities that differ by orders of magnitude."""
+    plane = np.column_stack([rng.uniform(-20, 20, (n // 2, 2)), rng.normal(0, 0.02, n // 2)])
+    wall = np.column_stack([rng.uniform(-20, 20, n // 4), np.full(n // 4, 8.0), rng.uniform(0, 10, n // 4)])
+    cluster = rng.normal([3, 3, 1], 0.05, (n // 8, 3))
+    rest = rng.uniform(-20, 20, (n - n // 2 - n // 4 - n // 8, 3))
+    return np.vstack([plane, wall, cluster, rest])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# exact kNN (voloc.neighbors) against brute force
+
+
+@pytest.mark.parametrize("offset", [0.0, 5000.0])
+def test_knn_matches_brute_force(offset):
+    rng = np.random.default_rng(10)
+    pts = _street_like(rng, 2000) + offset  # far from the origin too: centred before the float32 conversion
+    dist, idx = knn(pts, 20)
+    ref_d, ref_i = _brute_knn_self(pts, 20)
+    assert dist.shape == idx.shape == (2000, 20) and idx.dtype == np.int64
+    assert not np.any(idx == np.arange(2000)[:, None])
+    np.testing.assert_allclose(dist, ref_d, atol=1e-5, rtol=1e-5)
+    # The neighbours found are at the reference distances (identical sets up to ties).
+    np.testing.assert_allclose(np.linalg.norm(pts[idx] - pts[:, None], axis=2), ref_d, atol=1e-5, rtol=1e-5)
+    assert np.mean(np.sort(idx, axis=1) == np.sort(ref_i, axis=1)) > 0.999
+
+
+def test_knn_with_exact_duplicates_excludes_only_the_point_itself():
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(0, 1, (300, 3))
+    pts[100:110] = pts[5]  # eleven copies of one point
+    dist, idx = knn(pts, 12)
+    for i in [5, *range(100, 110)]:
+        assert i not in idx[i]
+        copies = {5, *range(100, 110)} - {i}
+        assert set(idx[i, :10]) == copies and np.all(dist[i, :10] == 0)
+    np.testing.assert_allclose(dist, _brute_knn_self(pts, 12)[0], atol=1e-6)
+
+
+def test_neighbor_index_queries_and_row_subsets():
+    rng = np.random.default_rng(12)
+    pts = _street_like(rng, 1500)
+    index = NeighborIndex(pts)
+    queries = rng.uniform(-20, 20, (200, 3))
+    d, i = index.query(queries, 7)
+    ref = np.sort(_brute_distances(queries, pts), axis=1)[:, :7]
+    np.testing.assert_allclose(d, ref, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(pts[i] - queries[:, None], axis=2), ref, atol=1e-5)
+    rows = np.array([3, 1400, 7, 7])
+    d_rows, i_rows = index.query_self(9, rows=rows)
+    d_all, i_all = index.query_self(9)
+    np.testing.assert_array_equal(i_rows, i_all[rows])
+    np.testing.assert_allclose(d_rows, d_all[rows])
+    assert index.query_self(9, rows=np.zeros(0, np.int64))[0].shape == (0, 9)
+    with pytest.raises(ValueError, match="k must be"):
+        index.query_self(1500)
+    with pytest.raises(ValueError, match="empty"):
+        NeighborIndex(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        NeighborIndex(np.full((4, 3), np.nan))
+
+
+def test_nearest_among_allowed_points_matches_brute_force():
+    rng = np.random.default_rng(13)
+    pts = _street_like(rng, 1000)
+    allowed = rng.random(1000) > 0.6  # most neighbours are excluded: the query has to grow
+    rows = np.flatnonzero(allowed)[:50]
+    _, got = _nearest_among(NeighborIndex(pts), rows, allowed, 10)
+    d = _brute_distances(pts[rows], pts)
+    d[:, ~allowed] = np.inf
+    d[np.arange(len(rows)), rows] = np.inf
+    ref = np.sort(d, axis=1)[:, :10]
+    np.testing.assert_allclose(np.linalg.norm(pts[got] - pts[rows, None], axis=2), ref, atol=1e-5)
+    assert allowed[got].all()
+
+
+def _reference_refine(points, k=20, mu=2.0, voxel=0.1):
+    """The paper's refinement in the plainest form: brute-force SOR, brute-force K nearest inliers, midpoints,
+    voxel centroids with np.unique."""
+    d, _ = _brute_knn_self(points, k)
+    t = d.mean(axis=1)
+    kept = points[t < t.mean() + mu * t.std()]
+    _, idx = _brute_knn_self(kept, k)
+    dense = np.vstack([kept, (0.5 * (kept[:, None, :] + kept[idx])).reshape(-1, 3)])
+    q = np.floor((dense - dense.min(axis=0)) / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(q, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centroids = np.stack([np.bincount(inverse, weights=dense[:, j]) for j in range(3)], axis=1) / counts[:, None]
+    return centroids, dense.min(axis=0)
+
+
+def test_refine_matches_the_brute_force_reference():
+    rng = np.random.default_rng(14)
+    pts = _street_like(rng, 1500)
+    pts[:40] = rng.uniform(-20, 20, (40, 3)) + [0, 0, 30]  # far outliers, some among inliers' neighbours
+    out, stats = refine(pts, QPCConfig())
+    ref, lo = _reference_refine(pts)
+    # Match the centroids by voxel: the sets agree but for midpoints within float32 rounding of a voxel face.
+    keys_out = {tuple(k): c for k, c in zip(np.floor((out - lo) / 0.1).astype(int), out)}
+    keys_ref = {tuple(k): c for k, c in zip(np.floor((ref - lo) / 0.1).astype(int), ref)}
+    common = keys_out.keys() & keys_ref.keys()
+    assert len(common) >= 0.998 * max(len(keys_out), len(keys_ref))
+    diff = np.array([np.abs(keys_out[k] - keys_ref[k]).max() for k in common])
+    assert np.mean(diff < 1e-4) > 0.998
+    assert stats["after_densify"] == stats["after_outliers"] * 21
+
+
+def test_distinct_pairs_weigh_every_midpoint_as_the_full_densification_even_with_ties():
+    """A lattice ties distances everywhere, the k-th neighbour's included: each unordered pair must still count
+    exactly as often as it appears in the neighbour lists (twice when mutual, else once)."""
+    from collections import Counter
+
+    grid = np.stack(np.meshgrid(np.arange(9), np.arange(7), np.arange(4), indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(15)
+    pts = np.vstack([grid.astype(float), rng.uniform(0, 8, (60, 3))])
+    for k in (1, 6, 10):
+        d2, nbr = NeighborIndex(pts).query_self_sq(k)
+        keep = np.ones(len(pts), dtype=bool)
+        full = Counter((min(i, j), max(i, j)) for i in range(len(pts)) for j in nbr[i].tolist())
+        i1, j1, i2, j2 = _distinct_pairs(d2, nbr, keep)
+        got = Counter()
+        for w, (a, b) in [(1, (i1, j1)), (2, (i2, j2))]:
+            for i, j in zip(a.tolist(), b.tolist()):
+                got[(min(i, j), max(i, j))] += w
+        assert got == full
+        assert len(i1) + len(i2) < sum(full.values())  # and the mutual pairs' copies are not computed
+
+
+def test_refine_equals_the_full_densification_on_the_same_float32_grid():
+    """Without outlier removal (mu huge), refine is exactly: K nearest neighbours, every midpoint in float32 voxel
+    units from the points' corner, one centroid per voxel, in voxel-key order."""
+    rng = np.random.default_rng(16)
+    pts = _street_like(rng, 3000)
+    out, stats = refine(pts, QPCConfig(outlier_mu=1e9))
+    assert stats["after_outliers"] == 3000
+    _, idx = NeighborIndex(pts).query_self(20)
+    lo = pts.min(axis=0)
+    units = ((pts - lo) * (1.0 / 0.1)).astype(np.float32)
+    dense = np.vstack([units, ((units[:, None, :] + units[idx]) * np.float32(0.5)).reshape(-1, 3)])
+    keys = dense.astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    ref = np.stack([np.bincount(inverse, weights=dense[:, d].astype(np.float64)) for d in range(3)], axis=1)
+    ref = ref / counts[:, None] * 0.1 + lo
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9)
 
 
 def _plane_cloud(rng, n=2000):
@@ -30,12 +189,10 @@ def test_statistical_outlier_removal_drops_planted_outliers():
 
 
 def test_statistical_outlier_rule_is_mean_plus_mu_std_of_mean_knn_distance():
-    from scipy.spatial import cKDTree
-
     rng = np.random.default_rng(1)
     pts = rng.normal(size=(300, 3)) ** 3
-    d, _ = cKDTree(pts).query(pts, k=21)
-    t = d[:, 1:].mean(axis=1)
+    d, _ = _brute_knn_self(pts, 20)
+    t = d.mean(axis=1)
     np.testing.assert_array_equal(remove_statistical_outliers(pts, 20, 2.0), t < t.mean() + 2 * t.std())
 
 

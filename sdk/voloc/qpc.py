@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import require
+from .neighbors import NeighborIndex
 from .vo.result import VOResult
 
 log = logging.getLogger("voloc.qpc")
@@ -43,7 +43,6 @@ class QPCConfig:
     densify_k: int = 20      # the paper: 20 for ORB-SLAM / VINS clouds, 10 for DSO
     voxel_m: float = 0.1
     min_points: int = 30     # fewer points in a window: no QPC for it
-    workers: int = 1         # kNN threads (scipy); 1 keeps the client single-core
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -71,14 +70,10 @@ class QPC:
 # refinement (pure functions)
 
 
-def _kdtree(points: np.ndarray):
-    return require("scipy.spatial", "export", "scipy").cKDTree(points)
-
-
-def _knn(points: np.ndarray, k: int, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Distances and indices of the ``k`` nearest neighbours of every point, itself excluded."""
-    dist, idx = _kdtree(points).query(points, k=k + 1, workers=workers)
-    return dist[:, 1:], idx[:, 1:]
+def _knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances and indices of the ``k`` nearest neighbours of every point, itself excluded (exact search,
+    :mod:`voloc.neighbors`)."""
+    return NeighborIndex(points).query_self(k)
 
 
 def remove_statistical_outliers(points: np.ndarray, k: int = 20, mu: float = 2.0,
@@ -95,32 +90,150 @@ def remove_statistical_outliers(points: np.ndarray, k: int = 20, mu: float = 2.0
 
 def densify_midpoints(points: np.ndarray, k: int = 20, knn_idx: np.ndarray | None = None) -> np.ndarray:
     """The points plus the midpoint between each point and each of its ``k`` nearest neighbours
-    (``knn_idx`` (N, k): neighbour indices already known)."""
-    points = np.asarray(points, dtype=np.float64)
+    (``knn_idx`` (N, k): neighbour indices already known): (N * (k + 1), 3), the points first, then the ``k``
+    midpoints of point 0, of point 1, ... Keeps a float32 input's dtype, else float64."""
+    points = np.asarray(points)
+    if points.dtype != np.float32:
+        points = points.astype(np.float64)
     if len(points) < 2 or k <= 0:
         return points.copy()
     k = min(k, len(points) - 1)
     idx = knn_idx if knn_idx is not None else _knn(points, k)[1]
-    mids = 0.5 * (points[:, None, :] + points[idx[:, :k]])
-    return np.vstack([points, mids.reshape(-1, 3)])
+    return _densify_columns(np.ascontiguousarray(points.T), idx[:, :k]).T
+
+
+def _densify_columns(cols: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """:func:`densify_midpoints` on coordinate columns (3, N) -> (3, N * (k + 1)); one contiguous pass per
+    coordinate, which numpy does several times faster than on (N, 3) rows."""
+    n, k = idx.shape
+    out = np.empty((3, n * (k + 1)), dtype=cols.dtype)
+    for d in range(3):
+        c = cols[d]
+        out[d, :n] = c
+        mids = out[d, n:].reshape(n, k)
+        np.take(c, idx, out=mids)
+        mids += c[:, None]
+        mids *= 0.5
+    return out
 
 
 def voxel_deduplicate(points: np.ndarray, voxel_m: float = 0.1) -> np.ndarray:
-    """One point per occupied voxel of edge ``voxel_m``: the centroid of the points in it."""
-    points = np.asarray(points)
+    """One point per occupied voxel of edge ``voxel_m``: the centroid of the points in it (float64), in voxel-key
+    order (x, then y, then z; voxels counted from the points' minimum corner)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
         return np.zeros((0, 3))
     lo = points.min(axis=0)
-    q = ((points - lo) * (1.0 / voxel_m)).astype(np.int64)  # non-negative, so truncation is floor
-    span = q.max(axis=0) + 1
-    key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
-    if int(np.prod(span)) < 2**31:  # a sub-map box at 0.1 m fits: sort 32-bit keys, twice as fast
-        key = key.astype(np.int32)
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.empty((len(counts), 3))
+    units = np.ascontiguousarray(((points - lo) * (1.0 / voxel_m)).T)
+    return _voxel_centroids(units, np.floor(units.max(axis=1)).astype(np.int64) + 1) * voxel_m + lo
+
+
+def _voxel_centroids(units: np.ndarray, span: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Voxel centroids (V, 3) of points given as coordinate columns (3, N) in voxel units from the grid's corner
+    (so 0 <= units[d] < span[d]), in voxel units, float64, in voxel-key order; ``weights`` (N,): the points'
+    multiplicities."""
+    span = [int(s) for s in span]
+    key = None
     for d in range(3):
-        out[:, d] = np.bincount(inverse, weights=points[:, d], minlength=len(counts))
-    return out / counts[:, None]
+        q = np.minimum(units[d].astype(np.int64), span[d] - 1)  # non-negative: truncation is floor
+        if key is None:
+            key = q
+        else:
+            key *= span[d]
+            key += q
+    order, number, starts = _group_by_key(key)
+    m = len(starts)
+    if weights is None:
+        counts = np.diff(starts, append=units.shape[1]).astype(np.float64)
+    else:
+        weights = np.take(np.asarray(weights, dtype=np.float64), order)
+        counts = np.bincount(number, weights=weights, minlength=m)
+    out = np.empty((m, 3))
+    for d in range(3):
+        w = np.take(units[d], order)
+        out[:, d] = np.bincount(number, weights=w if weights is None else w * weights, minlength=m)
+    out /= counts[:, None]
+    return out
+
+
+def _spatial_order(cols: np.ndarray, cell_m: float = 1.0) -> np.ndarray:
+    """A permutation that puts points given as coordinate columns (3, N) in x-major order of ``cell_m`` cells:
+    nearby points end up near each other in memory, which makes the kNN queries and the gathers cache-friendly
+    (several per cent of the refine on a 20k-point cloud)."""
+    q = [((c - c.min()) * (1.0 / cell_m)).astype(np.int64) for c in cols]
+    span = [int(c.max()) + 1 for c in q]
+    key = q[0]
+    key *= span[1]
+    key += q[1]
+    key *= span[2]
+    key += q[2]
+    n = cols.shape[1]
+    bits = max(int(n - 1).bit_length(), 1)
+    if float(span[0]) * span[1] * span[2] >= 2.0 ** (63 - bits):
+        return np.argsort(key, kind="stable")
+    key <<= bits
+    key |= np.arange(n, dtype=np.int64)
+    key.sort()
+    key &= (1 << bits) - 1
+    return key
+
+
+def _nearest_among_sq(index: NeighborIndex, rows: np.ndarray, allowed: np.ndarray,
+                      k: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_nearest_among` in :meth:`NeighborIndex.query_self_sq`'s terms: squared distances (float32) and
+    indices (int32)."""
+    kk = k
+    while True:
+        kk = min(2 * kk + 1, index.n - 1)
+        d2, nbr = index.query_self_sq(kk, rows=rows)
+        ok = np.take(allowed, nbr)
+        if kk >= index.n - 1 or ok.sum(axis=1).min() >= k:
+            break
+    order = np.argsort(~ok, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(d2, order, axis=1), np.take_along_axis(nbr, order, axis=1)
+
+
+def _nearest_among(index: NeighborIndex, rows: np.ndarray, allowed: np.ndarray,
+                   k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances and indices (len(rows), k) of the ``k`` nearest other indexed points with ``allowed`` set, for the
+    indexed points ``rows``: a longer query against the same index, filtered (doubling until each row has ``k``)."""
+    d2, nbr = _nearest_among_sq(index, rows, allowed, k)
+    return np.sqrt(d2, dtype=np.float64), nbr.astype(np.int64)
+
+
+def _distinct_pairs(d2: np.ndarray, nbr: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The (point, neighbour) pairs of the densification with each distinct midpoint once: (i1, j1) the pairs of
+    weight 1, (i2, j2) those of weight 2, as index arrays. ``d2``, ``nbr`` (N, k): every point's squared distances
+    to and indices of its K neighbours, nearest first (the final lists: an inlier's K nearest inliers), as
+    :meth:`NeighborIndex.query_self_sq` gives them; ``keep`` (N,): the inliers, the only rows used.
+
+    Point ``i``'s neighbour ``j`` gives the same midpoint as ``j``'s neighbour ``i`` when the pair is mutual; in a
+    street cloud about 85 % of the pairs are, so about 40 % of the midpoints are copies. ``i`` is certainly in
+    ``j``'s list when ``d(i, j)`` is below ``j``'s k-th neighbour distance or ``i`` is ``j``'s k-th neighbour (the
+    distances are FLANN's, from the same float32 coordinates, equal whichever point asks, and the search is exact).
+    A pair is taken as mutual when that holds both ways, a test that both points evaluate alike; it is then taken
+    once, from its smaller index, with weight 2. Any other pair (a tie at a k-th distance) is kept as it comes,
+    with weight 1, and its copy, if there is one, too: the weights are always right.
+    """
+    n, k = nbr.shape
+    rows = np.arange(n, dtype=nbr.dtype)[:, None]
+    last_d2, last = np.ascontiguousarray(d2[:, -1]), np.ascontiguousarray(nbr[:, -1])
+    mutual = d2 < np.take(last_d2, nbr)  # i is certainly in j's list
+    mutual |= np.take(last, nbr) == rows
+    # ... and j in i's: always, but where i's k-th distance is tied inside i's own list
+    tied = np.flatnonzero(d2[:, -2] == last_d2) if k > 1 else np.zeros(0, dtype=np.intp)
+    if len(tied):
+        sure = d2[tied] < last_d2[tied, None]
+        sure[:, -1] = True
+        mutual[tied] &= sure
+    inlier = np.broadcast_to(keep[:, None], mutual.shape)
+    single = np.greater(inlier, mutual)  # an inlier's pair, not mutual
+    double = nbr > rows
+    double &= mutual
+    double &= inlier
+    f1, f2 = np.flatnonzero(single), np.flatnonzero(double)
+    flat_nbr = nbr.reshape(-1)
+    return f1 // k, np.take(flat_nbr, f1), f2 // k, np.take(flat_nbr, f2)
 
 
 def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndarray, dict]:
@@ -128,38 +241,140 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
 
     One kNN query serves both the outlier test and the densification: the outliers are by construction far from
     the other points and so rarely among an inlier's neighbours; the few inliers that had one get an exact query
-    among the inliers instead.
+    among the inliers instead, so every inlier's neighbours are exactly its K nearest inliers, as if queried
+    after the removal.
+
+    The densified cloud is never built in full: each midpoint that both points of a mutual pair would give is
+    computed once and counts twice in its voxel's centroid (:func:`_distinct_pairs`), which is the same centroid.
+    The midpoints are float32 in voxel units from the inliers' minimum corner (a 40 m box at 0.1 m resolves to
+    3 um), the centroids float64. The output is in voxel-key order (x, then y, then z), whatever the input order.
+    Every pass runs over contiguous coordinate columns (3, N), which numpy does several times faster than over
+    (N, 3) rows.
     """
     cfg = config or QPCConfig()
     t0 = time.perf_counter()
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    k_out, k_den = cfg.outlier_k, min(cfg.densify_k, max(len(points) - 1, 0))
+    n = len(points)
+    cols = np.ascontiguousarray(points.T)
+    if n > 1:
+        cols = np.take(cols, _spatial_order(cols), axis=1)
+    k_out, k_den = cfg.outlier_k, min(cfg.densify_k, max(n - 1, 0))
     k = max(k_out, k_den)
-    if len(points) <= k + 1:
-        keep = np.ones(len(points), dtype=bool)
-        kept, idx = points, None
-    else:
-        dist, nbr = _knn(points, k, cfg.workers)
-        keep = remove_statistical_outliers(points, k_out, cfg.outlier_mu, (dist[:, :k_out], nbr[:, :k_out]))
-        kept = points[keep]
-        idx = None
-        if k_den > 0 and len(kept) > k_den:
-            new_index = np.cumsum(keep) - 1
-            nbr = nbr[keep, :k_den]
-            clean = keep[nbr].all(axis=1)
-            idx = new_index[nbr]
-            if not clean.all():
-                _, fix = _kdtree(kept).query(kept[~clean], k=k_den + 1, workers=cfg.workers)
-                idx[~clean] = fix[:, 1:]
+    keep = np.ones(n, dtype=bool)
+    d2 = nbr = None
+    if n > k + 1:
+        index = NeighborIndex(cols.T)
+        d2, nbr = index.query_self_sq(k)
+        t = np.sqrt(d2[:, :k_out]).sum(axis=1, dtype=np.float64)
+        t *= 1.0 / k_out
+        keep = t < t.mean() + cfg.outlier_mu * t.std()
+        if k_den > 0 and np.count_nonzero(keep) > k_den:
+            d2, nbr = d2[:, :k_den], nbr[:, :k_den]
+            bad = np.flatnonzero(~np.take(keep, nbr)) // k_den
+            dirty = bad[np.take(keep, bad)]
+            if len(dirty):
+                dirty = np.unique(dirty)
+                d2[dirty], nbr[dirty] = _nearest_among_sq(index, dirty, keep, k_den)
+        else:
+            d2 = nbr = None
+    elif k_den > 0 and n > 1:
+        d2, nbr = NeighborIndex(cols.T).query_self_sq(k_den)
     t1 = time.perf_counter()
-    dense = densify_midpoints(kept, k_den, idx) if idx is not None else densify_midpoints(kept, k_den)
+    kept_rows = np.flatnonzero(keep)
+    n_kept = len(kept_rows)
+    if n_kept == 0:
+        return np.zeros((0, 3)), _refine_stats(n, 0, 0, 0, 0, (t0, t1, t1, t1))
+    # Densify directly in voxel units from the inliers' corner: the midpoints lie between inliers, so the inliers'
+    # bounds are the dense cloud's, and the voxel coordinates are plain truncations.
+    kept = np.take(cols, kept_rows, axis=1)
+    lo = kept.min(axis=1)
+    units = cols - lo[:, None]
+    units *= 1.0 / cfg.voxel_m
+    units = units.astype(np.float32)
+    i1 = j1 = i2 = j2 = np.zeros(0, dtype=np.intp)
+    if nbr is not None:
+        i1, j1, i2, j2 = _distinct_pairs(d2, nbr, keep)
+    m1 = n_kept + len(i1)  # the inliers and the midpoints of weight 1, then those of weight 2
+    total = m1 + len(i2)
+    # A weight-2 midpoint is stored as the sum of its two points (twice the midpoint, exactly: its share of its
+    # voxel's sum), which skips its halving.
+    dense = np.empty((3, total), dtype=np.float32)
+    for d in range(3):
+        c, col = units[d], dense[d]
+        np.take(c, kept_rows, out=col[:n_kept])
+        mids = col[n_kept:m1]
+        np.take(c, i1, out=mids)
+        mids += np.take(c, j1)
+        mids *= 0.5
+        sums = col[m1:]
+        np.take(c, i2, out=sums)
+        sums += np.take(c, j2)
     t2 = time.perf_counter()
-    out = voxel_deduplicate(dense, cfg.voxel_m)
+    span = [int(dense[d, :n_kept].max()) + 1 for d in range(3)]  # the inliers' bounds are the cloud's
+    small = float(span[0]) * span[1] * span[2] < 2.0**31
+    key = None
+    for d in range(3):
+        q = dense[d].astype(np.int32 if small else np.int64)  # non-negative: truncation is floor
+        q[m1:] >>= 1  # floor(s / 2) = floor(floor(s) / 2) for s >= 0: the voxel of the midpoint s / 2
+        if key is None:
+            key = q
+        else:
+            key *= span[d]
+            key += q
+    order, number, starts = _group_by_key(key)
+    m = len(starts)
+    voxel_of = np.empty(total, dtype=np.intp)
+    voxel_of[order] = number
+    counts = np.diff(starts, append=total).astype(np.float64)
+    if total > m1:
+        counts += np.bincount(voxel_of[m1:], minlength=m)  # a weight-2 point counts twice
+    scale = cfg.voxel_m / counts
+    out = np.empty((m, 3))
+    for d in range(3):
+        s = np.bincount(voxel_of, weights=dense[d], minlength=m)
+        s *= scale
+        s += lo[d]
+        out[:, d] = s
     t3 = time.perf_counter()
-    stats = {"input": int(len(points)), "after_outliers": int(keep.sum()), "after_densify": int(len(dense)),
-             "output": int(len(out)), "outlier_ms": (t1 - t0) * 1e3, "densify_ms": (t2 - t1) * 1e3,
-             "voxel_ms": (t3 - t2) * 1e3, "refine_ms": (t3 - t0) * 1e3}
-    return out, stats
+    return out, _refine_stats(n, n_kept, n_kept * (1 + (nbr.shape[1] if nbr is not None else 0)), total, m,
+                              (t0, t1, t2, t3))
+
+
+def _group_by_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Group points by an integer key (n,) >= 0: the points in key order (n,) (ties in index order), the group
+    number of each point in that order (n,) intp (groups numbered in key order), and the start of each group in
+    that order (V,). ``voxel_of[order] = number`` then gives each point its group, for bincounts over columns as
+    they lie in memory (faster than gathering the columns into key order).
+
+    A single integer sort of 64-bit words that hold the key above the point's index (numpy's vectorised sort:
+    several times faster than ``np.unique(..., return_inverse=True)`` or a stable argsort).
+    """
+    n = len(key)
+    bits = max(int(n - 1).bit_length(), 1)
+    if bits <= 31 and int(key.max()) < 2 ** (63 - bits):
+        packed = key.astype(np.int64)
+        packed <<= bits
+        packed |= np.arange(n, dtype=np.int64)
+        packed.sort()
+        order = packed & ((1 << bits) - 1)
+        packed >>= bits
+        skey = packed
+    else:  # a huge extent: key and index do not fit one word
+        order = np.argsort(key, kind="stable")
+        skey = key[order]
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(skey[1:], skey[:-1], out=first[1:])
+    number = np.cumsum(first, dtype=np.intp)
+    number -= 1
+    return order, number, np.flatnonzero(first)
+
+
+def _refine_stats(n_in, n_kept, n_dense, n_distinct, n_out, times) -> dict:
+    t0, t1, t2, t3 = times
+    return {"input": int(n_in), "after_outliers": int(n_kept), "after_densify": int(n_dense),
+            "distinct_after_densify": int(n_distinct), "output": int(n_out), "outlier_ms": (t1 - t0) * 1e3,
+            "densify_ms": (t2 - t1) * 1e3, "voxel_ms": (t3 - t2) * 1e3, "refine_ms": (t3 - t0) * 1e3}
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -28,9 +29,8 @@ def register(subparsers) -> None:
     q.add_argument("--json", required=True, metavar="OUT")
     q.add_argument("--png", metavar="PNG", help="plot (default: OUT with .png)")
     q.add_argument("--points", type=int, default=20000, help="size of the synthetic cloud timed (default 20000)")
-    q.add_argument("--repeat", type=int, default=5)
+    q.add_argument("--repeat", type=int, default=11, help="timed calls (after one untimed warm-up call)")
     q.add_argument("--seq", metavar="SEQ_DIR", help="also run the VO on this sequence and report its QPCs")
-    q.add_argument("--workers", type=int, default=1, help="kNN threads (default 1: single core)")
     q.set_defaults(func=_bench_qpc)
 
 
@@ -47,15 +47,17 @@ def _eval_vo(args) -> int:
     n = len(seq) if args.frames is None else min(len(seq), args.frames)
     config = config_from_preset(args.preset, camera_height_m=args.camera_height)
     vo = VisualOdometry(seq.calib.K, config)
-    seconds = 0.0
+    seconds = cpu_seconds = 0.0
     for i in range(n):
         image = seq.image(i)  # reading the PNG is not timed
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         vo.track(image)
         seconds += time.perf_counter() - t0
-    t0 = time.perf_counter()
+        cpu_seconds += time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     result = vo.result()
     seconds += time.perf_counter() - t0
+    cpu_seconds += time.process_time() - c0
     metrics = evaluate_trajectory(result.world_from_cam, seq.poses[:n], result.valid)
     metrics["fps"] = n / seconds if seconds > 0 else None
     out = {k: metrics[k] for k in ("frames", "tracked_fraction", "path_length_m", "ate_rmse_m", "ate_percent",
@@ -65,7 +67,11 @@ def _eval_vo(args) -> int:
                       "segments": result.info.get("segments"),
                       "status_counts": {s.name: int(sum(1 for x in result.status if x is s))
                                         for s in set(result.status)},
-                      "fps_note": "single-threaded (cv2.setNumThreads(1), Ceres 1 thread), image reading excluded",
+                      "fps_cpu": n / cpu_seconds if cpu_seconds > 0 else None,
+                      "fps_note": "single-threaded (cv2.setNumThreads(1), Ceres 1 thread), image reading excluded; "
+                                  "fps is wall-clock, fps_cpu from the process's CPU time (less sensitive to a "
+                                  "busy machine)",
+                      "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
                       "config": config.to_dict()}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
@@ -107,22 +113,31 @@ def synthetic_street_cloud(n: int, rng: np.random.Generator, outlier_fraction: f
 
 
 def _bench_qpc(args) -> int:
+    import cv2
+
     from ..qpc import QPCConfig, chunk, refine
 
-    import os
-
-    config = QPCConfig(workers=args.workers)
+    cv2.setNumThreads(1)  # one core, as on the device (FLANN's search is single-threaded anyway)
+    config = QPCConfig()
     rng = np.random.default_rng(0)
     cloud = synthetic_street_cloud(args.points, rng)
-    times, stats = [], None
+    refine(cloud, config)  # warm-up, untimed: first-call costs (imports, allocator growth)
+    times, cpu, runs = [], [], []
     for _ in range(max(1, args.repeat)):
+        c0 = time.thread_time()
         refined, stats = refine(cloud, config)
+        cpu.append((time.thread_time() - c0) * 1e3)
         times.append(stats["refine_ms"])
+        runs.append(stats)
+    stage = {k: float(np.median([r[k] for r in runs])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
     report = {"synthetic": {"points_before": int(len(cloud)), "points_after": int(len(refined)),
                             "after_outliers": stats["after_outliers"], "after_densify": stats["after_densify"],
                             "refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
-                            "stage_ms": {k: stats[k] for k in ("outlier_ms", "densify_ms", "voxel_ms")},
-                            "repeat": len(times)},
+                            "refine_cpu_ms": float(np.median(cpu)), "refine_cpu_ms_min": float(np.min(cpu)),
+                            "stage_ms": stage, "repeat": len(times),
+                            "timing": "per call, one thread; refine_ms: wall-clock median of the timed calls, "
+                                      "refine_cpu_ms: the calling thread's CPU time (less sensitive to other "
+                                      "jobs on the machine), stage_ms: medians"},
               "config": config.to_dict(), "target_refine_ms": 50.0, "qpcs": [],
               "machine": {"cpus": os.cpu_count(),
                           "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}}
@@ -149,7 +164,8 @@ def _bench_qpc(args) -> int:
     _plot_qpc(shown, args.png or str(Path(args.json).with_suffix(".png")))
     s = report["synthetic"]
     print(f"refine {s['points_before']} -> {s['points_after']} points in {s['refine_ms']:.1f} ms "
-          f"(outliers {s['stage_ms']['outlier_ms']:.1f}, densify {s['stage_ms']['densify_ms']:.1f}, "
+          f"(min {s['refine_ms_min']:.1f}, CPU {s['refine_cpu_ms']:.1f}; outliers {s['stage_ms']['outlier_ms']:.1f}, "
+          f"densify {s['stage_ms']['densify_ms']:.1f}, "
           f"voxel {s['stage_ms']['voxel_ms']:.1f} ms); {len(report['qpcs'])} QPCs from the sequence")
     return 0
 

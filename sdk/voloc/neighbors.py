@@ -1,0 +1,98 @@
+"""Exact k-nearest-neighbour search in 3D without scipy: OpenCV's FLANN single k-d tree with an unbounded search.
+
+FLANN's ``KDTREE_SINGLE`` index with ``checks=-1`` (``FLANN_CHECKS_UNLIMITED``) and ``eps=0`` visits every leaf
+that could hold a closer point, so the answer is the exact k nearest neighbours (up to float32 rounding of the
+coordinates and of tied distances), not an approximation. It ships with opencv-python-headless, one of the SDK's
+runtime dependencies, and is single-threaded: on a 20k-point street cloud at K=21 it is about 2-3x faster than
+scipy's ``cKDTree`` with ``workers=1``.
+
+Coordinates are centred on their mean before the float32 conversion, so clouds far from the origin (a VO world
+after kilometres of driving) keep their sub-millimetre resolution. Distances are Euclidean (not squared),
+returned as float64 computed from the float32 squared distances (relative error about 1e-7).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_FLANN_INDEX_KDTREE_SINGLE = 4
+_FLANN_CHECKS_UNLIMITED = -1
+
+
+class NeighborIndex:
+    """A k-d tree over ``points`` (N, 3); :meth:`query` answers exact kNN queries against it."""
+
+    def __init__(self, points: np.ndarray, leaf_size: int = 10):
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got shape {points.shape}")
+        if len(points) == 0:
+            raise ValueError("cannot index an empty point cloud")
+        cols = np.array(points.T, order="C")  # (3, N), a copy: numpy reduces contiguous columns far faster than rows
+        if not np.isfinite(cols).all():
+            raise ValueError("points contain NaN or inf")
+        self.n = len(points)
+        self._origin = cols.mean(axis=1)
+        cols -= self._origin[:, None]
+        self._data = np.ascontiguousarray(cols.T, dtype=np.float32)  # (N, 3) C order; FLANN keeps a pointer
+        self._index = cv2.flann_Index(self._data, dict(algorithm=_FLANN_INDEX_KDTREE_SINGLE,
+                                                       leaf_max_size=int(leaf_size)))
+
+    def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (M, k) float64 and indices (M, k) int64 of the ``k`` nearest indexed points of each query
+        point, nearest first. ``k`` may not exceed the number of indexed points."""
+        queries = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
+        if not 1 <= k <= self.n:
+            raise ValueError(f"k must be in 1..{self.n} (the indexed points), got {k}")
+        if len(queries) == 0:
+            return np.zeros((0, k)), np.zeros((0, k), dtype=np.int64)
+        return self._search(np.ascontiguousarray(queries - self._origin, dtype=np.float32), k)
+
+    def _search(self, q32: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        d2, idx = self._search_sq(q32, k)
+        return np.sqrt(d2, dtype=np.float64), idx.astype(np.int64)
+
+    def _search_sq(self, q32: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """FLANN's own answer: squared distances (M, k) float32 and indices (M, k) int32."""
+        idx, d2 = self._index.knnSearch(q32, int(k), params=dict(checks=_FLANN_CHECKS_UNLIMITED, eps=0.0))
+        return d2, idx
+
+    def query_self(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` nearest neighbours of indexed points themselves, each point excluded from its own list:
+        distances (M, k) float64 and indices (M, k) int64, nearest first.
+
+        ``rows``: the indices of the indexed points to answer for (default all). With exact duplicates the point
+        itself may not come first among its zero-distance neighbours; it is removed wherever it appears (else the
+        last, farthest, column goes).
+        """
+        d2, idx = self.query_self_sq(k, rows)
+        return np.sqrt(d2, dtype=np.float64), idx.astype(np.int64)
+
+    def query_self_sq(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`query_self` as FLANN computes it, without conversions: squared distances (M, k) float32 (from
+        the float32 coordinates, the same value for a pair whichever point asks) and indices (M, k) int32: views
+        of FLANN's (M, k + 1) answer, the caller's to modify."""
+        if not 1 <= k < self.n:
+            raise ValueError(f"k must be in 1..{self.n - 1} (the other points), got {k}")
+        if rows is None:
+            rows, q32 = np.arange(self.n), self._data
+        else:
+            rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+            q32 = self._data[rows]
+        if len(rows) == 0:
+            return np.zeros((0, k), dtype=np.float32), np.zeros((0, k), dtype=np.int32)
+        d2, idx = self._search_sq(q32, k + 1)
+        odd = np.flatnonzero(idx[:, 0] != rows)
+        if len(odd):
+            # Move the point itself (where found) to the end of its row and shift the row right by one, so that
+            # columns 1..k hold the neighbours in every row.
+            order = np.argsort(idx[odd] == rows[odd, None], axis=1, kind="stable")
+            d2[odd, 1:] = np.take_along_axis(d2[odd], order, axis=1)[:, :k]
+            idx[odd, 1:] = np.take_along_axis(idx[odd], order, axis=1)[:, :k]
+        return d2[:, 1:], idx[:, 1:]
+
+
+def knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances and indices (N, k) of the ``k`` nearest other points of every point of ``points`` (N, 3)."""
+    return NeighborIndex(points).query_self(k)
