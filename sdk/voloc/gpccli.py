@@ -16,8 +16,11 @@ def register(subparsers) -> None:
         "build-map", help="build a compressed .vlmap map from a KITTI-layout LiDAR sequence",
         description="Accumulate the scans in the map frame, cut 40 x 40 x 15 m sub-maps every 20 m of travel, "
                     "compress each with the GPC encoder and write a .vlmap file.")
-    parser.add_argument("seq_dir", metavar="SEQ_DIR", help="sequence folder (velodyne/, calib.txt; poses from "
-                                                           "../../poses/XX.txt unless --poses)")
+    parser.add_argument("seq_dir", metavar="SEQ_DIR", nargs="?", help="sequence folder (velodyne/, calib.txt; poses "
+                                                                        "from ../../poses/XX.txt unless --poses)")
+    parser.add_argument("--submaps", metavar="DIR", help="instead of SEQ_DIR: a folder of ready sub-maps (*.npz with "
+                                                         "points relative to the box centre, center, frame, "
+                                                         "sequence; segment id = file stem)")
     parser.add_argument("--out", required=True, metavar="MAP.vlmap", help="map file to write")
     parser.add_argument("--poses", metavar="FILE", help="KITTI pose file (world_from_cam0 per frame)")
     parser.add_argument("--encoder", metavar="PATH", help=f"GPC encoder ONNX file (default: $VOLOC_MODELS or the "
@@ -31,6 +34,11 @@ def register(subparsers) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite an existing map file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_build_map)
+
+    from .benchcli import bench_subparsers
+    from .storagebench import register as register_storage
+
+    register_storage(bench_subparsers(subparsers))
 
 
 def default_encoder_path() -> Path:
@@ -51,7 +59,7 @@ def snap_features(features, levels: int):
     return (np.round((np.clip(features, -1.0, 1.0) + 1.0) / step) * step - 1.0).astype(np.float32)
 
 
-def _progress_bar(total: int, enabled: bool):
+def _progress_bar(total: int, enabled: bool, unit: str = "scan"):
     """A tqdm bar where tqdm is installed and progress is wanted, else a no-op; returns (update, close)."""
     if enabled:
         try:
@@ -59,7 +67,7 @@ def _progress_bar(total: int, enabled: bool):
         except ImportError:
             tqdm = None
         if tqdm is not None:
-            bar = tqdm(total=total, unit="scan", desc="build-map", file=sys.stderr)
+            bar = tqdm(total=total, unit=unit, desc="build-map", file=sys.stderr)
             state = {"done": 0}
 
             def update(done: int, _total: int) -> None:
@@ -79,6 +87,9 @@ def _build_map(args) -> int:
     from .mapbuild import SubmapConfig, submaps
     from .mapfile import write_map
 
+    if (args.seq_dir is None) == (args.submaps is None):
+        print("voloc: error: build-map needs exactly one of SEQ_DIR and --submaps DIR", file=sys.stderr)
+        return 2
     out = Path(args.out)
     if out.exists() and not args.force:
         raise OutputExistsError(f"{out} exists (use --force to overwrite)")
@@ -87,14 +98,22 @@ def _build_map(args) -> int:
         raise ModelError(f"GPC encoder not found at {encoder_path}; pass --encoder PATH "
                          "(tools/export/export_gpc.py writes one)")
     encoder = GPCEncoder(encoder_path)
-    seq = load_sequence(args.seq_dir, poses=args.poses)
     config = SubmapConfig()
+    if args.submaps is not None:
+        from .storagebench import submap_folder
 
-    update, close, postfix = _progress_bar(len(seq), not args.no_progress)
+        n_files = len(list(Path(args.submaps).glob("*.npz")))
+        items, total, name = submap_folder(args.submaps), n_files, Path(args.submaps).name
+        update, close, postfix = _progress_bar(total, not args.no_progress, unit="sub-map")
+    else:
+        seq = load_sequence(args.seq_dir, poses=args.poses)
+        name = seq.name
+        update, close, postfix = _progress_bar(len(seq), not args.no_progress)
+        items = submaps(seq, config, progress=update)
     segments, compressed, raw_points = [], [], []
     t_encode = 0.0
     try:
-        for segment, points in submaps(seq, config, progress=update):
+        for segment, points in items:
             t0 = time.perf_counter()
             xyz, features = encoder.encode(points)
             t_encode += time.perf_counter() - t0
@@ -104,21 +123,25 @@ def _build_map(args) -> int:
             compressed.append(np.concatenate([xyz, features], axis=1))
             raw_points.append(int(len(points)))
             postfix(submaps=len(segments))
+            if args.submaps is not None:
+                update(len(segments), total)
     finally:
         close()
     if not segments:
-        print(f"voloc: error: no sub-maps in {args.seq_dir}", file=sys.stderr)
+        print(f"voloc: error: no sub-maps in {args.seq_dir or args.submaps}", file=sys.stderr)
         return 1
     order = sorted(range(len(segments)), key=lambda i: segments[i].id)
     segments = [segments[i] for i in order]
     compressed = [compressed[i] for i in order]
     raw_points = [raw_points[i] for i in order]
-    meta = {"source": str(args.seq_dir), "submap_config": config.to_dict(),
+    meta = {"source": str(args.seq_dir) if args.seq_dir else None, "poses": str(args.poses) if args.poses else None,
+            "submaps": str(Path(args.submaps).resolve()) if args.submaps else None,
+            "submap_config": config.to_dict() if args.seq_dir else None,
             "feature_levels": args.feature_levels or None,
             "raw_points": dict(zip([str(s.id) for s in segments], raw_points)),
             "encode_seconds": round(t_encode, 3)}
     models = {"gpc_encoder": {"file": encoder_path.name, "sha256": encoder.sha256}}
-    report = write_map(out, segments, compressed, map_id=args.map_id or seq.name, models=models, meta=meta,
+    report = write_map(out, segments, compressed, map_id=args.map_id or name, models=models, meta=meta,
                        xyz_step=args.xyz_step, point_order="sorted")
     raw_bytes = 12 * sum(raw_points)
     print(f"wrote {report.path}: {report.segments} sub-maps, {report.points} compressed points, "
