@@ -66,7 +66,8 @@ _STATE: dict = {}
 def _init_worker(spec: SimSpec, world: World | None, tmp_root: str, name: str):
     from .render import Renderer
 
-    cv2.setNumThreads(1)
+    if cv2.getNumThreads() != 1:  # a forked child inherits 1 from write_sequence; spawned ones start fresh
+        cv2.setNumThreads(1)
     if world is None:
         world = build_world(spec.seed, spec.trajectory)
     _STATE.update(spec=spec, renderer=Renderer(world, threads=1), tmp_root=tmp_root, name=name)
@@ -192,9 +193,16 @@ def _render_all(spec, world, tmp_root, name, indices, workers, progress) -> dict
         results = map(_render_frame, jobs)
         pool = None
     else:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
-        world_arg = world if ctx.get_start_method() == "fork" else None
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(spec, world_arg, str(tmp_root), name))
+        fork = "fork" in mp.get_all_start_methods()
+        ctx = mp.get_context("fork" if fork else "spawn")
+        world_arg = world if fork else None  # spawned workers rebuild it
+        # Stop OpenCV's thread pool before forking: a child must not inherit a pool whose threads it lacks.
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(spec, world_arg, str(tmp_root), name))
+        finally:
+            cv2.setNumThreads(threads)
         results = pool.imap_unordered(_render_frame, jobs, chunksize=1)
     try:
         for done, (_, timing) in enumerate(results, 1):
