@@ -11,6 +11,13 @@ from pathlib import Path
 DEFAULT_ENCODER = "gpc_encoder.int8.onnx"
 
 
+# Storage defaults: features snapped to the 16 levels the shipped GPC was trained with, coordinates at 1/32 m
+# (trained with 1/64 m noise; 1/32 m adds ~1 mm of chamfer on the twins of 07/10 and takes them from 346x /
+# 278x to 399x / 3xx against float32 xyz of the 0.1 m sub-maps).
+DEFAULT_XYZ_STEP = 0.03125
+DEFAULT_FEATURE_LEVELS = 16
+
+
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "build-map", help="build a compressed .vlmap map from a KITTI-layout LiDAR sequence",
@@ -26,11 +33,12 @@ def register(subparsers) -> None:
     parser.add_argument("--encoder", metavar="PATH", help=f"GPC encoder ONNX file (default: $VOLOC_MODELS or the "
                                                           f"repository's models/ folder, {DEFAULT_ENCODER})")
     parser.add_argument("--map-id", help="map id stored in the header (default: the sequence name)")
-    parser.add_argument("--xyz-step", type=float, default=None, metavar="M",
-                        help="coordinate quantization step in metres (default: box / 65535, 0.6 mm)")
-    parser.add_argument("--feature-levels", type=int, default=0, metavar="N",
-                        help="snap the GPC features (in [-1, 1]) to N uniform levels before storing "
-                             "(fewer bytes; default: the map file's 8-bit coding only)")
+    parser.add_argument("--xyz-step", type=float, default=DEFAULT_XYZ_STEP, metavar="M",
+                        help=f"coordinate quantization step in metres (default {DEFAULT_XYZ_STEP} = 1/32 m; "
+                             "0 for box / 65535 = 0.6 mm)")
+    parser.add_argument("--feature-levels", type=int, default=DEFAULT_FEATURE_LEVELS, metavar="N",
+                        help=f"snap the GPC features (in [-1, 1]) to N uniform levels before storing (default "
+                             f"{DEFAULT_FEATURE_LEVELS}, as trained; 0: the map file's 8-bit coding only)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing map file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_build_map)
@@ -142,7 +150,7 @@ def _build_map(args) -> int:
             "encode_seconds": round(t_encode, 3)}
     models = {"gpc_encoder": {"file": encoder_path.name, "sha256": encoder.sha256}}
     report = write_map(out, segments, compressed, map_id=args.map_id or name, models=models, meta=meta,
-                       xyz_step=args.xyz_step, point_order="sorted")
+                       xyz_step=args.xyz_step or None, point_order="sorted")
     raw_bytes = 12 * sum(raw_points)
     print(f"wrote {report.path}: {report.segments} sub-maps, {report.points} compressed points, "
           f"{report.bytes} bytes ({raw_bytes / max(report.bytes, 1):.0f}x smaller than float32 xyz of the "

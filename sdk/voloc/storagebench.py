@@ -358,6 +358,21 @@ def bench_storage(map_path: str | os.PathLike, originals: Mapping[int, np.ndarra
     return result
 
 
+def query_encode_timing(encode, submap: np.ndarray, n_points: int = 30_000, repeats: int = 11) -> dict:
+    """The client's side of the GPC: pyramid + encoder on a ``n_points`` query-sized cloud (a random subset of
+    a real sub-map, so its geometry is a street's), one thread; median and min of ``repeats`` calls."""
+    rng = np.random.default_rng(0)
+    cloud = submap[rng.choice(len(submap), size=min(n_points, len(submap)), replace=False)].astype(np.float32)
+    encode(cloud)  # warm-up: onnxruntime allocates on the first call
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        encode(cloud)
+        times.append(time.perf_counter() - t0)
+    return {"encode_ms_query": 1e3 * float(np.median(times)), "encode_ms_query_min": 1e3 * float(np.min(times)),
+            "query_points": int(len(cloud))}
+
+
 def plot_storage(result: dict, path: str | os.PathLike) -> None:
     """Bytes per sub-map of raw / zstd / Draco / .vlmap (log scale) and the chamfer per sub-map."""
     import matplotlib
@@ -460,6 +475,7 @@ def _cli(args) -> int:
     originals = _originals(args, ids)
     result = bench_storage(args.map, originals, decoder.decode, encoder.encode, draco=not args.no_draco,
                            limit=args.limit, progress=lambda m: print(m, file=sys.stderr))
+    result.update(query_encode_timing(encoder.encode, next(iter(originals.values()))))
     result["models"] = {"encoder": str(encoder_path), "decoder": str(decoder_path),
                         "decoder_sha256": decoder.sha256, "encoder_sha256": encoder.sha256}
     result["map"] = str(args.map)
