@@ -3,8 +3,6 @@ installed) ONNX vs torch parity and ``voloc build-map`` end to end with a tiny r
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +10,6 @@ import pytest
 from voloc import gpc
 from voloc.errors import ModelError
 
-EXPORT_DIR = Path(__file__).resolve().parents[1] / "tools" / "export"
 GRIDS = (0.1, 0.5, 1.0)
 
 
@@ -157,23 +154,8 @@ def test_runtime_rejects_missing_or_wrong_models(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    sys.path.insert(0, str(EXPORT_DIR))
-    import export_gpc
-    from gpc_model import GPCAutoencoder
-
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    model = GPCAutoencoder().eval()
-    out = tmp_path_factory.mktemp("gpc_models")
-    paths = {"encoder": out / "gpc_encoder.onnx", "encoder_int8": out / "gpc_encoder.int8.onnx",
-             "decoder": out / "gpc_decoder.onnx"}
-    export_gpc.export_encoder(model.encoder, paths["encoder"])
-    export_gpc.quantize_encoder(paths["encoder"], paths["encoder_int8"])
-    export_gpc.export_decoder(model.decoder, paths["decoder"])
-    return model, paths
+def exported(untrained_gpc):
+    return untrained_gpc
 
 
 def test_onnx_matches_torch(exported):

@@ -5,8 +5,6 @@ end (when torch is installed to export an untrained GPC model)."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +16,6 @@ from voloc.mapfile import Segment, write_map
 
 pytest.importorskip("scipy")
 
-EXPORT_DIR = Path(__file__).resolve().parents[1] / "tools" / "export"
 STEP = 0.25  # m: a power of two, so the grid points below survive the map file's quantization exactly
 
 
@@ -134,20 +131,9 @@ def test_draco_search_brackets_the_target(hand_map):
 
 
 @pytest.fixture(scope="module")
-def untrained_models(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    sys.path.insert(0, str(EXPORT_DIR))
-    import export_gpc
-    from gpc_model import GPCAutoencoder
-
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    model = GPCAutoencoder().eval()
-    out = tmp_path_factory.mktemp("gpc_models")
-    export_gpc.export_encoder(model.encoder, out / "gpc_encoder.onnx")
-    export_gpc.export_decoder(model.decoder, out / "gpc_decoder.onnx")
-    return out
+def untrained_models(untrained_gpc):
+    """The folder holding the untrained encoder and decoder."""
+    return untrained_gpc[1]["encoder"].parent
 
 
 def test_cli_end_to_end(hand_map, tmp_path, untrained_models):
