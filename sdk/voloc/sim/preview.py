@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import require
 from .trajectory import kitti_camera
-from .world import MATERIAL_NAMES, World
+from .world import World
 
 TOP_DOWN_RES = 0.5  # m per pixel
 
@@ -93,5 +93,3 @@ def write_previews(world: World, spec, out_dir: Path, indices: list[int]) -> lis
     plt.close(fig)
     return paths
 
-
-__all__ = ["write_previews", "top_down", "MATERIAL_NAMES"]

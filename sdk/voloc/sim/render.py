@@ -83,7 +83,7 @@ class Renderer:
     def camera(self, map_from_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], frame: int = 0) -> np.ndarray:
         """An 8-bit grey image (H, W) seen from camera pose ``map_from_cam`` (x right, y down, z forward)."""
         width, height = size
-        rays_cam, ray_len, vignette = self._camera_rays(K, size)
+        rays_cam, vignette = self._camera_rays(K, size)
         R = map_from_cam[:3, :3].astype(np.float32)
         dirs = cv2.transform(rays_cam.reshape(-1, 1, 3), R).reshape(-1, 3)  # no BLAS threads in workers
         origin = map_from_cam[:3, 3].astype(np.float32)
@@ -121,11 +121,10 @@ class Renderer:
             width, height = size
             u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
             rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
-            length = np.linalg.norm(rays, axis=1)
-            rays = (rays / length[:, None]).astype(np.float32)
+            rays = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
             r2 = ((u - K[0, 2]) / width) ** 2 + ((v - K[1, 2]) / width) ** 2
             vignette = (1.0 - 0.5 * r2).astype(np.float32)
-            self._rays_cache = (key, (rays, length.astype(np.float32), vignette))
+            self._rays_cache = (key, (rays, vignette))
         return self._rays_cache[1]
 
     def _sky(self, dirs: np.ndarray) -> np.ndarray:

@@ -167,7 +167,6 @@ def write_sequence(
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     seconds = time.perf_counter() - started
-    render_s = sum(timings.get("total_s", [0.0]))
     summary = {
         "frames": len(indices),
         "seconds": seconds,
@@ -176,7 +175,6 @@ def write_sequence(
         "per_frame_s": {k: float(np.mean(v)) for k, v in timings.items() if k.endswith("_s") and isinstance(v, list)},
         "workers": timings["workers"],
         "world": world.counts,
-        "render_s": render_s,
     }
     return summary
 
