@@ -128,19 +128,23 @@ def voxel_deduplicate(points: np.ndarray, voxel_m: float = 0.1) -> np.ndarray:
     return _voxel_centroids(units, np.floor(units.max(axis=1)).astype(np.int64) + 1) * voxel_m + lo
 
 
+def _voxel_key(cells: list[np.ndarray], span: list[int]) -> np.ndarray:
+    """One integer per voxel from its three cell indices (0 <= cells[d] < span[d]): mixed radix, x major.
+    Reuses the first array as the accumulator."""
+    key = cells[0]
+    for d in (1, 2):
+        key *= span[d]
+        key += cells[d]
+    return key
+
+
 def _voxel_centroids(units: np.ndarray, span: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Voxel centroids (V, 3) of points given as coordinate columns (3, N) in voxel units from the grid's corner
     (so 0 <= units[d] < span[d]), in voxel units, float64, in voxel-key order; ``weights`` (N,): the points'
     multiplicities."""
     span = [int(s) for s in span]
-    key = None
-    for d in range(3):
-        q = np.minimum(units[d].astype(np.int64), span[d] - 1)  # non-negative: truncation is floor
-        if key is None:
-            key = q
-        else:
-            key *= span[d]
-            key += q
+    # non-negative: truncation is floor
+    key = _voxel_key([np.minimum(units[d].astype(np.int64), span[d] - 1) for d in range(3)], span)
     order, number, starts = _group_by_key(key)
     m = len(starts)
     if weights is None:
@@ -312,15 +316,12 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     t2 = time.perf_counter()
     span = [int(dense[d, :n_kept].max()) + 1 for d in range(3)]  # the inliers' bounds are the cloud's
     small = float(span[0]) * span[1] * span[2] < 2.0**31
-    key = None
+    cells = []
     for d in range(3):
         q = dense[d].astype(np.int32 if small else np.int64)  # non-negative: truncation is floor
         q[m1:] >>= 1  # floor(s / 2) = floor(floor(s) / 2) for s >= 0: the voxel of the midpoint s / 2
-        if key is None:
-            key = q
-        else:
-            key *= span[d]
-            key += q
+        cells.append(q)
+    key = _voxel_key(cells, span)
     order, number, starts = _group_by_key(key)
     m = len(starts)
     voxel_of = np.empty(total, dtype=np.intp)
