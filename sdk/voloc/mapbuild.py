@@ -209,6 +209,19 @@ def submaps_from_scans(
             progress(i + 1, n)
 
 
+def window_cloud(scan: Callable[[int], np.ndarray], map_from_velo: np.ndarray, frames, center: np.ndarray,
+                 config: SubmapConfig | None = None) -> np.ndarray:
+    """The LiDAR of a stretch of drive as one box: the scans of ``frames`` accumulated (0.1 m voxels, as a
+    sub-map) into the box around ``center`` (map frame). Returns (N, 3) float32 relative to the centre, map axes.
+    This is the "LiDAR query" of a query window (the Retriever setting), cut exactly like the map's sub-maps."""
+    config = config or SubmapConfig()
+    map_from_velo = np.asarray(map_from_velo, dtype=np.float64)
+    box = _VoxelBox(np.asarray(center, dtype=np.float64), config)
+    for i in frames:
+        box.add(_scan_local(scan(int(i)), map_from_velo[int(i)], config), map_from_velo[int(i), :3, 3])
+    return box.points()
+
+
 def submaps(seq, config: SubmapConfig | None = None,
             progress: ProgressFn | None = None) -> Iterator[tuple[Segment, np.ndarray]]:
     """Sub-maps of a :class:`voloc.kitti.KittiSequence` (velodyne scans + poses + Tr); see :func:`submaps_from_scans`."""

@@ -234,3 +234,44 @@ def export_tum_ply(result: VOResult, tum_path, ply_path, timestamps: np.ndarray 
         timestamps = result.timestamps if result.timestamps is not None else np.arange(len(result), dtype=float)
     write_tum(tum_path, timestamps, result.world_from_cam)
     write_ply(ply_path, result.points)
+
+
+# ---------------------------------------------------------------------------------------------- whole runs (npz)
+
+
+def save_result(path: str | os.PathLike, result: VOResult) -> Path:
+    """Write a whole run (poses, statuses, points with their reference keyframes, keyframes, up vector) to one
+    ``.npz``, atomically, so a long VO run can be reused without re-running it."""
+    import io as _io
+    import json
+
+    from ..atomic import write_atomic
+
+    buf = _io.BytesIO()
+    np.savez_compressed(
+        buf, world_from_cam=result.world_from_cam, status=np.array([int(s) for s in result.status], np.int8),
+        xyz=result.points.xyz, observations=result.points.observations,
+        reprojection_error=result.points.reprojection_error, reference_keyframe=result.points.reference_keyframe,
+        keyframes=result.keyframes, up_world=np.full(3, np.nan) if result.up_world is None else result.up_world,
+        timestamps=np.zeros(0) if result.timestamps is None else result.timestamps,
+        scale=np.nan if result.scale is None else result.scale,
+        info=np.array(json.dumps(result.info, default=str)))
+    write_atomic(path, [buf.getvalue()])
+    return Path(path)
+
+
+def load_result(path: str | os.PathLike) -> VOResult:
+    """Read a run written by :func:`save_result`."""
+    import json
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            up = z["up_world"]
+            points = MapPoints(z["xyz"], z["observations"], z["reprojection_error"], z["reference_keyframe"])
+            return VOResult(z["world_from_cam"], [FrameStatus(int(s)) for s in z["status"]], points, z["keyframes"],
+                            up_world=None if np.isnan(up).any() else up,
+                            timestamps=z["timestamps"] if len(z["timestamps"]) else None,
+                            scale=None if np.isnan(z["scale"]) else float(z["scale"]),
+                            info=json.loads(str(z["info"])))
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(f"not a saved VO run: {exc}", path) from exc
