@@ -1,0 +1,136 @@
+"""The place-recognition aggregator (torch, training only): compressed points -> a 256-d unit descriptor.
+
+Input: (B, N, 6) float, per point the GPC's xyz divided by the box half-size (20, 20, 7.5 m) and its 3 features
+(the contract in ``voloc.aggregate.aggregator_input``), and a (B, N) bool ``valid`` mask. Padding exists only in
+training batches, and every padded point is masked out of the pooling and of the attention keys; the exported
+ONNX graph takes one cloud (1, N, 6) with a dynamic N and no mask at all.
+
+Layers, as in the paper (Sec. III-C) with the Perceiver of Jaegle et al.:
+
+1. ``PointEmbed`` + ``FeatureTNet``: a per-point MLP to 32-d, then a T-Net (PointNet's feature transform) that
+   predicts a 32x32 matrix from the masked max-pool of the points and applies it to every point, which moves
+   all clouds into a common feature space; then a per-point MLP to ``point_dim`` (64): the point features F_a.
+2. Two Perceiver blocks: cross-attention from ``latents`` (64 learnt vectors of ``dim`` 128) to F_a (4 heads;
+   keys and values projected from 64 to 128), then four
+   pre-norm self-attention layers over the latents (4 heads, feed-forward 2 x dim). The second block's queries
+   are the first block's output latents.
+3. ``head``: the mean and the max of the latents, an MLP to 256, L2 normalisation. ``head`` is "the last MLP"
+   that fine-tuning gives a 10x learning rate.
+
+Attention is written out (matmul, softmax) rather than taken from ``nn.MultiheadAttention`` so the mask handling
+is explicit and the ONNX graph is plain MatMul/Softmax that onnxruntime quantizes well.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+INPUT_DIM = 6
+DESCRIPTOR_DIM = 256
+
+
+def _masked_max(x: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    if valid is not None:
+        x = x.masked_fill(~valid[..., None], -1e4)
+    return x.max(dim=1).values
+
+
+class Attention(nn.Module):
+    """Multi-head attention from ``q_in`` (B, Lq, D) to ``kv_in`` (B, Lk, D); ``valid`` (B, Lk) masks keys."""
+
+    def __init__(self, dim: int, heads: int, kv_dim: int | None = None):
+        super().__init__()
+        self.heads, self.head_dim = heads, dim // heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(kv_dim or dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, q_in, kv_in, valid=None):
+        b, lq, d = q_in.shape
+        lk = kv_in.shape[1]
+        # (B, L, 2 * dim) -> k, v as (B, heads, L, head_dim)
+        q = self.q(q_in).reshape(b, lq, self.heads, self.head_dim).transpose(1, 2)
+        k, v = self.kv(kv_in).reshape(b, lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        scores = q @ k.transpose(-1, -2) * (1.0 / math.sqrt(self.head_dim))
+        if valid is not None:
+            scores = scores.masked_fill(~valid[:, None, None, :], -1e4)
+        attn = scores.softmax(dim=-1)
+        return self.out((attn @ v).transpose(1, 2).reshape(b, lq, d))
+
+
+class Block(nn.Module):
+    """Pre-norm attention + feed-forward; cross-attention when ``context`` is given, else self-attention."""
+
+    def __init__(self, dim: int, heads: int, cross: bool, kv_dim: int | None = None):
+        super().__init__()
+        self.cross = cross
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(kv_dim or dim) if cross else None
+        self.attn = Attention(dim, heads, kv_dim if cross else None)
+        self.norm_ff = nn.LayerNorm(dim)
+        self.ff = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, x, context=None, valid=None):
+        q = self.norm_q(x)
+        kv = self.norm_kv(context) if self.cross else q
+        x = x + self.attn(q, kv, valid if self.cross else None)
+        return x + self.ff(self.norm_ff(x))
+
+
+class FeatureTNet(nn.Module):
+    """Predicts a (c x c) transform from the masked max-pool of per-point features; starts at identity."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.c = c
+        self.point = nn.Sequential(nn.Linear(c, 64), nn.GELU(), nn.Linear(64, 64), nn.GELU())
+        self.fc = nn.Sequential(nn.Linear(64, 128), nn.GELU(), nn.Linear(128, c * c))
+        nn.init.zeros_(self.fc[-1].weight)
+        nn.init.zeros_(self.fc[-1].bias)
+
+    def forward(self, x, valid=None):
+        g = _masked_max(self.point(x), valid)
+        m = self.fc(g).reshape(-1, self.c, self.c) + torch.eye(self.c, dtype=x.dtype)
+        return x @ m, m
+
+
+class Aggregator(nn.Module):
+    def __init__(self, dim: int = 128, latents: int = 64, heads: int = 4, self_layers: int = 4, blocks: int = 2,
+                 tnet_dim: int = 32, point_dim: int = 64):
+        super().__init__()
+        self.config = dict(dim=dim, latents=latents, heads=heads, self_layers=self_layers, blocks=blocks,
+                           tnet_dim=tnet_dim, point_dim=point_dim)
+        self.embed = nn.Sequential(nn.Linear(INPUT_DIM, tnet_dim), nn.GELU())
+        self.tnet = FeatureTNet(tnet_dim)
+        self.lift = nn.Sequential(nn.Linear(tnet_dim, point_dim), nn.GELU(), nn.Linear(point_dim, point_dim))
+        self.latents = nn.Parameter(torch.randn(latents, dim) * 0.02)
+        self.blocks = nn.ModuleList()
+        for _ in range(blocks):
+            self.blocks.append(nn.ModuleList([Block(dim, heads, cross=True, kv_dim=point_dim)]
+                                             + [Block(dim, heads, cross=False) for _ in range(self_layers)]))
+        self.norm = nn.LayerNorm(dim)
+        self.head = nn.Sequential(nn.Linear(2 * dim, 256), nn.GELU(), nn.Linear(256, DESCRIPTOR_DIM))
+
+    def forward(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        x, _ = self.tnet(self.embed(points), valid)
+        x = self.lift(x)
+        z = self.latents.unsqueeze(0).expand(points.shape[0], -1, -1)
+        for block in self.blocks:
+            z = block[0](z, x, valid)
+            for layer in block[1:]:
+                z = layer(z)
+        z = self.norm(z)
+        g = torch.cat([z.mean(dim=1), z.max(dim=1).values], dim=1)
+        return F.normalize(self.head(g), dim=1)
+
+    def transforms(self, points, valid=None):
+        """The T-Net matrices (for the orthogonality regulariser)."""
+        return self.tnet(self.embed(points), valid)[1]
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

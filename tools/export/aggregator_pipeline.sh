@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# The aggregator from scratch, in one command: data, pre-training, the four ablation fine-tunes, export, benchmark.
+#
+#   tools/export/aggregator_pipeline.sh DATA        # DATA: a scratch folder with room for ~10 GB
+#
+# Needs the export extra (pip install -e ".[export,sim,bench]") and the LiDAR sub-maps of the training twins in
+# DATA/submaps (tools/export/make_submaps.py, see README.md in this folder). Every step skips finished work, so
+# the script can be re-run after an interruption. On a 2-core machine: ~1 h of camera rendering, ~15 min of VO,
+# ~30 min of GPC caching, then the training runs (see PRETRAIN_STEPS / FINETUNE_STEPS).
+set -euo pipefail
+DATA=${1:?usage: aggregator_pipeline.sh DATA}
+HERE=$(cd "$(dirname "$0")" && pwd)
+TRAIN_CAMERA=${TRAIN_CAMERA:-"06 09 05 03 00"}    # camera twins rendered for fine-tuning queries
+PRETRAIN_STEPS=${PRETRAIN_STEPS:-700}
+FINETUNE_STEPS=${FINETUNE_STEPS:-400}
+ALL_MAPS="00 01 02 03 04 05 06 07 08 09 10"
+
+# 1. camera twins (same worlds as the LiDAR twins: seed 0) and the test twins' camera and LiDAR
+for s in $TRAIN_CAMERA; do
+  [ -d "$DATA/twins_cam/sequences/$s" ] || voloc sim twin "$s" --no-lidar --seed 0 --out "$DATA/twins_cam"
+done
+for s in 07 10; do
+  [ -d "$DATA/twins_test/sequences/$s" ] || voloc sim twin "$s" --no-lidar --seed 0 --out "$DATA/twins_test"
+  [ -d "$DATA/twins_lidar/sequences/$s" ] || voloc sim twin "$s" --no-camera --seed 0 --out "$DATA/twins_lidar"
+done
+
+# 2. our VO on them, cut into query clouds (5 m apart for training, the benchmark's 20 m for 07 and 10)
+python "$HERE/make_queries.py" --twins "$DATA/twins_cam" --out "$DATA/queries" $TRAIN_CAMERA
+python "$HERE/make_queries.py" --twins "$DATA/twins_test" --out "$DATA/queries_eval" --step 20 07 10
+
+# 3. everything through the shipped GPC encoder, three yaw variants each (one for the test queries)
+python "$HERE/aggregator_data.py" --submaps "$DATA/submaps" --queries "$DATA/queries" --out "$DATA/aggcache" $ALL_MAPS
+python "$HERE/aggregator_data.py" --submaps "$DATA/submaps" --queries "$DATA/queries_eval" --out "$DATA/aggcache/eval" \
+  --kinds qraw,qref --variants 1 07 10
+
+# 4. LiDAR pre-training, then the ablation rows (the last one is the shipped model)
+T="python $HERE/train_aggregator.py --cache $DATA/aggcache"
+$T --out "$DATA/runs/pretrain" --stage pretrain --steps "$PRETRAIN_STEPS"
+$T --out "$DATA/runs/base" --stage finetune --init none --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
+$T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
+$T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS"
+$T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS"
+
+# 5. export each row, build the test maps with it and run the benchmark (rows 1-3 use unrefined queries)
+for row in base tl tl_combined full; do
+  out="$DATA/export/$row"
+  python "$HERE/export_aggregator.py" --checkpoint "$DATA/runs/$row/last.pt" --out "$out" --cache "$DATA/aggcache"
+  flag=""; [ "$row" = full ] || flag="--unrefined"
+  for s in 07 10; do
+    voloc build-map --submaps "$DATA/submaps/$s" --out "$out/$s.vlmap" --aggregator "$out/aggregator.onnx" --force --no-progress
+    voloc eval-recall --map "$out/$s.vlmap" --queries "$DATA/twins_test/sequences/$s" --lidar "$DATA/twins_lidar/sequences/$s" \
+      --submaps "$DATA/submaps/$s" --vo-cache "$DATA/queries_eval/$s/vo.npz" --aggregator "$out/aggregator.int8.onnx" \
+      --aggregator-fp32 "$out/aggregator.onnx" --json "$out/recall_$s.json" --plot "$out/recall_$s.png" $flag
+  done
+done
+echo "ablation results in $DATA/export/*/recall_*.json; copy $DATA/export/full/aggregator*.onnx to models/"

@@ -1,0 +1,283 @@
+"""Train the aggregator with the lazy quadruplet loss: LiDAR pre-training, then fine-tuning on our VO's queries.
+
+    # 1. pre-train on LiDAR sub-maps only (L_VtoL with LiDAR anchors)
+    python tools/export/train_aggregator.py --cache CACHE --out RUNS/pretrain --stage pretrain --steps 700
+    # 2. fine-tune on refined query clouds with L = L_VtoL + L_VtoV, 10x learning rate on the head
+    python tools/export/train_aggregator.py --cache CACHE --out RUNS/full --stage finetune \
+        --init RUNS/pretrain/last.pt --loss combined --queries qref --steps 500
+
+``CACHE`` is written by ``aggregator_data.py`` (compressed clouds, several yaw variants each). Only the training
+twins (00-06, 08, 09) are read for training; 07 and 10 appear only in the optional ``--monitor`` recall printout,
+which never selects a checkpoint (``last.pt`` is what gets exported).
+
+Tuples (per anchor): 2 positives (same world, centres < 20 m), 18 negatives (> 50 m, or another world), and one
+more negative far from all of them (another world than the anchor's and the negatives'). The negatives are mined
+from the current embedding: a bank of descriptors of every cloud, refreshed every ``--bank-every`` steps, gives
+the 12 negatives closest to the anchor plus 6 random ones; the 4 closest of those 18 (by the bank) are embedded
+again with gradients, and the loss takes the hardest positive and negative among the fresh embeddings:
+
+    L = max(d(a, p_h) - d(a, n_h) + alpha, 0) + max(d(a, p_h) - min_j d(s, n_j) + beta, 0),  alpha 0.5, beta 0.2
+
+with Euclidean distances between unit descriptors. In pre-training a sub-map has few other sub-maps within
+20 m (they are 20 m apart), so its second positive may be itself under another yaw. Augmentation: one of the
+cached yaw variants at random, a random subset of ``--max-points`` points, and a scale jitter of +-5% on query
+clouds (the VO's metric scale error). Checkpoints every 50 steps (``last.pt``); a run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from aggregator_data import CloudSet  # noqa: E402
+from aggregator_model import Aggregator, count_parameters  # noqa: E402
+from aggregator_tuples import NEG_M, partners, quadruplet_loss  # noqa: E402
+
+from voloc.aggregate import aggregator_input  # noqa: E402
+
+TRAIN_SEQS = ("00", "01", "02", "03", "04", "05", "06", "08", "09")
+N_POS, N_NEG, N_HARD, N_FRESH = 2, 18, 12, 4
+
+
+class Pool:
+    """All clouds of one kind over several worlds, with global indices."""
+
+    def __init__(self, cache: Path, kind: str, seqs):
+        self.sets = [CloudSet(p) for s in seqs if (p := cache / f"{kind}-{s}.npz").is_file()]
+        if not self.sets:
+            raise SystemExit(f"no {kind} clouds in {cache} for {list(seqs)}")
+        self.kind = kind
+        self.index = [(k, i) for k, cs in enumerate(self.sets) for i in range(len(cs))]
+        self.world = np.array([self.sets[k].seq for k, _ in self.index])  # the twin each cloud belongs to
+        self.centres = np.concatenate([cs.centres for cs in self.sets])
+        self.keys = np.concatenate([cs.keys for cs in self.sets])
+        self.bank: np.ndarray | None = None  # descriptors of every cloud, refreshed during training
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def cloud(self, j: int, rng: np.random.Generator, max_points: int, variant: int | None = None) -> np.ndarray:
+        k, i = self.index[j]
+        cs = self.sets[k]
+        v = rng.integers(cs.variants) if variant is None else variant
+        c = cs.cloud(i, v)
+        if len(c) == 0:
+            c = cs.cloud(i, 0)
+        if len(c) > max_points:
+            c = c[rng.choice(len(c), max_points, replace=False)]
+        x = aggregator_input(c[:, :3], c[:, 3:])
+        if self.kind != "map":
+            x[:, :3] *= rng.uniform(0.95, 1.05)
+        return x
+
+
+def pad(clouds: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(max(len(c) for c in clouds), 1)
+    x = np.zeros((len(clouds), n, 6), np.float32)
+    valid = np.zeros((len(clouds), n), bool)
+    for b, c in enumerate(clouds):
+        x[b, :len(c)] = c
+        valid[b, :len(c)] = True
+    return torch.from_numpy(x), torch.from_numpy(valid)
+
+
+def embed(model, clouds: list[np.ndarray], chunk: int = 48) -> torch.Tensor:
+    out = []
+    for s in range(0, len(clouds), chunk):
+        x, v = pad(clouds[s:s + chunk])
+        out.append(model(x, v))
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def refresh_bank(model, pool: Pool, rng, max_points: int) -> None:
+    model.eval()
+    pool.bank = embed(model, [pool.cloud(j, rng, max_points) for j in range(len(pool))]).numpy()
+    model.train()
+
+
+def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
+    pos, neg = partners(anchor_pool.world[a], anchor_pool.centres[a], target.world, target.centres,
+                        exclude=a if target is anchor_pool else None)
+    if len(pos) == 0 and target is not anchor_pool:
+        return None
+    positives = list(rng.choice(pos, min(N_POS, len(pos)), replace=False)) if len(pos) else []
+    while len(positives) < N_POS:
+        positives.append(-1)  # the anchor itself under another yaw variant (pre-training only)
+    bank_d = np.linalg.norm(target.bank[neg] - anchor_pool.bank[a], axis=1)
+    hard = neg[np.argsort(bank_d)[:N_HARD]]
+    rest = np.setdiff1d(neg, hard)
+    negatives = np.concatenate([hard, rng.choice(rest, min(N_NEG - len(hard), len(rest)), replace=False)])
+    nd = np.linalg.norm(target.bank[negatives] - anchor_pool.bank[a], axis=1)
+    fresh = negatives[np.argsort(nd)[:N_FRESH]]
+    # the extra negative: a world other than the anchor's and every chosen negative's, if there is one
+    used = set(target.world[negatives].tolist()) | {anchor_pool.world[a]}
+    others = np.flatnonzero(~np.isin(target.world, list(used)))
+    if len(others) == 0:  # one world only: the clouds farthest from the anchor and the negatives
+        near = np.concatenate([[anchor_pool.centres[a]], target.centres[negatives]])
+        gap = np.linalg.norm(target.centres[:, None] - near[None], axis=2).min(axis=1)
+        others = np.flatnonzero(gap >= min(NEG_M, gap.max()))
+    return {"anchor": a, "positives": positives, "fresh": fresh.tolist(), "second": int(rng.choice(others))}
+
+
+def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_points: int) -> torch.Tensor:
+    """One batch: every cloud the tuples need, embedded once, then the loss per (tuple, target pool)."""
+    clouds, slots = [], []
+    for tup in tuples:
+        a = tup[0]["anchor"]
+        ai = len(clouds)
+        clouds.append(anchor_pool.cloud(a, rng, max_points))
+        per_target = []
+        for t, pool in zip(tup, targets):
+            if t is None:
+                per_target.append(None)
+                continue
+            idx = {}
+            for name in ("positives", "fresh"):
+                idx[name] = []
+                for j in t[name]:
+                    idx[name].append(len(clouds))
+                    clouds.append(anchor_pool.cloud(a, rng, max_points) if j < 0 else pool.cloud(j, rng, max_points))
+            idx["second"] = len(clouds)
+            clouds.append(pool.cloud(t["second"], rng, max_points))
+            per_target.append(idx)
+        slots.append((ai, per_target))
+    emb = embed(model, clouds)
+    losses = []
+    for ai, per_target in slots:
+        for idx in per_target:
+            if idx is not None:
+                losses.append(quadruplet_loss(emb[ai], emb[idx["positives"]], emb[idx["fresh"]], emb[idx["second"]]))
+    return torch.stack(losses).mean()
+
+
+def monitor_recall(model, cache: Path, queries_kind: str, rng, max_points: int) -> dict:
+    """Recall@1 on the test twins' caches, printed for watching only (never used to pick a checkpoint)."""
+    from voloc.recall import recall_at_k
+
+    out = {}
+    for seq in ("07", "10"):
+        db_path, q_path = cache / f"map-{seq}.npz", cache / "eval" / f"{queries_kind}-{seq}.npz"
+        if not (db_path.is_file() and q_path.is_file()):
+            continue
+        db, q = CloudSet(db_path), CloudSet(q_path)
+        with torch.no_grad():
+            model.eval()
+            d_db = embed(model, [aggregator_input(db.cloud(i)[:, :3], db.cloud(i)[:, 3:]) for i in range(len(db))])
+            d_q = embed(model, [aggregator_input(q.cloud(i)[:, :3], q.cloud(i)[:, 3:]) for i in range(len(q))])
+            model.train()
+        r = recall_at_k(db.centres, d_db.numpy(), q.centres, d_q.numpy())
+        out[seq] = round(r["recall_at_1"], 2)
+    return out
+
+
+def save_checkpoint(path: Path, model, opt, step: int, args, history) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "config": model.config,
+                "args": vars(args), "history": history}, tmp)
+    tmp.replace(path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--stage", choices=("pretrain", "finetune"), required=True)
+    ap.add_argument("--init", default=None, help="checkpoint to start from (fine-tuning); none: from scratch")
+    ap.add_argument("--loss", choices=("vtol", "combined"), default="combined", help="fine-tuning loss")
+    ap.add_argument("--queries", choices=("qref", "qraw"), default="qref", help="fine-tuning query clouds")
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--batch", type=int, default=6, help="tuples per step")
+    ap.add_argument("--lr", type=float, default=None, help="default 1e-3 pre-training, 2e-4 fine-tuning")
+    ap.add_argument("--max-points", type=int, default=640)
+    ap.add_argument("--bank-every", type=int, default=100)
+    ap.add_argument("--monitor-every", type=int, default=0, help="print the 07/10 recall every N steps (0: off)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    cache, out = Path(args.cache), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    maps = Pool(cache, "map", TRAIN_SEQS)
+    if args.stage == "pretrain":
+        anchors, targets = maps, [maps]
+    else:
+        anchors = Pool(cache, args.queries, TRAIN_SEQS)
+        targets = [maps] + ([anchors] if args.loss == "combined" else [])
+    model = Aggregator()
+    head_params = list(model.head.parameters())
+    base_params = [p for n, p in model.named_parameters() if not n.startswith("head.")]
+    lr = args.lr or (1e-3 if args.stage == "pretrain" else 2e-4)
+    head_lr = lr * (10.0 if args.stage == "finetune" else 1.0)
+    opt = torch.optim.AdamW([{"params": base_params, "lr": lr}, {"params": head_params, "lr": head_lr}],
+                            weight_decay=1e-4)
+    base_lrs = [lr, head_lr]
+    step, history = 0, []
+    last = out / "last.pt"
+    if last.is_file():
+        ck = torch.load(last, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step, history = ck["step"], ck["history"]
+        rng = np.random.default_rng(args.seed + step)
+        print(f"resumed at step {step}")
+    elif args.init and args.init != "none":
+        model.load_state_dict(torch.load(args.init, weights_only=False)["model"])
+        print(f"initialised from {args.init}")
+    print(f"{args.stage}: {len(anchors)} anchors ({anchors.kind}), targets {[t.kind for t in targets]} "
+          f"({[len(t) for t in targets]}), {count_parameters(model)} parameters", flush=True)
+    (out / "config.json").write_text(json.dumps({"args": vars(args), "model": model.config,
+                                                 "train_sequences": TRAIN_SEQS}, indent=2) + "\n")
+    model.train()
+    t0 = time.perf_counter()
+    order = rng.permutation(len(anchors))
+    cursor, running = 0, []
+    while step < args.steps:
+        if step % args.bank_every == 0 or any(p.bank is None for p in [anchors, *targets]):
+            for p in {id(x): x for x in [anchors, *targets]}.values():
+                refresh_bank(model, p, rng, args.max_points)
+        for g, base in zip(opt.param_groups, base_lrs):  # warm-up 20 steps, then cosine
+            g["lr"] = base * min(1.0, (step + 1) / 20) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
+        tuples = []
+        while len(tuples) < args.batch:
+            if cursor >= len(order):
+                order, cursor = rng.permutation(len(anchors)), 0
+            a = int(order[cursor])
+            cursor += 1
+            tup = [build_tuple(anchors, a, t, rng) for t in targets]
+            if tup[0] is not None:
+                tuples.append(tup)
+        loss = tuple_loss(model, tuples, anchors, targets, rng, args.max_points)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        running.append(float(loss.detach()))
+        if step % 10 == 0:
+            rec = {"step": step, "loss": float(np.mean(running)), "seconds": round(time.perf_counter() - t0, 1)}
+            running = []
+            if args.monitor_every and step % args.monitor_every == 0:
+                rec["monitor_recall_at_1"] = monitor_recall(model, cache, args.queries, rng, args.max_points)
+            history.append(rec)
+            print(json.dumps(rec), flush=True)
+        if step % 50 == 0 or step == args.steps:
+            save_checkpoint(last, model, opt, step, args, history)
+    print(f"done: {step} steps in {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
