@@ -1,0 +1,77 @@
+"""Place-recognition metrics: Recall@K of queries against a database of sub-maps, by position ground truth.
+
+A query is a hit at K when one of its K nearest database descriptors (Euclidean distance) belongs to a sub-map
+whose centre lies within ``radius_m`` (25 m) of the query's true position. Queries without any database entry
+within the radius cannot be answered: they are skipped and counted. Recall@1% uses K = max(round(N / 100), 1)
+for a database of N entries. Recalls are in percent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TRUE_POSITIVE_RADIUS_M = 25.0
+
+
+def nearest(db_descriptors: np.ndarray, query_descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, k) indices and distances of the k nearest database rows to each query row, nearest first."""
+    db = np.asarray(db_descriptors, np.float32)
+    q = np.asarray(query_descriptors, np.float32)
+    k = min(k, len(db))
+    d2 = (q * q).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * q @ db.T
+    idx = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(db) else np.tile(np.arange(len(db)), (len(q), 1))
+    rows = np.arange(len(q))[:, None]
+    order = np.argsort(d2[rows, idx], axis=1, kind="stable")
+    idx = idx[rows, order]
+    return idx, np.sqrt(np.maximum(d2[rows, idx], 0.0))
+
+
+def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors, max_k: int = 25,
+                radius_m: float = TRUE_POSITIVE_RADIUS_M, ranking: np.ndarray | None = None) -> dict:
+    """Recall@1..max_k (percent), Recall@1%, the counts, and per-query hits at 1.
+
+    ``ranking`` (Q, >= max_k) database indices per query replaces the descriptor search (for baselines with their
+    own distance, such as Scan Context)."""
+    db_pos = np.asarray(db_positions, np.float64).reshape(-1, 3)
+    q_pos = np.asarray(query_positions, np.float64).reshape(-1, 3)
+    n_db = len(db_pos)
+    if n_db == 0 or len(q_pos) == 0:
+        raise ValueError(f"need a database and queries, got {n_db} database entries and {len(q_pos)} queries")
+    one_pct = max(int(round(n_db / 100.0)), 1)
+    k_max = min(max(max_k, one_pct), n_db)
+    if ranking is None:
+        ranking, _ = nearest(db_descriptors, query_descriptors, k_max)
+    ranking = np.asarray(ranking)[:, :k_max]
+    dist = np.linalg.norm(q_pos[:, None, :] - db_pos[None, :, :], axis=2)
+    answerable = (dist <= radius_m).any(axis=1)
+    true_at = dist[np.arange(len(q_pos))[:, None], ranking] <= radius_m      # (Q, k_max)
+    first_hit = np.where(true_at.any(axis=1), true_at.argmax(axis=1) + 1, k_max + 1)
+    first_hit = first_hit[answerable]
+    n = int(answerable.sum())
+    curve = [100.0 * float(np.mean(first_hit <= k)) if n else 0.0 for k in range(1, k_max + 1)]
+    return {"n_database": n_db, "n_queries": n, "n_skipped": int(len(q_pos) - n),
+            "recall_at_1": curve[0], "recall_at_5": curve[min(5, k_max) - 1],
+            "recall_at_1pct": curve[one_pct - 1], "one_percent_k": one_pct,
+            "curve": curve[:max_k], "hit_at_1": (true_at[:, 0] & answerable).tolist(),
+            "answerable": answerable.tolist()}
+
+
+def plot_recall_curves(curves: dict[str, list[float]], path, title: str = "Recall@K") -> None:
+    """One line per method: Recall@K (percent) for K = 1..len(curve)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2), dpi=120)
+    for name, curve in curves.items():
+        ax.plot(range(1, len(curve) + 1), curve, marker="o", ms=3, label=f"{name} (@1 {curve[0]:.1f})")
+    ax.set_xlabel("K (top candidates)")
+    ax.set_ylabel("Recall@K (%)")
+    ax.set_ylim(0, 101)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
