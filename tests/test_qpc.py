@@ -4,13 +4,15 @@ the stream, the bench. No scipy: the references are brute force."""
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import pytest
 
 from voloc.neighbors import NeighborIndex, knn
-from voloc.qpc import (QPCConfig, QPCStream, _distinct_pairs, _nearest_among, build_qpc, chunk, densify_midpoints,
-                       refine, remove_statistical_outliers, voxel_deduplicate)
+from voloc.qpc import (QPCConfig, QPCStream, _distinct_pairs, _nearest_among, _spatial_order, _Workspace, build_qpc,
+                       chunk, densify_midpoints, refine, release_workspace, remove_statistical_outliers,
+                       voxel_deduplicate)
 from voloc.vo import FrameStatus, MapPoints, VOResult
 
 
@@ -87,6 +89,27 @@ def test_neighbor_index_queries_and_row_subsets():
         NeighborIndex(np.full((4, 3), np.nan))
 
 
+def test_neighbor_index_from_columns_into_given_buffers():
+    rng = np.random.default_rng(21)
+    pts = _street_like(rng, 800)
+    ref_d2, ref_idx = NeighborIndex(pts).query_self_sq(12)
+    data = np.empty((800, 3), np.float32)
+    d_out, i_out = np.empty((800, 13), np.float32), np.empty((800, 13), np.int32)
+    index = NeighborIndex(np.ascontiguousarray(pts.T), columns=True, data_out=data)
+    d2, idx = index.query_self_sq(12, out=(d_out, i_out))
+    assert np.shares_memory(d2, d_out) and np.shares_memory(idx, i_out)
+    np.testing.assert_array_equal(idx, ref_idx)
+    np.testing.assert_array_equal(d2, ref_d2)
+    with pytest.raises(ValueError, match="data_out"):
+        NeighborIndex(pts, data_out=np.empty((800, 3)))
+    with pytest.raises(ValueError, match="out must"):
+        index.query_self_sq(12, out=(d_out[:, :12], i_out))
+    with pytest.raises(ValueError, match=r"\(3, N\)"):
+        NeighborIndex(pts, columns=True)
+    with pytest.raises(ValueError, match="NaN"):
+        NeighborIndex(np.array([[0.0, 1.0, np.inf, 2.0]] * 3), columns=True)
+
+
 def test_nearest_among_allowed_points_matches_brute_force():
     rng = np.random.default_rng(13)
     pts = _street_like(rng, 1000)
@@ -101,13 +124,13 @@ def test_nearest_among_allowed_points_matches_brute_force():
     assert allowed[got].all()
 
 
-def _reference_refine(points, k=20, mu=2.0, voxel=0.1):
+def _reference_refine(points, k=20, mu=2.0, voxel=0.1, k_den=None):
     """The paper's refinement in the plainest form: brute-force SOR, brute-force K nearest inliers, midpoints,
     voxel centroids with np.unique."""
     d, _ = _brute_knn_self(points, k)
     t = d.mean(axis=1)
     kept = points[t < t.mean() + mu * t.std()]
-    _, idx = _brute_knn_self(kept, k)
+    _, idx = _brute_knn_self(kept, k if k_den is None else k_den)
     dense = np.vstack([kept, (0.5 * (kept[:, None, :] + kept[idx])).reshape(-1, 3)])
     q = np.floor((dense - dense.min(axis=0)) / voxel).astype(np.int64)
     _, inverse, counts = np.unique(q, axis=0, return_inverse=True, return_counts=True)
@@ -116,20 +139,39 @@ def _reference_refine(points, k=20, mu=2.0, voxel=0.1):
     return centroids, dense.min(axis=0)
 
 
-def test_refine_matches_the_brute_force_reference():
-    rng = np.random.default_rng(14)
-    pts = _street_like(rng, 1500)
-    pts[:40] = rng.uniform(-20, 20, (40, 3)) + [0, 0, 30]  # far outliers, some among inliers' neighbours
-    out, stats = refine(pts, QPCConfig())
-    ref, lo = _reference_refine(pts)
-    # Match the centroids by voxel: the sets agree but for midpoints within float32 rounding of a voxel face.
+def _assert_same_voxels(out, ref, lo):
+    """Match the centroids by voxel: the sets agree but for midpoints within float32 rounding of a voxel face."""
     keys_out = {tuple(k): c for k, c in zip(np.floor((out - lo) / 0.1).astype(int), out)}
     keys_ref = {tuple(k): c for k, c in zip(np.floor((ref - lo) / 0.1).astype(int), ref)}
     common = keys_out.keys() & keys_ref.keys()
     assert len(common) >= 0.998 * max(len(keys_out), len(keys_ref))
     diff = np.array([np.abs(keys_out[k] - keys_ref[k]).max() for k in common])
     assert np.mean(diff < 1e-4) > 0.998
+
+
+def test_refine_matches_the_brute_force_reference():
+    rng = np.random.default_rng(14)
+    pts = _street_like(rng, 1500)
+    pts[:40] = rng.uniform(-20, 20, (40, 3)) + [0, 0, 30]  # far outliers, some among inliers' neighbours
+    out, stats = refine(pts, QPCConfig())
+    ref, lo = _reference_refine(pts)
+    _assert_same_voxels(out, ref, lo)
     assert stats["after_densify"] == stats["after_outliers"] * 21
+
+
+@pytest.mark.parametrize("mu, k_den", [(0.3, 20), (2.0, 8), (0.5, 30)])
+def test_refine_matches_the_reference_with_many_outliers_inside_and_other_k(mu, k_den):
+    """A small mu marks points in the middle of the cloud as outliers: many inliers then have one among their
+    neighbours and take the exact re-query among the inliers; a densification K below or above the outlier K
+    takes a prefix of the one query or a longer query."""
+    rng = np.random.default_rng(17)
+    pts = _street_like(rng, 1200)
+    out, stats = refine(pts, QPCConfig(outlier_mu=mu, densify_k=k_den))
+    ref, lo = _reference_refine(pts, mu=mu, k_den=k_den)
+    if mu < 1:
+        assert stats["after_outliers"] < 0.9 * len(pts)
+    assert stats["after_densify"] == stats["after_outliers"] * (k_den + 1)
+    _assert_same_voxels(out, ref, lo)
 
 
 def test_distinct_pairs_weigh_every_midpoint_as_the_full_densification_even_with_ties():
@@ -171,6 +213,88 @@ def test_refine_equals_the_full_densification_on_the_same_float32_grid():
     ref = ref / counts[:, None] * 0.1 + lo
     assert out.shape == ref.shape
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9)
+
+
+def test_refine_output_owns_its_memory_and_repeats_exactly_through_the_workspace():
+    """The temporaries live in a per-thread workspace kept between calls; the results never do."""
+    rng = np.random.default_rng(18)
+    a, b = _street_like(rng, 3000), _street_like(rng, 1100) * 0.5 + 2.0
+    out_a, stats_a = refine(a)
+    first = out_a.copy()
+    out_b, _ = refine(b)  # a smaller cloud through the same buffers
+    out_a2, stats_a2 = refine(a)
+    np.testing.assert_array_equal(out_a, first)  # not overwritten by the later calls
+    np.testing.assert_array_equal(out_a2, first)
+    assert not np.shares_memory(out_a, out_a2) and not np.shares_memory(out_a, out_b)
+    assert out_a.flags.c_contiguous and out_a.dtype == np.float64
+    assert {k: v for k, v in stats_a.items() if not k.endswith("_ms")} == \
+        {k: v for k, v in stats_a2.items() if not k.endswith("_ms")}
+    release_workspace()
+    np.testing.assert_array_equal(refine(a)[0], first)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="page-fault counts from getrusage (Linux)")
+def test_refine_keeps_its_temporaries_between_calls():
+    """The workspace's point: once it has grown, a refine page-faults in at most the cloud it returns, where
+    fresh temporaries can fault in tens of MB on every call (glibc hands big freed blocks back to the system)."""
+    import resource
+
+    pts = _street_like(np.random.default_rng(22), 8000)
+    refine(pts)
+    refine(pts)
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    out, _ = refine(pts)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+    assert faults <= out.nbytes / 4096 + 64
+
+
+def test_refine_in_threads_matches_serial():
+    """One workspace per thread: concurrent refines (FLANN releases the GIL) do not share buffers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    clouds = [_street_like(np.random.default_rng(s), 1500 + 300 * s) for s in range(4)]
+    serial = [refine(c)[0] for c in clouds]
+    with ThreadPoolExecutor(4) as pool:
+        parallel = list(pool.map(lambda c: refine(c)[0], clouds * 3))
+    for got, want in zip(parallel, serial * 3):
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 21, 22])
+def test_refine_of_tiny_clouds(n):
+    rng = np.random.default_rng(19)
+    pts = rng.uniform(0, 2, (n, 3))
+    out, stats = refine(pts)
+    assert stats["input"] == n and out.shape[1] == 3 and np.isfinite(out).all()
+    if n >= 2:
+        assert len(out) > 0
+        assert np.all(out >= pts.min(axis=0) - 1e-5) and np.all(out <= pts.max(axis=0) + 1e-5)  # float32 units
+
+
+def test_spatial_order_is_a_permutation_that_keeps_neighbours_close():
+    rng = np.random.default_rng(20)
+    pts = rng.permutation(_street_like(rng, 5000))
+    order = _spatial_order(np.ascontiguousarray(pts.T))
+    np.testing.assert_array_equal(np.sort(order), np.arange(len(pts)))
+    step = np.linalg.norm(np.diff(pts[order], axis=0), axis=1)
+    assert np.median(step) < 0.1 * np.median(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+    for degenerate in (np.zeros((3, 4)), np.ones((3, 1))):  # no extent
+        np.testing.assert_array_equal(np.sort(_spatial_order(degenerate)), np.arange(degenerate.shape[1]))
+
+
+def test_workspace_reuses_named_buffers_and_keeps_within_its_cap():
+    ws = _Workspace(1 << 20)
+    a = ws.array("x", (10, 3), np.float64)
+    b = ws.array("x", 50, np.int32)  # the same bytes, another dtype
+    assert a.shape == (10, 3) and b.shape == (50,) and np.shares_memory(a, b)
+    big = ws.array("y", 1 << 20, np.uint8)  # more than the cap allows: not kept
+    assert big.shape == (1 << 20,) and not np.shares_memory(big, ws.array("y", 1 << 20, np.uint8))
+    assert ws.nbytes <= 1 << 20
+    r = ws.arange(100)
+    np.testing.assert_array_equal(r, np.arange(100))
+    assert not r.flags.writeable
+    ws.clear()
+    assert ws.nbytes == 0
 
 
 def _plane_cloud(rng, n=2000):

@@ -9,6 +9,11 @@ scipy's ``cKDTree`` with ``workers=1``.
 Coordinates are centred on their mean before the float32 conversion, so clouds far from the origin (a VO world
 after kilometres of driving) keep their sub-millimetre resolution. Distances are Euclidean (not squared),
 returned as float64 computed from the float32 squared distances (relative error about 1e-7).
+
+For callers that run many queries of the same size (:func:`voloc.qpc.refine`), the index can be built from
+coordinate columns (3, N) into a given float32 buffer and :meth:`NeighborIndex.query_self_sq` can write FLANN's
+answer into given arrays: a 20k-point, 21-neighbour query returns 3.4 MB, which would otherwise be fresh pages,
+page-faulted in on every call.
 """
 
 from __future__ import annotations
@@ -23,19 +28,31 @@ _FLANN_CHECKS_UNLIMITED = -1
 class NeighborIndex:
     """A k-d tree over ``points`` (N, 3); :meth:`query` answers exact kNN queries against it."""
 
-    def __init__(self, points: np.ndarray, leaf_size: int = 10):
+    def __init__(self, points: np.ndarray, leaf_size: int = 10, *, columns: bool = False,
+                 data_out: np.ndarray | None = None):
+        """``points``: (N, 3), or with ``columns=True`` coordinate columns (3, N) (no transposed copy).
+        ``data_out``: an (N, 3) C-contiguous float32 array to hold the index's centred coordinates instead of a new
+        one (a caller's reusable buffer: the index reads it for as long as it lives, so leave it alone meanwhile)."""
         points = np.asarray(points, dtype=np.float64)
-        if points.ndim != 2 or points.shape[1] != 3:
-            raise ValueError(f"points must be (N, 3), got shape {points.shape}")
-        if len(points) == 0:
+        cols = points if columns else points.T
+        if points.ndim != 2 or cols.shape[0] != 3:
+            want = "(3, N)" if columns else "(N, 3)"
+            raise ValueError(f"points must be {want}, got shape {points.shape}")
+        n = cols.shape[1]
+        if n == 0:
             raise ValueError("cannot index an empty point cloud")
-        cols = np.array(points.T, order="C")  # (3, N), a copy: numpy reduces contiguous columns far faster than rows
-        if not np.isfinite(cols).all():
+        self.n = n
+        # Centre on the mean, reduced over contiguous columns (numpy does that far faster than over rows): a
+        # non-finite coordinate makes its column's mean non-finite too.
+        self._origin = (np.ascontiguousarray(cols) if cols.strides[1] != cols.itemsize else cols).mean(axis=1)
+        if not np.isfinite(self._origin).all() and not np.isfinite(cols).all():
             raise ValueError("points contain NaN or inf")
-        self.n = len(points)
-        self._origin = cols.mean(axis=1)
-        cols -= self._origin[:, None]
-        self._data = np.ascontiguousarray(cols.T, dtype=np.float32)  # (N, 3) C order; FLANN keeps a pointer
+        if data_out is None:
+            data_out = np.empty((n, 3), dtype=np.float32)
+        elif (data_out.shape != (n, 3) or data_out.dtype != np.float32 or not data_out.flags.c_contiguous):
+            raise ValueError(f"data_out must be a C-contiguous ({n}, 3) float32 array")
+        np.subtract(cols.T, self._origin, out=data_out, casting="same_kind")
+        self._data = data_out  # (N, 3) C order; FLANN keeps a pointer
         self._index = cv2.flann_Index(self._data, dict(algorithm=_FLANN_INDEX_KDTREE_SINGLE,
                                                        leaf_max_size=int(leaf_size)))
 
@@ -53,9 +70,13 @@ class NeighborIndex:
         d2, idx = self._search_sq(q32, k)
         return np.sqrt(d2, dtype=np.float64), idx.astype(np.int64)
 
-    def _search_sq(self, q32: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """FLANN's own answer: squared distances (M, k) float32 and indices (M, k) int32."""
-        idx, d2 = self._index.knnSearch(q32, int(k), params=dict(checks=_FLANN_CHECKS_UNLIMITED, eps=0.0))
+    def _search_sq(self, q32: np.ndarray, k: int, out: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """FLANN's own answer: squared distances (M, k) float32 and indices (M, k) int32, written into ``out``
+        (two such arrays, C-contiguous) where given."""
+        d_out, i_out = out if out is not None else (None, None)
+        idx, d2 = self._index.knnSearch(q32, int(k), i_out, d_out,
+                                        params=dict(checks=_FLANN_CHECKS_UNLIMITED, eps=0.0))
         return d2, idx
 
     def query_self(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -69,25 +90,34 @@ class NeighborIndex:
         d2, idx = self.query_self_sq(k, rows)
         return np.sqrt(d2, dtype=np.float64), idx.astype(np.int64)
 
-    def query_self_sq(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def query_self_sq(self, k: int, rows: np.ndarray | None = None,
+                      out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`query_self` as FLANN computes it, without conversions: squared distances (M, k) float32 (from
         the float32 coordinates, the same value for a pair whichever point asks) and indices (M, k) int32: views
-        of FLANN's (M, k + 1) answer, the caller's to modify."""
+        of FLANN's (M, k + 1) answer, the caller's to modify. ``out``: (M, k + 1) C-contiguous float32 and int32
+        arrays to hold that answer (reusable buffers: no allocation, no page faults on big queries)."""
         if not 1 <= k < self.n:
             raise ValueError(f"k must be in 1..{self.n - 1} (the other points), got {k}")
         if rows is None:
-            rows, q32 = np.arange(self.n), self._data
+            m, q32 = self.n, self._data
         else:
             rows = np.asarray(rows, dtype=np.int64).reshape(-1)
-            q32 = self._data[rows]
-        if len(rows) == 0:
+            m, q32 = len(rows), self._data[rows]
+        if m == 0:
             return np.zeros((0, k), dtype=np.float32), np.zeros((0, k), dtype=np.int32)
-        d2, idx = self._search_sq(q32, k + 1)
-        odd = np.flatnonzero(idx[:, 0] != rows)
+        if out is not None:
+            d_out, i_out = out
+            if (d_out.shape != (m, k + 1) or i_out.shape != (m, k + 1) or d_out.dtype != np.float32
+                    or i_out.dtype != np.int32 or not (d_out.flags.c_contiguous and i_out.flags.c_contiguous)):
+                raise ValueError(f"out must be C-contiguous ({m}, {k + 1}) float32 and int32 arrays")
+        d2, idx = self._search_sq(q32, k + 1, out)
+        first = idx[:, 0]
+        odd = np.flatnonzero(first != (np.arange(self.n, dtype=np.int32) if rows is None else rows))
         if len(odd):
             # Move the point itself (where found) to the end of its row and shift the row right by one, so that
             # columns 1..k hold the neighbours in every row.
-            order = np.argsort(idx[odd] == rows[odd, None], axis=1, kind="stable")
+            me = odd if rows is None else rows[odd]
+            order = np.argsort(idx[odd] == me[:, None], axis=1, kind="stable")
             d2[odd, 1:] = np.take_along_axis(d2[odd], order, axis=1)[:, :k]
             idx[odd, 1:] = np.take_along_axis(idx[odd], order, axis=1)[:, :k]
         return d2[:, 1:], idx[:, 1:]

@@ -21,6 +21,7 @@ Normalisations, in order (every one documented, none hidden):
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -160,23 +161,121 @@ def _voxel_centroids(units: np.ndarray, span: np.ndarray, weights: np.ndarray | 
     return out
 
 
-def _spatial_order(cols: np.ndarray, cell_m: float = 1.0) -> np.ndarray:
-    """A permutation that puts points given as coordinate columns (3, N) in x-major order of ``cell_m`` cells:
-    nearby points end up near each other in memory, which makes the kNN queries and the gathers cache-friendly
-    (several per cent of the refine on a 20k-point cloud)."""
-    q = [((c - c.min()) * (1.0 / cell_m)).astype(np.int64) for c in cols]
-    span = [int(c.max()) + 1 for c in q]
-    key = q[0]
-    key *= span[1]
-    key += q[1]
-    key *= span[2]
-    key += q[2]
+class _Workspace:
+    """Scratch memory that outlives a :func:`refine` call, one per thread (:func:`_workspace`).
+
+    A refine of a 20k-point cloud goes through about 30 MB of temporaries. Allocated afresh on every call, glibc
+    serves the big ones by ``mmap`` or hands them back to the system when the top of its heap is freed, and the
+    kernel zero-fills every page again on its first touch: thousands of page faults per call (7-13 ms at 20k
+    points). Kept here and overwritten instead, they cost nothing after the first call, and no process-wide
+    allocator setting is touched.
+
+    ``array(name, shape, dtype)`` is a view of the byte buffer ``name`` (grown, with 25 % headroom, when too
+    small); its contents are whatever the last user left. Temporaries whose lifetimes do not overlap share a name
+    (whatever their dtypes), which keeps the memory touched per call, and so the cache misses, down. A buffer that
+    would take the workspace beyond ``max_bytes`` is not kept (allocated afresh each time), so one huge cloud
+    does not pin its memory.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self._buffers: dict[str, np.ndarray] = {}
+        self._ranges: dict[str, np.ndarray] = {}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(b.nbytes for b in self._buffers.values()) + sum(r.nbytes for r in self._ranges.values())
+
+    def array(self, name: str, shape, dtype) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(s) for s in shape)
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        buf = self._buffers.get(name)
+        if buf is None or len(buf) < nbytes:
+            grown = nbytes + nbytes // 4 + 4096
+            if self.nbytes - (len(buf) if buf is not None else 0) + grown > self.max_bytes:
+                return np.empty(shape, dtype=dtype)
+            self._buffers[name] = buf = np.empty(grown, dtype=np.uint8)
+        return buf[:nbytes].view(dtype).reshape(shape)
+
+    def arange(self, n: int, dtype=np.intp) -> np.ndarray:
+        """``np.arange(n, dtype=dtype)`` (read-only), from a cached longer range."""
+        dtype = np.dtype(dtype)
+        r = self._ranges.get(dtype.str)
+        if r is None or len(r) < n:
+            r = np.arange(n + n // 4 + 64, dtype=dtype)
+            r.flags.writeable = False
+            if self.nbytes + r.nbytes > self.max_bytes:
+                return r[:n]
+            self._ranges[dtype.str] = r
+        return r[:n]
+
+    def clear(self) -> None:
+        self._buffers.clear()
+        self._ranges.clear()
+
+
+_LEAF_SIZE = 16  # the refine's k-d tree: a little faster to build than NeighborIndex's default, as fast to query
+_WORKSPACE_MAX_BYTES = 160 << 20  # about 1.3 KB per point: clouds up to ~120k points keep all their buffers
+_local = threading.local()
+
+
+def _workspace() -> _Workspace:
+    ws = getattr(_local, "workspace", None)
+    if ws is None:
+        ws = _local.workspace = _Workspace(_WORKSPACE_MAX_BYTES)
+    return ws
+
+
+def release_workspace() -> None:
+    """Free the calling thread's refine scratch memory (:func:`refine` keeps it between calls, sized by the
+    largest cloud refined so far, so that later calls cause no page faults)."""
+    ws = getattr(_local, "workspace", None)
+    if ws is not None:
+        ws.clear()
+
+
+def _take(a: np.ndarray, indices: np.ndarray, out: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """``np.take(a, indices, out=out)`` for indices known to be valid: ``mode="clip"``, because with the default
+    ``"raise"`` numpy gathers into a temporary and copies that into ``out``. intp indices are the fast kind (numpy
+    converts others first)."""
+    return np.take(a, indices, axis=axis, out=out, mode="clip")
+
+
+_MORTON_BITS = 10
+_MORTON_SPREAD = np.zeros(1 << _MORTON_BITS, dtype=np.int64)  # bit b of v moved to bit 3b
+for _b in range(_MORTON_BITS):
+    _MORTON_SPREAD |= ((np.arange(1 << _MORTON_BITS, dtype=np.int64) >> _b) & 1) << (3 * _b)
+del _b
+
+
+def _spatial_order(cols: np.ndarray, ws: _Workspace | None = None) -> np.ndarray:
+    """A permutation (intp) that puts points given as coordinate columns (3, N) in Morton (Z-curve) order on a
+    1024^3 grid over their bounding box: nearby points end up near each other in memory, which makes the kNN
+    queries and the gathers cache-friendly (several per cent of the refine on a 20k-point cloud)."""
+    ws = ws or _Workspace(0)
     n = cols.shape[1]
-    bits = max(int(n - 1).bit_length(), 1)
-    if float(span[0]) * span[1] * span[2] >= 2.0 ** (63 - bits):
-        return np.argsort(key, kind="stable")
+    top = (1 << _MORTON_BITS) - 1
+    lo = cols.min(axis=1)
+    extent = float((cols.max(axis=1) - lo).max())
+    scale = top / extent if extent > 0 else 0.0
+    u = ws.array("order_u", n, np.float64)
+    q = ws.array("order_q", n, np.intp)
+    spread = ws.array("order_spread", n, np.int64)
+    key = ws.array("order_key", n, np.int64)
+    for d in range(3):
+        np.subtract(cols[d], lo[d], out=u)
+        u *= scale
+        np.copyto(q, u, casting="unsafe")  # non-negative: truncation is floor
+        np.minimum(q, top, out=q)  # rounding at the top edge
+        if d == 0:
+            _take(_MORTON_SPREAD, q, key)
+        else:
+            key <<= 1
+            key |= _take(_MORTON_SPREAD, q, spread)
+    bits = max(int(n - 1).bit_length(), 1)  # the 30-bit key above the index: one word while n <= 2^33
     key <<= bits
-    key |= np.arange(n, dtype=np.int64)
+    key |= ws.arange(n, np.int64)
     key.sort()
     key &= (1 << bits) - 1
     return key
@@ -205,11 +304,23 @@ def _nearest_among(index: NeighborIndex, rows: np.ndarray, allowed: np.ndarray,
     return np.sqrt(d2, dtype=np.float64), nbr.astype(np.int64)
 
 
-def _distinct_pairs(d2: np.ndarray, nbr: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, ...]:
+def _rows_with_outliers(nbr: np.ndarray, keep: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """The inliers (``keep``) with an outlier among their neighbours ``nbr`` (N, k), sorted; ``scratch``: an
+    (N, k) bool buffer."""
+    hit = np.flatnonzero(_take(~keep, nbr, scratch)) // nbr.shape[1]
+    return np.unique(hit[np.take(keep, hit)])
+
+
+def _distinct_pairs(d2: np.ndarray, nbr: np.ndarray, keep: np.ndarray, ws: _Workspace | None = None,
+                    slots: tuple[str, str, str] = ("pairs_word", "pairs_bool_a", "pairs_bool_b")
+                    ) -> tuple[np.ndarray, ...]:
     """The (point, neighbour) pairs of the densification with each distinct midpoint once: (i1, j1) the pairs of
-    weight 1, (i2, j2) those of weight 2, as index arrays. ``d2``, ``nbr`` (N, k): every point's squared distances
-    to and indices of its K neighbours, nearest first (the final lists: an inlier's K nearest inliers), as
-    :meth:`NeighborIndex.query_self_sq` gives them; ``keep`` (N,): the inliers, the only rows used.
+    weight 1, (i2, j2) those of weight 2, as intp index arrays. ``d2``, ``nbr`` (N, k): every point's squared
+    distances to and indices of its K neighbours, nearest first (the final lists: an inlier's K nearest inliers),
+    as :meth:`NeighborIndex.query_self_sq` gives them (any integer type; intp is the fastest); ``keep`` (N,): the
+    inliers, the only rows used. ``ws``: where the temporaries and the results live (the results stay valid until
+    the workspace's next use); ``slots``: the names of its buffers for an (N, k) word and two (N, k) bool
+    temporaries.
 
     Point ``i``'s neighbour ``j`` gives the same midpoint as ``j``'s neighbour ``i`` when the pair is mutual; in a
     street cloud about 85 % of the pairs are, so about 40 % of the midpoints are copies. ``i`` is certainly in
@@ -219,25 +330,43 @@ def _distinct_pairs(d2: np.ndarray, nbr: np.ndarray, keep: np.ndarray) -> tuple[
     once, from its smaller index, with weight 2. Any other pair (a tie at a k-th distance) is kept as it comes,
     with weight 1, and its copy, if there is one, too: the weights are always right.
     """
+    ws = ws or _Workspace(0)
+    word, bool_a, bool_b = slots
     n, k = nbr.shape
-    rows = np.arange(n, dtype=nbr.dtype)[:, None]
+    if nbr.dtype != np.intp or not nbr.flags.c_contiguous:
+        nbr = _copy(nbr, ws.array("pairs_nbr", (n, k), np.intp))
+    rows = ws.arange(n)[:, None]
     last_d2, last = np.ascontiguousarray(d2[:, -1]), np.ascontiguousarray(nbr[:, -1])
-    mutual = d2 < np.take(last_d2, nbr)  # i is certainly in j's list
-    mutual |= np.take(last, nbr) == rows
+    reach = _take(last_d2, nbr, ws.array(word, (n, k), last_d2.dtype))  # j's k-th distance
+    mutual = np.less(d2, reach, out=ws.array(bool_a, (n, k), bool))  # i is certainly in j's list
+    flag = np.equal(d2, reach, out=ws.array(bool_b, (n, k), bool))
+    # ... or is j's k-th neighbour itself, then at exactly j's k-th distance (a few entries: test those only)
+    at_last = np.flatnonzero(flag)
+    mutual.reshape(-1)[at_last] = np.take(last, np.take(nbr.reshape(-1), at_last)) == at_last // k
     # ... and j in i's: always, but where i's k-th distance is tied inside i's own list
     tied = np.flatnonzero(d2[:, -2] == last_d2) if k > 1 else np.zeros(0, dtype=np.intp)
     if len(tied):
         sure = d2[tied] < last_d2[tied, None]
         sure[:, -1] = True
         mutual[tied] &= sure
-    inlier = np.broadcast_to(keep[:, None], mutual.shape)
-    single = np.greater(inlier, mutual)  # an inlier's pair, not mutual
-    double = nbr > rows
-    double &= mutual
-    double &= inlier
-    f1, f2 = np.flatnonzero(single), np.flatnonzero(double)
+    inlier = keep[:, None]
+    np.greater(inlier, mutual, out=flag)  # an inlier's pair, not mutual
+    f1 = np.flatnonzero(flag)
+    np.greater(nbr, rows, out=flag)
+    flag &= mutual
+    flag &= inlier
+    f2 = np.flatnonzero(flag)
     flat_nbr = nbr.reshape(-1)
-    return f1 // k, np.take(flat_nbr, f1), f2 // k, np.take(flat_nbr, f2)
+    out = []
+    for name, f in (("1", f1), ("2", f2)):
+        out.append(np.floor_divide(f, k, out=ws.array("pairs_i" + name, len(f), np.intp)))
+        out.append(_take(flat_nbr, f, ws.array("pairs_j" + name, len(f), np.intp)))
+    return tuple(out)
+
+
+def _copy(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    np.copyto(dst, src, casting="unsafe")
+    return dst
 
 
 def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndarray, dict]:
@@ -253,36 +382,46 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     The midpoints are float32 in voxel units from the inliers' minimum corner (a 40 m box at 0.1 m resolves to
     3 um), the centroids float64. The output is in voxel-key order (x, then y, then z), whatever the input order.
     Every pass runs over contiguous coordinate columns (3, N), which numpy does several times faster than over
-    (N, 3) rows.
+    (N, 3) rows, into the calling thread's workspace (:class:`_Workspace`), kept between calls so that big
+    temporaries cause no page faults (:func:`release_workspace` frees it).
     """
     cfg = config or QPCConfig()
     t0 = time.perf_counter()
+    ws = _workspace()
+    # Workspace slots, each reused by temporaries whose lives do not overlap (less memory touched per call):
+    # "A" (3, N) float64: the input columns, then the inliers', then the voxel units; "B" (N, 3) float32: the
+    # k-d tree's coordinates, then the voxel units in float32; "C", "D" FLANN's distances and indices (N, K+1),
+    # later the voxel sort's words and key order; "E", "F" (N, K) words: the neighbours as intp and gathers, later
+    # voxel keys, group numbers and per-voxel sums; "G", "H" (N, K) bool.
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = len(points)
-    cols = np.ascontiguousarray(points.T)
+    cols_in = _copy(points.T, ws.array("A", (3, n), np.float64))
+    cols = ws.array("cols", (3, n), np.float64)  # in Morton order from here on
     if n > 1:
-        cols = np.take(cols, _spatial_order(cols), axis=1)
+        _take(cols_in, _spatial_order(cols_in, ws), cols, axis=1)
+    else:
+        cols[:] = cols_in
     k_out, k_den = cfg.outlier_k, min(cfg.densify_k, max(n - 1, 0))
     k = max(k_out, k_den)
     keep = np.ones(n, dtype=bool)
     d2 = nbr = None
     if n > k + 1:
-        index = NeighborIndex(cols.T)
-        d2, nbr = index.query_self_sq(k)
-        t = np.sqrt(d2[:, :k_out]).sum(axis=1, dtype=np.float64)
+        index = NeighborIndex(cols, leaf_size=_LEAF_SIZE, columns=True, data_out=ws.array("B", (n, 3), np.float32))
+        d2, nbr32 = index.query_self_sq(k, out=(ws.array("C", (n, k + 1), np.float32),
+                                                ws.array("D", (n, k + 1), np.int32)))
+        dist = np.sqrt(d2[:, :k_out], out=ws.array("F", (n, k_out), np.float32))
+        t = np.einsum("ij->i", dist, dtype=np.float64)  # the row sums, in float64 (faster than .sum(axis=1))
         t *= 1.0 / k_out
         keep = t < t.mean() + cfg.outlier_mu * t.std()
         if k_den > 0 and np.count_nonzero(keep) > k_den:
-            d2, nbr = d2[:, :k_den], nbr[:, :k_den]
-            bad = np.flatnonzero(~np.take(keep, nbr)) // k_den
-            dirty = bad[np.take(keep, bad)]
+            d2 = d2[:, :k_den]
+            nbr = _copy(nbr32[:, :k_den], ws.array("E", (n, k_den), np.intp))  # intp: numpy's index type
+            dirty = _rows_with_outliers(nbr, keep, ws.array("G", (n, k_den), bool))
             if len(dirty):
-                dirty = np.unique(dirty)
                 d2[dirty], nbr[dirty] = _nearest_among_sq(index, dirty, keep, k_den)
-        else:
-            d2 = nbr = None
+        del index  # it reads slot B
     elif k_den > 0 and n > 1:
-        d2, nbr = NeighborIndex(cols.T).query_self_sq(k_den)
+        d2, nbr = NeighborIndex(cols, columns=True).query_self_sq(k_den)
     t1 = time.perf_counter()
     kept_rows = np.flatnonzero(keep)
     n_kept = len(kept_rows)
@@ -290,84 +429,117 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
         return np.zeros((0, 3)), _refine_stats(n, 0, 0, 0, 0, (t0, t1, t1, t1))
     # Densify directly in voxel units from the inliers' corner: the midpoints lie between inliers, so the inliers'
     # bounds are the dense cloud's, and the voxel coordinates are plain truncations.
-    kept = np.take(cols, kept_rows, axis=1)
-    lo = kept.min(axis=1)
-    units = cols - lo[:, None]
-    units *= 1.0 / cfg.voxel_m
-    units = units.astype(np.float32)
+    lo = _take(cols, kept_rows, ws.array("A", (3, n_kept), np.float64), axis=1).min(axis=1)
+    units64 = np.subtract(cols, lo[:, None], out=ws.array("A", (3, n), np.float64))
+    units64 *= 1.0 / cfg.voxel_m
+    units = _copy(units64, ws.array("B", (3, n), np.float32))
     i1 = j1 = i2 = j2 = np.zeros(0, dtype=np.intp)
     if nbr is not None:
-        i1, j1, i2, j2 = _distinct_pairs(d2, nbr, keep)
+        i1, j1, i2, j2 = _distinct_pairs(d2, nbr, keep, ws, slots=("F", "G", "H"))
     m1 = n_kept + len(i1)  # the inliers and the midpoints of weight 1, then those of weight 2
     total = m1 + len(i2)
     # A weight-2 midpoint is stored as the sum of its two points (twice the midpoint, exactly: its share of its
     # voxel's sum), which skips its halving.
-    dense = np.empty((3, total), dtype=np.float32)
+    dense = ws.array("dense", (3, total), np.float32)
+    other = ws.array("F", max(len(i1), len(i2)), np.float32)
     for d in range(3):
         c, col = units[d], dense[d]
-        np.take(c, kept_rows, out=col[:n_kept])
-        mids = col[n_kept:m1]
-        np.take(c, i1, out=mids)
-        mids += np.take(c, j1)
+        _take(c, kept_rows, col[:n_kept])
+        mids = _take(c, i1, col[n_kept:m1])
+        mids += _take(c, j1, other[:len(j1)])
         mids *= 0.5
-        sums = col[m1:]
-        np.take(c, i2, out=sums)
-        sums += np.take(c, j2)
+        sums = _take(c, i2, col[m1:])
+        sums += _take(c, j2, other[:len(j2)])
     t2 = time.perf_counter()
+    # One mixed-radix voxel key (x major) per point: the floor of each coordinate (non-negative: truncation),
+    # floor(s / 2) for a weight-2 sum s >= 0 (= floor(floor(s) / 2): the voxel of the midpoint s / 2).
     span = [int(dense[d, :n_kept].max()) + 1 for d in range(3)]  # the inliers' bounds are the cloud's
-    small = float(span[0]) * span[1] * span[2] < 2.0**31
-    cells = []
+    narrow = float(span[0]) * span[1] * span[2] < 2.0**31
+    key = ws.array("E", total, np.int32 if narrow else np.int64)
+    cell = ws.array("F", total, key.dtype)
     for d in range(3):
-        q = dense[d].astype(np.int32 if small else np.int64)  # non-negative: truncation is floor
-        q[m1:] >>= 1  # floor(s / 2) = floor(floor(s) / 2) for s >= 0: the voxel of the midpoint s / 2
-        cells.append(q)
-    key = _voxel_key(cells, span)
-    order, number, starts = _group_by_key(key)
-    m = len(starts)
-    voxel_of = np.empty(total, dtype=np.intp)
+        q = key if d == 0 else cell
+        np.copyto(q, dense[d], casting="unsafe")
+        q[m1:] >>= 1
+        if d:
+            key *= span[d]
+            key += cell
+    order, number = _sort_groups(key, ws, slots=("C", "D", "G", "F"))
+    m = int(number[-1]) + 1
+    voxel_of = ws.array("E", total, np.intp)
     voxel_of[order] = number
-    counts = np.diff(starts, append=total).astype(np.float64)
-    if total > m1:
-        counts += np.bincount(voxel_of[m1:], minlength=m)  # a weight-2 point counts twice
-    scale = cfg.voxel_m / counts
+    # Sums per voxel into kept buffers (:func:`_sum_by`): the weights (1, or 2 for a weight-2 sum), then the
+    # coordinates.
+    weights = ws.array("C", total, np.float64)
+    weights[:m1] = 1.0
+    weights[m1:] = 2.0
+    counts, sums = ws.array("F", (2, m), np.float64)
+    scale = np.divide(cfg.voxel_m, _sum_by(voxel_of, weights, counts), out=counts)
     out = np.empty((m, 3))
     for d in range(3):
-        s = np.bincount(voxel_of, weights=dense[d], minlength=m)
-        s *= scale
-        s += lo[d]
-        out[:, d] = s
+        _sum_by(voxel_of, _copy(dense[d], weights), sums)
+        sums *= scale
+        np.add(sums, lo[d], out=out[:, d])
     t3 = time.perf_counter()
     return out, _refine_stats(n, n_kept, n_kept * (1 + (nbr.shape[1] if nbr is not None else 0)), total, m,
                               (t0, t1, t2, t3))
 
 
-def _group_by_key(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Group points by an integer key (n,) >= 0: the points in key order (n,) (ties in index order), the group
-    number of each point in that order (n,) intp (groups numbered in key order), and the start of each group in
-    that order (V,). ``voxel_of[order] = number`` then gives each point its group, for bincounts over columns as
-    they lie in memory (faster than gathering the columns into key order).
+_FAST_ADD_AT = np.lib.NumpyVersion(np.__version__) >= "1.25.0"  # ufunc.at's fast loops
+
+
+def _sum_by(group: np.ndarray, values: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[g]`` = the sum of the float64 ``values`` of group ``g`` (``group`` intp, 0 <= g < len(out)), written
+    into ``out``: ``np.add.at`` into it, as fast as ``np.bincount`` here, which returns a new array (fresh pages,
+    page faults); ``np.bincount`` before numpy 1.25, where ``np.add.at`` is many times slower."""
+    if _FAST_ADD_AT:
+        out[:] = 0.0
+        np.add.at(out, group, values)
+    else:
+        out[:] = np.bincount(group, weights=values, minlength=len(out))
+    return out
+
+
+def _sort_groups(key: np.ndarray, ws: _Workspace | None = None,
+                 slots: tuple[str, str, str, str] = ("group_packed", "group_order", "group_new", "group_number")
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Group points by an integer key (n,) >= 0: the points in key order (n,) (ties in index order) and the group
+    number of each point in that order (n,) intp (groups numbered in key order). ``voxel_of[order] = number``
+    then gives each point its group, for sums over columns as they lie in memory (faster than gathering the
+    columns into key order). ``key`` is overwritten when it is int64 (it becomes the sort buffer); ``ws``: where
+    the temporaries and the results live, ``slots``: the names of its buffers for the sort words, the order, a
+    bool temporary and the group numbers.
 
     A single integer sort of 64-bit words that hold the key above the point's index (numpy's vectorised sort:
     several times faster than ``np.unique(..., return_inverse=True)`` or a stable argsort).
     """
+    ws = ws or _Workspace(0)
+    packed_slot, order_slot, new_slot, number_slot = slots
     n = len(key)
     bits = max(int(n - 1).bit_length(), 1)
     if bits <= 31 and int(key.max()) < 2 ** (63 - bits):
-        packed = key.astype(np.int64)
+        packed = key if key.dtype == np.int64 else _copy(key, ws.array(packed_slot, n, np.int64))
         packed <<= bits
-        packed |= np.arange(n, dtype=np.int64)
+        packed |= ws.arange(n, np.int64)
         packed.sort()
-        order = packed & ((1 << bits) - 1)
+        order = np.bitwise_and(packed, (1 << bits) - 1, out=ws.array(order_slot, n, np.int64))
         packed >>= bits
         skey = packed
     else:  # a huge extent: key and index do not fit one word
         order = np.argsort(key, kind="stable")
         skey = key[order]
-    first = np.empty(n, dtype=bool)
+    new = ws.array(new_slot, n, bool)  # a group starts here, but the first one (numbered 0)
+    new[0] = False
+    np.not_equal(skey[1:], skey[:-1], out=new[1:])
+    return order, np.cumsum(new, dtype=np.intp, out=ws.array(number_slot, n, np.intp))
+
+
+def _group_by_key(key: np.ndarray, ws: _Workspace | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_sort_groups` and the start of each group in key order (V,)."""
+    order, number = _sort_groups(key, ws)
+    first = np.empty(len(number), dtype=bool)
     first[0] = True
-    np.not_equal(skey[1:], skey[:-1], out=first[1:])
-    number = np.cumsum(first, dtype=np.intp)
-    number -= 1
+    np.not_equal(number[1:], number[:-1], out=first[1:])
     return order, number, np.flatnonzero(first)
 
 
@@ -407,8 +579,9 @@ def window_starts(total_m: float, config: QPCConfig) -> list[float]:
 
 
 def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
-              distance: np.ndarray | None = None) -> QPC | None:
-    """The QPC of the window [start_m, start_m + window_m] of travel; None when it has too few points."""
+              distance: np.ndarray | None = None, refined: bool = True) -> QPC | None:
+    """The QPC of the window [start_m, start_m + window_m] of travel; None when it has too few points.
+    ``refined=False`` stops after the crop (the ablation's "no refine" queries)."""
     cfg = config or QPCConfig()
     dist = travelled_distance(result) if distance is None else distance
     ok = result.valid
@@ -431,10 +604,13 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     if len(local) < cfg.min_points:
         log.debug("window at %.1f m: %d points, too few for a QPC", start_m, len(local))
         return None
-    refined, stats = refine(local, cfg)
-    refined = refined[np.all(np.abs(refined) <= half, axis=1)]
+    if refined:
+        out, stats = refine(local, cfg)
+        out = out[np.all(np.abs(out) <= half, axis=1)]
+    else:
+        out, stats = local, {"refine_ms": 0.0, "refined": False}
     stats.update(start_m=start_m, centre_frame=centre_frame)
-    return QPC(refined, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
+    return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
                stats["refine_ms"], stats)
 
 

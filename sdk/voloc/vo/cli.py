@@ -121,12 +121,15 @@ def _bench_qpc(args) -> int:
     config = QPCConfig()
     rng = np.random.default_rng(0)
     cloud = synthetic_street_cloud(args.points, rng)
-    refine(cloud, config)  # warm-up, untimed: first-call costs (imports, allocator growth)
-    times, cpu, runs = [], [], []
+    refine(cloud, config)  # warm-up, untimed: first-call costs (imports, the refine's workspace growing)
+    times, cpu, runs, faults = [], [], [], []
     for _ in range(max(1, args.repeat)):
+        f0 = _minor_faults()
         c0 = time.thread_time()
         refined, stats = refine(cloud, config)
         cpu.append((time.thread_time() - c0) * 1e3)
+        if f0 is not None:
+            faults.append(_minor_faults() - f0)
         times.append(stats["refine_ms"])
         runs.append(stats)
     stage = {k: float(np.median([r[k] for r in runs])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
@@ -135,9 +138,12 @@ def _bench_qpc(args) -> int:
                             "refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
                             "refine_cpu_ms": float(np.median(cpu)), "refine_cpu_ms_min": float(np.min(cpu)),
                             "stage_ms": stage, "repeat": len(times),
+                            "page_faults_per_call": float(np.median(faults)) if faults else None,
                             "timing": "per call, one thread; refine_ms: wall-clock median of the timed calls, "
                                       "refine_cpu_ms: the calling thread's CPU time (less sensitive to other "
-                                      "jobs on the machine), stage_ms: medians"},
+                                      "jobs on the machine), stage_ms: medians, page_faults_per_call: "
+                                      "the process's minor page faults during a call, median (the returned "
+                                      "cloud's own pages are most of them)"},
               "config": config.to_dict(), "target_refine_ms": 50.0, "qpcs": [],
               "machine": {"cpus": os.cpu_count(),
                           "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}}
@@ -168,6 +174,15 @@ def _bench_qpc(args) -> int:
           f"densify {s['stage_ms']['densify_ms']:.1f}, "
           f"voxel {s['stage_ms']['voxel_ms']:.1f} ms); {len(report['qpcs'])} QPCs from the sequence")
     return 0
+
+
+def _minor_faults() -> int | None:
+    """The process's minor page faults so far (None where ``resource`` is missing: not a POSIX system)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
 def _plot_qpc(shown, path) -> None:
