@@ -65,3 +65,54 @@ class CalibrationError(VolocError, ValueError):
 
 class ModelError(VolocError, ValueError):
     """An ONNX model file is missing, unreadable or does not have the inputs the stage expects."""
+
+
+# ---- talking to a map server and caching its maps (voloc.transport, voloc.mapcache, voloc.server)
+
+
+class MapServiceError(VolocError):
+    """Base of the errors of a map-server exchange. ``url``, ``status`` (HTTP status or None when no answer came)
+    and ``detail`` (the server's message) say what happened."""
+
+    def __init__(self, message: str, *, url: str | None = None, status: int | None = None,
+                 detail: str | None = None):
+        super().__init__(message)
+        self.url = url
+        self.status = status
+        self.detail = detail
+
+
+class AuthenticationError(MapServiceError, PermissionError):
+    """The server refused the API key (HTTP 401/403): missing, wrong or revoked."""
+
+
+class MapNotFoundError(MapServiceError, LookupError):
+    """The server (or the local path) has no such map (HTTP 404)."""
+
+
+class RequestRejectedError(MapServiceError, ValueError):
+    """The server rejected the request as malformed or too large (HTTP 400, 413, 422); ``detail`` says why."""
+
+
+class ServerError(MapServiceError, ConnectionError):
+    """The server failed (HTTP 5xx) or kept answering 429 after the retries; ``retry_after`` is the server's
+    last Retry-After in seconds, where it gave one."""
+
+    def __init__(self, message: str, *, retry_after: float | None = None, **kwargs):
+        super().__init__(message, **kwargs)
+        self.retry_after = retry_after
+
+
+class OfflineError(MapServiceError, ConnectionError):
+    """The server could not be reached (connection refused, timeout, DNS) after the retries and nothing usable is
+    in the cache."""
+
+
+class DownloadError(MapServiceError, OSError):
+    """A map download could not be completed into a verified file (SHA-256 mismatch on every try, size beyond the
+    manifest, or a file that is not a valid map); nothing was put into the cache."""
+
+
+class WireFormatError(VolocError, ValueError):
+    """A request or response body of the voloc wire format is malformed: wrong magic, version, length, or values
+    that are not finite. The message names the field."""

@@ -1,0 +1,105 @@
+"""The client transport against a misbehaving loopback server: retries, backoff, Retry-After, typed errors.
+
+Sleeps are recorded instead of slept, so the tests check the waits the client chose without taking them.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import json
+import time
+
+import numpy as np
+import pytest
+
+from loopback import FaultyMapServer, dead_url, make_map
+from voloc.errors import AuthenticationError, MapNotFoundError, OfflineError, RequestRejectedError, ServerError
+from voloc.transport import Transport
+
+
+@pytest.fixture()
+def server(tmp_path):
+    path, _, _ = make_map(tmp_path / "m.vlmap", 10, map_id="t")
+    with FaultyMapServer(path) as s:
+        yield s
+
+
+def _error(status, detail="boom", code=None, headers=None):
+    return (status, headers or {}, json.dumps({"detail": detail, "error": code}).encode())
+
+
+def test_429_waits_what_retry_after_says(server):
+    server.canned = [_error(429, "slow down", headers={"Retry-After": "2"}),
+                     _error(429, "slow down", headers={"Retry-After": "0.5"})]
+    sleeps = []
+    with Transport(server.url, sleep=sleeps.append) as t:
+        answer = t.localize_descriptor("t", np.ones(256))
+    assert answer["map_id"] == "t" and sleeps == [2.0, 0.5]
+    assert len([r for r in server.requests if r[1] == "/v1/localize"]) == 3
+
+
+def test_retry_after_as_an_http_date(server):
+    when = email.utils.formatdate(time.time() + 3, usegmt=True)
+    server.canned = [_error(429, headers={"Retry-After": when})]
+    sleeps = []
+    with Transport(server.url, sleep=sleeps.append) as t:
+        t.manifest("t")
+    assert len(sleeps) == 1 and 0.5 < sleeps[0] <= 3.0
+
+
+def test_retry_after_beyond_the_limit_raises_at_once(server):
+    server.canned = [_error(429, "quota", headers={"Retry-After": "3600"})]
+    sleeps = []
+    with Transport(server.url, sleep=sleeps.append, max_retry_after=30) as t, pytest.raises(ServerError) as info:
+        t.manifest("t")
+    assert info.value.status == 429 and info.value.retry_after == 3600 and sleeps == []
+    assert isinstance(info.value, ConnectionError)
+
+
+def test_5xx_is_retried_with_growing_backoff_then_succeeds(server):
+    server.canned = [_error(500), _error(502), _error(503)]
+    sleeps = []
+    with Transport(server.url, retries=3, backoff=0.1, sleep=sleeps.append) as t:
+        assert t.manifest("t")["id"] == "t"
+    assert len(sleeps) == 3
+    assert 0.05 <= sleeps[0] <= 0.1 and 0.1 <= sleeps[1] <= 0.2 and 0.2 <= sleeps[2] <= 0.4
+
+
+def test_5xx_beyond_the_retries_is_a_server_error(server):
+    server.canned = [_error(503, "down for maintenance")] * 3
+    sleeps = []
+    with Transport(server.url, retries=2, sleep=sleeps.append) as t, pytest.raises(ServerError) as info:
+        t.maps()
+    assert info.value.status == 503 and "down for maintenance" in str(info.value) and len(sleeps) == 2
+
+
+def test_client_errors_are_typed_and_not_retried(server):
+    sleeps = []
+    with Transport(server.url, sleep=sleeps.append) as t:
+        server.canned = [_error(401, "bad key", "unauthorized")]
+        with pytest.raises(AuthenticationError, match="bad key"):
+            t.maps()
+        with pytest.raises(MapNotFoundError):
+            t.manifest("elsewhere")
+        server.canned = [_error(422, "descriptor has 3 values", "invalid_request")]
+        with pytest.raises(RequestRejectedError, match="3 values") as info:
+            t.localize_descriptor("t", np.ones(3))
+        assert info.value.status == 422 and info.value.detail == "descriptor has 3 values"
+    assert sleeps == []
+
+
+def test_unreachable_server_is_offline_after_the_retries():
+    sleeps = []
+    with Transport(dead_url(), retries=2, timeout=(0.5, 0.5), sleep=sleeps.append) as t:
+        with pytest.raises(OfflineError, match="could not be reached after 3 attempt") as info:
+            t.health()
+    assert isinstance(info.value, ConnectionError) and len(sleeps) == 2
+
+
+def test_api_key_and_body_are_sent(server):
+    with Transport(server.url, api_key="abc") as t:
+        answer = t.localize_descriptor("t", np.ones(256), top_k=3, prior=((1, 2, 3), 10))
+    method, path, headers = server.requests[-1]
+    assert headers["x-api-key"] == "abc" and headers["content-type"] == "application/vnd.voloc.descriptor"
+    assert int(headers["content-length"]) == answer["bytes_sent"] == 284
+    assert answer["bytes_received"] > 0
