@@ -22,6 +22,9 @@ COMMAND_MODULES = [
     "voloc.mapcli",
     "voloc.vo.cli",
     "voloc.gpccli",
+    "voloc.servercli",
+    "voloc.recallcli",
+    "voloc.bandwidthbench",
 ]
 
 

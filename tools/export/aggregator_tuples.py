@@ -34,14 +34,20 @@ def _relu(x):
     return (x + abs(x)) * 0.5
 
 
-def quadruplet_loss(a, p, n, s, alpha: float = ALPHA, beta: float = BETA):
-    """Lazy quadruplet loss of one tuple, Euclidean distances: anchor a (D,), positives p (P, D), negatives
-    n (M, D), the extra negative s (D,):
+def quadruplet_loss(a, p, n, s, alpha: float = ALPHA, beta: float = BETA, lazy: bool = True):
+    """Quadruplet loss of one tuple, Euclidean distances: anchor a (D,), positives p (P, D), negatives
+    n (M, D), the extra negative s (D,). Lazy (the paper's):
 
         max(d(a, p_h) - d(a, n_h) + alpha, 0) + max(d(a, p_h) - min_j d(s, n_j) + beta, 0)
 
-    p_h is the positive farthest from the anchor, n_h the negative closest to it."""
-    d_ap = _norm_rows(p - a).max()
-    d_an = _norm_rows(n - a).min()
-    d_sn = _norm_rows(n - s).min()
-    return _relu(d_ap - d_an + alpha) + _relu(d_ap - d_sn + beta)
+    p_h is the positive farthest from the anchor, n_h the negative closest to it. ``lazy=False`` averages the
+    hinge over every (positive, negative) pair instead: the training warm-up, because from a random init (where
+    the features cannot tell positives from negatives yet) the max-positive / min-negative gap is positive in
+    expectation and the lazy loss is minimised by collapsing every descriptor onto one point."""
+    d_ap = _norm_rows(p - a)
+    d_an = _norm_rows(n - a)
+    d_sn = _norm_rows(n - s)
+    if lazy:
+        return _relu(d_ap.max() - d_an.min() + alpha) + _relu(d_ap.max() - d_sn.min() + beta)
+    return (_relu(d_ap[:, None] - d_an[None, :] + alpha).mean()
+            + _relu(d_ap[:, None] - d_sn[None, :] + beta).mean())

@@ -18,8 +18,10 @@ again with gradients, and the loss takes the hardest positive and negative among
 
     L = max(d(a, p_h) - d(a, n_h) + alpha, 0) + max(d(a, p_h) - min_j d(s, n_j) + beta, 0),  alpha 0.5, beta 0.2
 
-with Euclidean distances between unit descriptors. In pre-training a sub-map has few other sub-maps within
-20 m (they are 20 m apart), so its second positive may be itself under another yaw. Augmentation: one of the
+with Euclidean distances between unit descriptors. From a random init the first ``--warmup-mean`` steps average
+the hinge over all (positive, negative) pairs instead (see ``aggregator_tuples.quadruplet_loss``: the lazy
+loss alone collapses an untrained model). In pre-training the two positives are the anchor itself under another
+yaw and a neighbouring sub-map (< 20 m; they are ~20 m apart, so some have none: then the anchor twice). Augmentation: one of the
 cached yaw variants at random, a random subset of ``--max-points`` points, and a scale jitter of +-5% on query
 clouds (the VO's metric scale error). Checkpoints every 50 steps (``last.pt``); a run resumes where it stopped.
 """
@@ -110,9 +112,12 @@ def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
                         exclude=a if target is anchor_pool else None)
     if len(pos) == 0 and target is not anchor_pool:
         return None
-    positives = list(rng.choice(pos, min(N_POS, len(pos)), replace=False)) if len(pos) else []
+    if target is anchor_pool:  # pre-training: the anchor itself under another yaw, and a neighbour < 20 m
+        positives = [-1] + list(rng.choice(pos, min(N_POS - 1, len(pos)), replace=False))
+    else:
+        positives = list(rng.choice(pos, min(N_POS, len(pos)), replace=False))
     while len(positives) < N_POS:
-        positives.append(-1)  # the anchor itself under another yaw variant (pre-training only)
+        positives.append(-1)
     bank_d = np.linalg.norm(target.bank[neg] - anchor_pool.bank[a], axis=1)
     hard = neg[np.argsort(bank_d)[:N_HARD]]
     rest = np.setdiff1d(neg, hard)
@@ -129,7 +134,8 @@ def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
     return {"anchor": a, "positives": positives, "fresh": fresh.tolist(), "second": int(rng.choice(others))}
 
 
-def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_points: int) -> torch.Tensor:
+def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_points: int,
+               lazy: bool = True) -> torch.Tensor:
     """One batch: every cloud the tuples need, embedded once, then the loss per (tuple, target pool)."""
     clouds, slots = [], []
     for tup in tuples:
@@ -156,7 +162,8 @@ def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_p
     for ai, per_target in slots:
         for idx in per_target:
             if idx is not None:
-                losses.append(quadruplet_loss(emb[ai], emb[idx["positives"]], emb[idx["fresh"]], emb[idx["second"]]))
+                losses.append(quadruplet_loss(emb[ai], emb[idx["positives"]], emb[idx["fresh"]], emb[idx["second"]],
+                                              lazy=lazy))
     return torch.stack(losses).mean()
 
 
@@ -200,6 +207,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=None, help="default 1e-3 pre-training, 2e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
     ap.add_argument("--bank-every", type=int, default=100)
+    ap.add_argument("--warmup-mean", type=int, default=None, help="steps of the non-lazy (mean) loss before the "
+                    "lazy one (default: 150 from scratch, 0 from a checkpoint)")
     ap.add_argument("--monitor-every", type=int, default=0, help="print the 07/10 recall every N steps (0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
@@ -219,7 +228,9 @@ def main(argv=None) -> int:
     model = Aggregator()
     head_params = list(model.head.parameters())
     base_params = [p for n, p in model.named_parameters() if not n.startswith("head.")]
-    lr = args.lr or (1e-3 if args.stage == "pretrain" else 2e-4)
+    lr = args.lr or (3e-4 if args.stage == "pretrain" else 1e-4)
+    if args.warmup_mean is None:
+        args.warmup_mean = 150 if (args.stage == "pretrain" or args.init in (None, "none")) else 0
     head_lr = lr * (10.0 if args.stage == "finetune" else 1.0)
     opt = torch.optim.AdamW([{"params": base_params, "lr": lr}, {"params": head_params, "lr": head_lr}],
                             weight_decay=1e-4)
@@ -259,7 +270,7 @@ def main(argv=None) -> int:
             tup = [build_tuple(anchors, a, t, rng) for t in targets]
             if tup[0] is not None:
                 tuples.append(tup)
-        loss = tuple_loss(model, tuples, anchors, targets, rng, args.max_points)
+        loss = tuple_loss(model, tuples, anchors, targets, rng, args.max_points, lazy=step >= args.warmup_mean)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -1,0 +1,269 @@
+"""``VOLocClient``: what an app touches. Frames in, a place in the map out.
+
+    client = VOLocClient("http://maps.example.com/v1/maps/07")           # online, descriptor mode
+    result = client.localize("path/to/kitti/sequences/07")               # frames: folder, video, list, KITTI
+    result.status, result.segment_id, result.position, result.top_k
+
+On the device, per window of ~40 m of travel: our visual odometry -> the query cloud (crop, refine) -> the GPC
+encoder -> the aggregator -> a 256-d descriptor. What leaves the device depends on ``mode``:
+
+- ``"descriptor"`` (default): the descriptor, int8 (268 bytes as sent; f16/f32 on request);
+- ``"qpc"``: the compressed query cloud (the server aggregates it);
+- ``"offline"``: nothing; ``map_url`` is a local ``.vlmap`` or a map URL whose file is downloaded once into the
+  cache (``voloc.mapcache``) and searched on the device. The descriptor is rounded exactly as it would be sent, so
+  offline and online answers agree.
+
+A streaming session (``client.session()``; ``session.add(frame)``) gives a result each time a window completes.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CalibrationError, FrameError
+
+log = logging.getLogger("voloc.client")
+
+MODES = ("descriptor", "qpc", "offline")
+
+
+class LocalizationStatus(str, enum.Enum):
+    OK = "ok"                  # a query window was matched against the map
+    NO_QUERY = "no_query"      # no complete window of travel yet (too short, static camera, tracking lost)
+
+
+@dataclass(frozen=True)
+class Match:
+    segment_id: int
+    position: tuple[float, float, float]   # the sub-map's box centre, map frame
+    score: float                           # cosine similarity of the descriptors
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Match":
+        return cls(int(d["segment_id"]), tuple(float(v) for v in d["position"]), float(d["score"]))
+
+
+@dataclass
+class LocalizationResult:
+    status: LocalizationStatus
+    reason: str = ""
+    segment_id: int | None = None
+    position: tuple[float, float, float] | None = None
+    score: float | None = None
+    top_k: list[Match] = field(default_factory=list)
+    map_id: str | None = None
+    map_version: str | None = None
+    bytes_sent: int = 0
+    bytes_received: int = 0
+    timings: dict[str, float] = field(default_factory=dict)   # milliseconds per stage
+    frames: tuple[int, int] | None = None                     # first and last frame of the query window
+    query_points: int = 0                                     # compressed points of the query cloud
+
+    @property
+    def ok(self) -> bool:
+        return self.status is LocalizationStatus.OK
+
+
+@dataclass
+class ClientConfig:
+    top_k: int = 5
+    descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
+    camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
+    vo_preset: str = "kitti"
+    threads: int = 1                      # onnxruntime threads of the GPC encoder and the aggregator
+    timeout: tuple[float, float] = (3.05, 30.0)
+    retries: int = 3
+    cache_dir: str | None = None          # map cache (default $VOLOC_CACHE or ~/.cache/voloc)
+    encoder_path: str | None = None       # default: the shipped int8 models
+    aggregator_path: str | None = None
+
+
+def _camera_matrix(camera) -> np.ndarray | None:
+    if camera is None:
+        return None
+    if isinstance(camera, (str, Path)):
+        from .kitti import read_calib
+
+        return read_calib(camera).K
+    if hasattr(camera, "K"):
+        return np.asarray(camera.K, dtype=np.float64)
+    K = np.asarray(camera, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CalibrationError(f"camera must be a 3x3 intrinsic matrix (fx, fy > 0), a Calib or a calib.txt path; "
+                               f"got shape {K.shape}")
+    return K
+
+
+class VOLocClient:
+    def __init__(self, map_url, *, mode: str = "descriptor", api_key: str | None = None, camera=None,
+                 config: ClientConfig | None = None, map_id: str | None = None):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.mode = mode
+        self.config = config or ClientConfig()
+        self.camera = _camera_matrix(camera)
+        self.map_url = str(map_url)
+        self._encoder = None
+        self._index = self._transport = None
+        self.map_id, self.map_version = map_id, None
+        if mode == "offline":
+            self._open_offline(api_key)
+        else:
+            from .mapcache import parse_map_url
+            from .transport import Transport
+
+            base, url_map_id = parse_map_url(self.map_url)
+            self.map_id = map_id or url_map_id
+            self._transport = Transport(base, api_key, timeout=self.config.timeout, retries=self.config.retries)
+
+    def _open_offline(self, api_key) -> None:
+        from .index import DescriptorIndex
+        from .mapcache import MapCache
+        from .mapfile import MapFile
+
+        cache = MapCache(self.config.cache_dir, api_key=api_key, timeout=self.config.timeout,
+                         retries=self.config.retries)
+        self.map_path = cache.fetch(self.map_url, map_id=self.map_id)
+        with MapFile.open(self.map_path) as m:
+            if m.descriptors.shape[1] == 0:
+                from .errors import MapFormatError
+
+                raise MapFormatError(f"{self.map_path}: the map has no descriptors (build it with the aggregator)")
+            self._index = DescriptorIndex.from_map(m)
+            self.map_id = m.map_id
+        from .gpc import file_sha256
+
+        self.map_version = file_sha256(self.map_path)[:16]  # the server's version string of the same file
+
+    @property
+    def encoder(self):
+        """The on-device GPC encoder + aggregator (loaded on first use)."""
+        if self._encoder is None:
+            from .aggregate import PlaceEncoder
+
+            self._encoder = PlaceEncoder(self.config.encoder_path, self.config.aggregator_path, self.config.threads)
+        return self._encoder
+
+    def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+
+    def __enter__(self) -> "VOLocClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- the public calls
+
+    def session(self, camera=None) -> "LocalizationSession":
+        K = _camera_matrix(camera) if camera is not None else self.camera
+        if K is None:
+            raise CalibrationError("no camera intrinsics: pass camera=K (3x3) or a calib.txt, or give a KITTI "
+                                   "sequence folder, whose calib.txt is read")
+        return LocalizationSession(self, K)
+
+    def localize_all(self, frames, camera=None) -> list[LocalizationResult]:
+        """One result per completed window of the drive (the last, partial window included if half full)."""
+        from .frames import open_frames
+
+        source, K, _ = open_frames(frames)
+        session = self.session(camera if camera is not None else (K if self.camera is None else self.camera))
+        results = [r for frame in source if (r := session.add(frame)) is not None]
+        if (last := session.flush()) is not None:
+            results.append(last)
+        return results
+
+    def localize(self, frames, camera=None) -> LocalizationResult:
+        """Where the drive ends up: the result of its last complete window (NO_QUERY if it made none)."""
+        results = self.localize_all(frames, camera)
+        matched = [r for r in results if r.ok]
+        if matched:
+            return matched[-1]
+        return LocalizationResult(LocalizationStatus.NO_QUERY, reason="the frames made no complete query window "
+                                  "(drive at least ~40 m with a moving camera)", map_id=self.map_id)
+
+    # ---- one query cloud -> a result
+
+    def query(self, qpc) -> LocalizationResult:
+        t0 = time.perf_counter()
+        compressed = self.encoder.compress(qpc.points)
+        t1 = time.perf_counter()
+        timings = {"refine": float(qpc.refine_ms), "gpc": 1e3 * (t1 - t0)}
+        if self.mode == "qpc":
+            answer = self._transport.localize_qpc(self.map_id, compressed, self.config.top_k)
+            timings["request"] = 1e3 * (time.perf_counter() - t1)
+            return self._result(answer, qpc, compressed, timings)
+        descriptor = self.encoder.aggregator.describe(compressed[:, :3], compressed[:, 3:])
+        t2 = time.perf_counter()
+        timings["aggregate"] = 1e3 * (t2 - t1)
+        if self.mode == "descriptor":
+            answer = self._transport.localize_descriptor(self.map_id, descriptor, self.config.top_k,
+                                                         dtype=self.config.descriptor_dtype)
+            timings["request"] = 1e3 * (time.perf_counter() - t2)
+            return self._result(answer, qpc, compressed, timings)
+        from .wire import as_sent
+
+        hits = self._index.search(as_sent(descriptor, self.config.descriptor_dtype), self.config.top_k)
+        timings["search"] = 1e3 * (time.perf_counter() - t2)
+        answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": [h.to_dict() for h in hits]}
+        return self._result(answer, qpc, compressed, timings)
+
+    def _result(self, answer: dict, qpc, compressed, timings) -> LocalizationResult:
+        top = [Match.from_dict(d) for d in answer.get("top_k", [])]
+        best = top[0] if top else None
+        return LocalizationResult(
+            LocalizationStatus.OK, segment_id=best.segment_id if best else None,
+            position=best.position if best else None, score=best.score if best else None, top_k=top,
+            map_id=answer.get("map_id", self.map_id), map_version=answer.get("map_version", self.map_version),
+            bytes_sent=int(answer.get("bytes_sent", 0)), bytes_received=int(answer.get("bytes_received", 0)),
+            timings=timings, frames=tuple(qpc.frames), query_points=len(compressed))
+
+
+class LocalizationSession:
+    """Frames one at a time; ``add`` returns a result whenever a window of travel completes, else None."""
+
+    def __init__(self, client: VOLocClient, K: np.ndarray):
+        from .qpc import QPCStream
+        from .vo import VisualOdometry, config_from_preset
+
+        self.client = client
+        vo = VisualOdometry(K, config_from_preset(client.config.vo_preset,
+                                                  camera_height_m=client.config.camera_height_m))
+        self._stream = QPCStream(vo)
+        self._vo_ms = 0.0
+        self._frames = 0
+        self._shape = None
+
+    def add(self, frame: np.ndarray) -> LocalizationResult | None:
+        from .frames import _grey
+
+        image = _grey(frame, self._frames)
+        if self._shape is None:
+            self._shape = image.shape
+        elif image.shape != self._shape:
+            raise FrameError(f"frame {self._frames}: size {image.shape[::-1]} differs from the first frame's "
+                             f"{self._shape[::-1]}", self._frames)
+        self._frames += 1
+        t0 = time.perf_counter()
+        qpc = self._stream.add(image)
+        self._vo_ms += 1e3 * (time.perf_counter() - t0)
+        return self._emit(qpc)
+
+    def flush(self) -> LocalizationResult | None:
+        """At the end of a drive: the last, partial window if it is at least half full."""
+        return self._emit(self._stream.flush())
+
+    def _emit(self, qpc) -> LocalizationResult | None:
+        if qpc is None:
+            return None
+        result = self.client.query(qpc)
+        result.timings = {"vo": self._vo_ms - qpc.refine_ms, **result.timings}
+        self._vo_ms = 0.0
+        return result

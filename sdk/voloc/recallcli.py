@@ -1,0 +1,251 @@
+"""``voloc eval-recall`` (the place-recognition benchmark) and ``voloc bench query`` (per-query cost).
+
+eval-recall: the database is the map file's sub-maps and descriptors; the queries are the QPCs our VO makes from
+the camera images of a sequence (40 m windows every 20 m), each refined, compressed by the int8 GPC encoder and
+aggregated by the int8 aggregator on one thread, against the map's fp32 descriptors. The truth of a query is the
+window's centre-frame camera from the sequence's pose file, raised 4 m (the QPC box convention), in the map
+frame. Baselines in the same run, on the same database: the fp32 aggregator on the same compressed queries; the
+LiDAR of each query window (``--lidar SEQ_DIR``, a LiDAR recording of the same drive), compressed and aggregated
+(the Retriever setting); and Scan Context on that LiDAR query against the uncompressed sub-maps (``--submaps
+DIR``, as written by ``tools/export/make_submaps.py``, else cut from ``--lidar``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval-recall", help="Recall@K of a sequence's image queries against a map")
+    p.add_argument("--map", required=True, metavar="MAP.vlmap", help="map with descriptors (voloc build-map)")
+    p.add_argument("--queries", required=True, metavar="SEQ_DIR", help="camera sequence (image_0/, calib.txt)")
+    p.add_argument("--poses", help="pose file of the query drive (default: SEQ_DIR/../../poses/XX.txt)")
+    p.add_argument("--json", required=True, metavar="OUT")
+    p.add_argument("--plot", metavar="PNG", help="Recall@K curves (K = 1..25) of the method and the baselines")
+    p.add_argument("--lidar", metavar="SEQ_DIR", help="LiDAR of the same drive (velodyne/) for the baselines")
+    p.add_argument("--submaps", metavar="DIR", help="uncompressed sub-maps (*.npz) for Scan Context")
+    p.add_argument("--vo-cache", metavar="FILE.npz", help="reuse (or write) the VO run of the query sequence")
+    p.add_argument("--unrefined", action="store_true", help="skip the QPC refinement (ablation)")
+    p.add_argument("--aggregator", help="int8 aggregator (default: models/aggregator.int8.onnx)")
+    p.add_argument("--aggregator-fp32", help="fp32 aggregator (default: models/aggregator.onnx)")
+    p.set_defaults(func=_eval_recall)
+
+    from .benchcli import bench_subparsers
+
+    q = bench_subparsers(subparsers).add_parser("query", help="refine + GPC + aggregate time per query cloud")
+    q.add_argument("--json", required=True, metavar="OUT")
+    q.add_argument("--png", metavar="PNG", help="plot (default: OUT with .png)")
+    q.add_argument("--seq", metavar="SEQ_DIR", help="camera sequence whose QPCs are timed (default: a synthetic "
+                   "street cloud of --points points)")
+    q.add_argument("--vo-cache", metavar="FILE.npz")
+    q.add_argument("--points", type=int, default=20000)
+    q.add_argument("--repeat", type=int, default=5, help="timed passes over the clouds")
+    q.set_defaults(func=_bench_query)
+
+
+# ----------------------------------------------------------------------------------------------------- queries
+
+
+def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
+    """The QPCs of a camera sequence and their true box centres in the map frame."""
+    import cv2
+
+    from .kitti import load_sequence
+    from .qpc import QPCConfig, build_qpc, travelled_distance, window_starts
+    from .vo import VisualOdometry, config_from_preset
+    from .vo.io import load_result, save_result
+
+    seq = load_sequence(seq_dir, poses=poses)
+    if seq.poses is None:
+        from .errors import DatasetError
+
+        raise DatasetError("the query sequence needs a pose file for the ground truth (--poses)", seq_dir)
+    if vo_cache and Path(vo_cache).is_file():
+        result = load_result(vo_cache)
+    else:
+        cv2.setNumThreads(1)
+        vo = VisualOdometry(seq.calib.K, config_from_preset("kitti"))
+        for i in range(len(seq)):
+            vo.track(seq.image(i))
+        result = vo.result()
+        if vo_cache:
+            save_result(vo_cache, result)
+    config = QPCConfig()
+    dist = travelled_distance(result)
+    qpcs = [q for s in window_starts(float(dist[-1]), config)
+            if (q := build_qpc(result, s, config, dist, refined=refined)) is not None]
+    tr = seq.calib.Tr if seq.calib.Tr is not None else np.eye(4)
+    map_from_cam = np.linalg.inv(tr) @ seq.poses
+    truth = np.array([map_from_cam[q.centre_frame, :3, 3] + [0.0, 0.0, config.box_centre_above_camera_m]
+                      for q in qpcs]).reshape(-1, 3)
+    return seq, result, qpcs, truth
+
+
+def lidar_queries(lidar_dir, qpcs, truth) -> list[np.ndarray]:
+    """The LiDAR of every query window, around the true centre, in the vehicle's heading (a LiDAR query)."""
+    from .kitti import load_sequence
+    from .mapbuild import window_cloud
+
+    seq = load_sequence(lidar_dir)
+    m = seq.map_from_velo
+    out = []
+    for q, centre in zip(qpcs, truth):
+        cloud = window_cloud(seq.scan, m, range(q.frames[0], q.frames[1] + 1), centre)
+        yaw = np.arctan2(m[q.centre_frame, 1, 0], m[q.centre_frame, 0, 0])
+        c, s = np.cos(-yaw), np.sin(-yaw)
+        out.append((cloud @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32).T).astype(np.float32))
+    return out
+
+
+def _eval_recall(args) -> int:
+    from .aggregate import Aggregator, PlaceEncoder, default_aggregator_path
+    from .errors import MapFormatError
+    from .mapfile import MapFile
+    from .recall import nearest, plot_recall_curves, recall_at_k
+
+    with MapFile.open(args.map) as m:
+        db_desc = m.descriptors
+        db_pos = np.array([s.center for s in m.segments], np.float64)
+    if db_desc.shape[1] == 0:
+        raise MapFormatError(f"{args.map}: the map has no descriptors; build it with `voloc build-map` and the "
+                             "shipped aggregator")
+    encoder = PlaceEncoder(aggregator_path=args.aggregator)
+    fp32 = Aggregator(args.aggregator_fp32 or default_aggregator_path(int8=False))
+    t0 = time.perf_counter()
+    seq, result, qpcs, truth = query_windows(args.queries, args.poses, args.vo_cache, refined=not args.unrefined)
+    vo_s = time.perf_counter() - t0
+    if not qpcs:
+        print(f"voloc: error: the VO made no query clouds from {args.queries}", file=sys.stderr)
+        return 1
+    q_int8, q_fp32, times = [], [], []
+    for q in qpcs:
+        t = time.perf_counter()
+        compressed, d = encoder.encode(q.points)
+        times.append(1e3 * (time.perf_counter() - t) + q.refine_ms)
+        q_int8.append(d)
+        q_fp32.append(fp32.describe(compressed[:, :3], compressed[:, 3:]))
+    main = recall_at_k(db_pos, db_desc, truth, np.array(q_int8))
+    fp = recall_at_k(db_pos, db_desc, truth, np.array(q_fp32))
+    curves = {"ours (image query, int8)": main["curve"], "ours fp32": fp["curve"]}
+    out = {"n_database": main["n_database"], "n_queries": main["n_queries"], "n_skipped": main["n_skipped"],
+           "recall_at_1": main["recall_at_1"], "recall_at_5": main["recall_at_5"],
+           "recall_at_1pct": main["recall_at_1pct"], "lidar_query_recall_at_1": None,
+           "scan_context_recall_at_1": None, "fp32_recall_at_1": fp["recall_at_1"],
+           "query_ms": float(np.median(times))}
+    details = {"map": str(args.map), "queries": str(args.queries), "refined": not args.unrefined,
+               "vo_tracked_fraction": result.tracked_fraction, "vo_seconds": round(vo_s, 1),
+               "one_percent_k": main["one_percent_k"], "query_ms_note": "median per QPC, one thread: refine + "
+               "GPC encode + map-grid snap + int8 aggregate (VO excluded)",
+               "aggregator": encoder.aggregator.path.name, "aggregator_sha256": encoder.aggregator.sha256,
+               "fp32_aggregator": fp32.path.name, "curves": curves, "hit_at_1": main["hit_at_1"],
+               "truth": truth.round(2).tolist()}
+    if args.lidar:
+        from .scancontext import rank
+
+        clouds = lidar_queries(args.lidar, qpcs, truth)
+        lq = np.array([encoder.encode(c)[1] for c in clouds])
+        lr = recall_at_k(db_pos, db_desc, truth, lq)
+        out["lidar_query_recall_at_1"] = lr["recall_at_1"]
+        curves["LiDAR query (GPC + aggregator)"] = lr["curve"]
+        sub_pos, sub_clouds = _uncompressed_submaps(args.submaps, args.lidar)
+        sc = recall_at_k(sub_pos, None, truth, None, ranking=rank(clouds, sub_clouds, 25))
+        out["scan_context_recall_at_1"] = sc["recall_at_1"]
+        curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
+        details["scan_context_database"] = sc["n_database"]
+    out["details"] = details
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    if args.plot:
+        plot_recall_curves(curves, args.plot, title=f"{Path(args.map).stem}: Recall@K, {main['n_queries']} queries")
+    print(f"{main['n_queries']} queries ({main['n_skipped']} skipped) against {main['n_database']} sub-maps: "
+          f"R@1 {out['recall_at_1']:.2f}  R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  "
+          f"fp32 R@1 {out['fp32_recall_at_1']:.2f}  LiDAR R@1 {out['lidar_query_recall_at_1']}  "
+          f"Scan Context R@1 {out['scan_context_recall_at_1']}  query {out['query_ms']:.1f} ms")
+    return 0
+
+
+def _uncompressed_submaps(folder, lidar_dir):
+    from .kitti import load_sequence
+    from .mapbuild import submaps
+    from .storagebench import submap_folder
+
+    items = submap_folder(folder) if folder else submaps(load_sequence(lidar_dir))
+    pos, clouds = [], []
+    for segment, points in items:
+        pos.append(segment.center)
+        clouds.append(points)
+    return np.array(pos, np.float64), clouds
+
+
+# ------------------------------------------------------------------------------------------------------- bench
+
+
+def _bench_query(args) -> int:
+    import cv2
+
+    from .aggregate import PlaceEncoder
+    from .qpc import refine
+
+    cv2.setNumThreads(1)
+    encoder = PlaceEncoder(threads=1)
+    if args.seq:
+        _, _, qpcs, _ = query_windows(args.seq, vo_cache=args.vo_cache, refined=False)
+        clouds = [q.points for q in qpcs]
+    else:
+        from .vo.cli import synthetic_street_cloud
+
+        clouds = [synthetic_street_cloud(args.points, np.random.default_rng(0))]
+    stages = {"refine": [], "gpc": [], "aggregate": [], "total": []}
+    sizes = []
+    for _ in range(args.repeat):
+        for c in clouds:
+            t0 = time.perf_counter()
+            refined, _ = refine(c)
+            refined = refined[np.all(np.abs(refined) <= [20.0, 20.0, 7.5], axis=1)]
+            t1 = time.perf_counter()
+            compressed = encoder.compress(refined)
+            t2 = time.perf_counter()
+            encoder.aggregator.describe(compressed[:, :3], compressed[:, 3:])
+            t3 = time.perf_counter()
+            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+                stages[k].append(1e3 * v)
+            sizes.append((len(c), len(refined), len(compressed)))
+    sizes = np.array(sizes)
+    out = {"clouds": len(clouds), "repeat": args.repeat,
+           "raw_points_median": int(np.median(sizes[:, 0])), "refined_points_median": int(np.median(sizes[:, 1])),
+           "compressed_points_median": int(np.median(sizes[:, 2])),
+           **{f"{k}_ms_median": float(np.median(v)) for k, v in stages.items()},
+           **{f"{k}_ms_p90": float(np.percentile(v, 90)) for k, v in stages.items()},
+           "targets": {"aggregate_ms": 25, "total_ms": 80},
+           "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
+           "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    _plot_stages(stages, args.png or str(Path(args.json).with_suffix(".png")))
+    print(f"per query: refine {out['refine_ms_median']:.1f} ms, GPC {out['gpc_ms_median']:.1f} ms, aggregate "
+          f"{out['aggregate_ms_median']:.1f} ms, total {out['total_ms_median']:.1f} ms (median of "
+          f"{len(stages['total'])}; targets 25 / 80 ms)")
+    return 0
+
+
+def _plot_stages(stages: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    ax.boxplot([stages[k] for k in stages], tick_labels=list(stages))
+    ax.axhline(80, color="tab:red", ls="--", lw=1, label="total target 80 ms")
+    ax.axhline(25, color="tab:orange", ls=":", lw=1, label="aggregate target 25 ms")
+    ax.set_ylabel("ms per query cloud (one thread)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

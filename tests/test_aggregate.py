@@ -1,0 +1,166 @@
+"""The aggregator's contract, its shipped models (golden descriptors), the training rules and the recall metric."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from voloc.aggregate import Aggregator, aggregator_input, default_aggregator_path, snap_to_map_grid
+from voloc.aggregate import reference_cloud as golden_input
+from voloc.errors import ModelError
+from voloc.recall import recall_at_k
+from voloc.scancontext import distances, rank, scan_context
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools" / "export"))
+
+from aggregator_tuples import partners, quadruplet_loss  # noqa: E402
+
+MODELS = ROOT / "models"
+
+
+# ------------------------------------------------------------------------------------------------ the loss
+
+
+def unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def test_quadruplet_loss_zero_when_margins_are_met():
+    a = unit([1, 0, 0])
+    p = np.stack([unit([1, 0.05, 0]), unit([1, 0, 0.05])])
+    n = np.stack([unit([-1, 0, 0]), unit([0, -1, 0])])
+    s = unit([0, 0, 1])
+    assert quadruplet_loss(a, p, n, s) == pytest.approx(0.0)
+
+
+def test_quadruplet_loss_uses_the_hardest_positive_and_negative():
+    a = np.array([0.0, 0.0])
+    p = np.array([[0.1, 0.0], [0.4, 0.0]])           # hardest positive: 0.4
+    n = np.array([[0.0, 0.6], [0.0, 2.0]])           # hardest negative: 0.6
+    s = np.array([0.0, 1.0])                          # nearest negative to s: 0.4 away
+    expected = max(0.4 - 0.6 + 0.5, 0) + max(0.4 - 0.4 + 0.2, 0)
+    assert quadruplet_loss(a, p, n, s) == pytest.approx(expected)
+    assert quadruplet_loss(a, p, n, s, alpha=0.1, beta=0.0) == pytest.approx(0.0)
+
+
+def test_tuple_rules_respect_20_and_50_m():
+    centres = np.c_[np.arange(0, 200, 5.0), np.zeros(40), np.zeros(40)]   # one cloud every 5 m on a line
+    worlds = np.array(["00"] * 40)
+    worlds[-5:] = "05"                                                   # the last five live in another world
+    pos, neg = partners("00", centres[10], worlds, centres, exclude=10)
+    d = np.abs(centres[:, 0] - 50.0)
+    assert set(pos) == {i for i in range(35) if 0 < d[i] < 20}
+    assert set(neg) == {i for i in range(40) if i >= 35 or d[i] > 50}
+    assert 10 not in pos and 10 not in neg
+    assert not set(pos) & set(neg)
+    between = [i for i in range(35) if 20 <= d[i] <= 50]
+    assert between and not set(between) & (set(pos) | set(neg))
+
+
+# --------------------------------------------------------------------------------------------- the recall
+
+
+def test_recall_on_a_hand_built_case():
+    db_pos = np.c_[np.arange(0, 100, 20.0), np.zeros(5), np.zeros(5)]            # 0, 20, 40, 60, 80 m
+    db_desc = np.eye(5, 8)
+    q_pos = np.array([[1.0, 0, 0], [41.0, 0, 0], [79.0, 0, 0], [500.0, 0, 0]])
+    # query 0 points at its own sub-map; query 1 at sub-map 4 first (wrong), sub-map 2 second; query 2 at
+    # sub-map 1 (wrong) then 0 (wrong) then 4; query 3 has no sub-map within 25 m.
+    q_desc = np.array([db_desc[0], 0.9 * db_desc[4] + 0.4 * db_desc[2], 0.9 * db_desc[1] + 0.5 * db_desc[0]
+                       + 0.3 * db_desc[4], db_desc[3]])
+    r = recall_at_k(db_pos, db_desc, q_pos, q_desc, max_k=5)
+    assert (r["n_database"], r["n_queries"], r["n_skipped"]) == (5, 3, 1)
+    assert r["recall_at_1"] == pytest.approx(100 / 3)
+    assert r["curve"][1] == pytest.approx(200 / 3)
+    assert r["curve"][2] == pytest.approx(100.0)
+    assert r["one_percent_k"] == 1 and r["recall_at_1pct"] == r["recall_at_1"]
+
+
+def test_recall_with_an_external_ranking_and_bad_input():
+    db_pos = np.zeros((3, 3))
+    r = recall_at_k(db_pos, None, np.zeros((2, 3)), None, max_k=3, ranking=np.array([[0, 1, 2], [2, 1, 0]]))
+    assert r["recall_at_1"] == 100.0
+    with pytest.raises(ValueError, match="database"):
+        recall_at_k(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((1, 3)), np.zeros((1, 4)))
+
+
+# -------------------------------------------------------------------------------------------- Scan Context
+
+
+def street(seed: int, n: int = 6000) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-20, 20, (n, 2)), np.full(n, -5.6)]
+    walls = []
+    for _ in range(6):
+        x0, y0, h = rng.uniform(-18, 18), rng.uniform(-18, 18), rng.uniform(3, 12)
+        walls.append(np.c_[x0 + rng.uniform(0, 6, 800), np.full(800, y0), rng.uniform(-5.6, -5.6 + h, 800)])
+    return np.concatenate([ground] + walls)
+
+
+def test_scan_context_finds_the_same_place_under_any_yaw():
+    places = [street(s) for s in range(6)]
+    yaw = 2.0
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    queries = [p @ rot.T for p in places]
+    assert rank(queries, places, 1)[:, 0].tolist() == list(range(6))
+    sc = scan_context(places[0])
+    assert sc.shape == (20, 60) and sc.max() <= 15.0 and sc.min() >= 0.0
+    assert distances(sc, sc[None])[0] == pytest.approx(0.0, abs=1e-9)
+
+
+# ---------------------------------------------------------------------------------------- the contract
+
+
+def test_aggregator_input_contract():
+    xyz = np.array([[20.0, -20.0, 7.5], [0.0, 10.0, -3.75]], np.float32)
+    feat = np.array([[0.5, -0.5, 1.0], [0.0, 0.1, -1.0]], np.float32)
+    x = aggregator_input(xyz, feat)
+    assert x.dtype == np.float32 and x.shape == (2, 6)
+    np.testing.assert_allclose(x[:, :3], [[1, -1, 1], [0, 0.5, -0.5]])
+    np.testing.assert_array_equal(x[:, 3:], feat)
+    sx, sf = snap_to_map_grid(np.array([[0.01, 0.02, -0.04]]), np.array([[0.05, -0.99, 0.7]]))
+    np.testing.assert_allclose(sx, [[0.0, 0.03125, -0.03125]])
+    np.testing.assert_allclose(sf, [[0.0666667, -1.0, 0.7333333]], atol=1e-6)
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    with pytest.raises(ModelError, match="not found"):
+        Aggregator(tmp_path / "nothing.onnx")
+
+
+# ---------------------------------------------------------------------------------- the shipped models
+
+
+def golden():
+    path = MODELS / "aggregator_golden.json"
+    assert path.is_file(), "models/aggregator_golden.json is missing (tools/export/export_aggregator.py)"
+    return json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("name, atol", [("aggregator.onnx", 1e-5), ("aggregator.int8.onnx", 1e-4)])
+def test_shipped_models_reproduce_their_golden_descriptors(name, atol):
+    g = golden()
+    agg = Aggregator(MODELS / name)
+    assert agg.sha256 == g[name]["sha256"]
+    d = agg.describe(*golden_input(g["input"]["n"], g["input"]["seed"]))
+    assert d.shape == (256,) and abs(np.linalg.norm(d) - 1.0) < 1e-4
+    np.testing.assert_allclose(d, g[name]["descriptor"], atol=atol)
+
+
+def test_int8_and_fp32_models_agree_on_real_like_clouds():
+    fp32 = Aggregator(default_aggregator_path(int8=False))
+    int8 = Aggregator(default_aggregator_path(int8=True))
+    for n, seed in ((200, 1), (2500, 2)):
+        xyz, feat = golden_input(n, seed)
+        assert float(fp32.describe(xyz, feat) @ int8.describe(xyz, feat)) > 0.99
+    with pytest.raises(ValueError, match="empty"):
+        int8.describe(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        int8.describe(np.full((5, 3), np.nan), np.zeros((5, 3)))

@@ -1,0 +1,81 @@
+"""VOLocClient end to end on the real KITTI 04 excerpt: a map from its own LiDAR, queries from its images, a real
+server on loopback. Online (descriptor and compressed-QPC modes) and offline must give the same answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voloc.client import LocalizationStatus, VOLocClient
+from voloc.errors import CalibrationError, FrameError, MapNotFoundError
+
+
+@pytest.fixture(scope="module")
+def real04_map(kitti_root, tmp_path_factory):
+    from voloc.cli import main
+
+    out = tmp_path_factory.mktemp("client") / "real04.vlmap"
+    assert main(["build-map", str(kitti_root / "sequences" / "04"), "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def served(real04_map):
+    pytest.importorskip("fastapi")
+    pytest.importorskip("uvicorn")
+    from loopback import uvicorn_server
+    from voloc.aggregate import Aggregator
+    from voloc.server import create_app
+
+    with uvicorn_server(create_app([real04_map], aggregator=Aggregator())) as url:
+        yield url
+
+
+def test_online_and_offline_give_the_same_top_k(kitti_root, real04_map, served):
+    seq = kitti_root / "sequences" / "04"
+    offline = VOLocClient(real04_map, mode="offline").localize_all(seq)
+    online = VOLocClient(f"{served}/v1/maps/04", mode="descriptor").localize_all(seq)
+    qpc = VOLocClient(f"{served}/v1/maps/04", mode="qpc").localize_all(seq)
+    assert len(offline) >= 1 and len(offline) == len(online) == len(qpc)
+    for a, b, c in zip(offline, online, qpc):
+        assert a.status is b.status is c.status is LocalizationStatus.OK
+        assert [m.segment_id for m in a.top_k] == [m.segment_id for m in b.top_k]
+        np.testing.assert_allclose([m.score for m in a.top_k], [m.score for m in b.top_k], atol=1e-5)
+        assert a.map_id == b.map_id == "04" and a.map_version == b.map_version
+        assert c.top_k[0].segment_id == a.top_k[0].segment_id
+        assert a.bytes_sent == 0 and 0 < b.bytes_sent <= 300 and b.bytes_received > 0
+        assert b.bytes_sent < c.bytes_sent <= 30_000
+        assert {"vo", "refine", "gpc", "aggregate", "request"} <= set(b.timings)
+        assert a.position == a.top_k[0].position and a.frames[0] < a.frames[1]
+
+
+def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):
+    from voloc.kitti import load_sequence
+
+    seq = load_sequence(kitti_root / "sequences" / "04")
+    client = VOLocClient(real04_map, mode="offline", camera=seq.calib.K)
+    session = client.session()
+    streamed = [r for i in range(len(seq)) if (r := session.add(seq.image(i))) is not None]
+    if (last := session.flush()) is not None:
+        streamed.append(last)
+    batch = client.localize_all([seq.image(i) for i in range(len(seq))], camera=seq.calib.K)
+    assert [r.segment_id for r in streamed] == [r.segment_id for r in batch]
+    assert client.localize(seq.seq_dir).segment_id == batch[-1].segment_id
+
+
+def test_bad_input(kitti_root, real04_map, tmp_path):
+    client = VOLocClient(real04_map, mode="offline")
+    frames = [np.zeros((100, 120), np.uint8)] * 3
+    with pytest.raises(CalibrationError, match="intrinsics"):
+        client.localize(frames)
+    K = np.array([[100.0, 0, 60], [0, 100.0, 50], [0, 0, 1]])
+    with pytest.raises(FrameError, match="frame 1"):
+        client.localize([np.zeros((100, 120), np.uint8), np.zeros((90, 120), np.uint8)], camera=K)
+    short = client.localize(frames, camera=K)
+    assert short.status is LocalizationStatus.NO_QUERY and "window" in short.reason
+    with pytest.raises(CalibrationError):
+        VOLocClient(real04_map, mode="offline", camera=np.eye(2))
+    with pytest.raises(ValueError, match="mode"):
+        VOLocClient(real04_map, mode="telepathy")
+    with pytest.raises(MapNotFoundError):
+        VOLocClient(tmp_path / "missing.vlmap", mode="offline")
