@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ModelError
+from .modelpaths import models_dir  # noqa: F401  (re-exported: where the models are looked for first)
 
 BOX_HALF_M = np.array([20.0, 20.0, 7.5], dtype=np.float32)
 DESCRIPTOR_DIM = 256
@@ -29,15 +30,11 @@ AGGREGATOR_FILE = "aggregator.int8.onnx"
 AGGREGATOR_FP32_FILE = "aggregator.onnx"
 
 
-def models_dir() -> Path:
-    """Where the shipped models are looked for: ``$VOLOC_MODELS``, else the repository's ``models/``."""
-    if os.environ.get("VOLOC_MODELS"):
-        return Path(os.environ["VOLOC_MODELS"])
-    return Path(__file__).resolve().parents[2] / "models"
-
-
 def default_aggregator_path(int8: bool = True) -> Path:
-    return models_dir() / (AGGREGATOR_FILE if int8 else AGGREGATOR_FP32_FILE)
+    """The shipped aggregator (int8 or fp32), found by :func:`voloc.modelpaths.model_path` ($VOLOC_MODELS first)."""
+    from .modelpaths import model_path
+
+    return model_path(AGGREGATOR_FILE if int8 else AGGREGATOR_FP32_FILE)
 
 
 def aggregator_input(xyz: np.ndarray, features: np.ndarray) -> np.ndarray:
@@ -88,9 +85,9 @@ class Aggregator:
 
     def describe(self, xyz: np.ndarray, features: np.ndarray) -> np.ndarray:
         """(256,) float32 unit descriptor of one cloud of compressed points (at least one point)."""
-        x = aggregator_input(xyz, features)
-        if len(x) == 0:
+        if len(xyz) == 0:
             raise ValueError("cannot describe an empty cloud (no compressed points)")
+        x = aggregator_input(xyz, features)
         if not np.isfinite(x).all():
             raise ValueError("compressed points contain NaN or inf")
         (d,) = self._session.run(["descriptor"], {"points": x[None]})

@@ -4,7 +4,6 @@ encoder, describe them with the aggregator and write the map file (:func:`voloc.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 from .mapbuild import DEFAULT_FEATURE_LEVELS, DEFAULT_XYZ_STEP, snap_features  # noqa: F401  (re-exported)

@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .mapfile import Segment
+from .mapfile import MapWriteReport, Segment
 
 log = logging.getLogger("voloc.mapbuild")
 
@@ -279,3 +279,85 @@ def collect(items: Iterable[tuple[Segment, np.ndarray]]) -> tuple[list[Segment],
     """Gather an iterator of sub-maps into (segments, points) lists in id order."""
     pairs = sorted(items, key=lambda item: item[0].id)
     return [s for s, _ in pairs], [p for _, p in pairs]
+
+
+# ------------------------------------------------------------------------------------------------- the map file
+
+# Storage defaults: features snapped to the 16 levels the shipped GPC was trained with, coordinates at 1/32 m
+# (trained with 1/64 m noise; 1/32 m adds ~1 mm of chamfer on the twins of 07/10 and takes them from 346x /
+# 278x to 399x / 3xx against float32 xyz of the 0.1 m sub-maps).
+DEFAULT_XYZ_STEP = 0.03125
+DEFAULT_FEATURE_LEVELS = 16
+
+
+def snap_features(features, levels: int) -> np.ndarray:
+    """Features in [-1, 1] (the encoder's tanh) snapped to ``levels`` uniform values, ends included."""
+    step = 2.0 / (levels - 1)
+    return (np.round((np.clip(features, -1.0, 1.0) + 1.0) / step) * step - 1.0).astype(np.float32)
+
+
+@dataclass
+class BuiltMap:
+    """What :func:`build_map` wrote (``report``: path, bytes, segments, points, skipped) and what it cost."""
+
+    report: MapWriteReport
+    raw_points: int             # voxels of the uncompressed sub-maps
+    encode_seconds: float       # GPC encoder, all sub-maps
+    describe_seconds: float     # aggregator, all sub-maps
+
+    @property
+    def raw_bytes(self) -> int:
+        """The uncompressed sub-maps as float32 xyz (what the compression ratio is measured against)."""
+        return 12 * self.raw_points
+
+
+def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggregator=None, *, map_id: str,
+              xyz_step: float = DEFAULT_XYZ_STEP, feature_levels: int = DEFAULT_FEATURE_LEVELS,
+              meta: dict | None = None, on_submap: Callable[[int], None] | None = None) -> BuiltMap:
+    """Compress sub-maps into a ``.vlmap`` file: the map side after :func:`submaps` (``voloc build-map``).
+
+    ``items`` yields ``(Segment, points)`` (points relative to the box centre); ``encoder`` is a
+    :class:`voloc.gpc.GPCEncoder`; ``aggregator`` a :class:`voloc.aggregate.Aggregator` for the place
+    descriptors, or None for a map without them. Each sub-map is (1) compressed by the encoder, (2) its features
+    snapped to ``feature_levels`` (0 or 1: left to the file's 8-bit coding), (3) described by the aggregator from
+    the points as the file will hold them (xyz on its ``xyz_step`` grid), then all are written in segment-id
+    order. ``on_submap(count)`` is called after each sub-map. ``DatasetError`` when ``items`` yields nothing.
+    """
+    import time
+
+    from .aggregate import snap_to_map_grid
+    from .mapfile import write_map
+
+    rows = []  # (segment, compressed points, descriptor or None, raw points)
+    t_encode = t_describe = 0.0
+    for segment, points in items:
+        t0 = time.perf_counter()
+        xyz, features = encoder.encode(points)
+        t_encode += time.perf_counter() - t0
+        if feature_levels > 1:
+            features = snap_features(features, feature_levels)
+        descriptor = None
+        if aggregator is not None:
+            t0 = time.perf_counter()
+            descriptor = aggregator.describe(*snap_to_map_grid(xyz, features, xyz_step or 1e-6,
+                                                               feature_levels if feature_levels > 1 else 256))
+            t_describe += time.perf_counter() - t0
+        rows.append((segment, np.concatenate([xyz, features], axis=1), descriptor, int(len(points))))
+        if on_submap is not None:
+            on_submap(len(rows))
+    if not rows:
+        from .errors import DatasetError
+
+        raise DatasetError("no sub-maps to build a map from", (meta or {}).get("source") or (meta or {}).get("submaps"))
+    rows.sort(key=lambda row: row[0].id)
+    raw_points = [r[3] for r in rows]
+    meta = {**(meta or {}), "feature_levels": feature_levels or None,
+            "raw_points": {str(r[0].id): r[3] for r in rows},
+            "encode_seconds": round(t_encode, 3), "describe_seconds": round(t_describe, 3)}
+    models = {"gpc_encoder": {"file": encoder.path.name, "sha256": encoder.sha256}}
+    if aggregator is not None:
+        models["aggregator"] = {"file": aggregator.path.name, "sha256": aggregator.sha256}
+    report = write_map(out, [r[0] for r in rows], [r[1] for r in rows],
+                       descriptors=np.stack([r[2] for r in rows]) if aggregator is not None else None,
+                       map_id=map_id, models=models, meta=meta, xyz_step=xyz_step or None, point_order="sorted")
+    return BuiltMap(report, sum(raw_points), t_encode, t_describe)
