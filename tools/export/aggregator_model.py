@@ -17,6 +17,12 @@ Layers, as in the paper (Sec. III-C) with the Perceiver of Jaegle et al.:
 3. ``head``: the mean and the max of the latents, an MLP to 256, L2 normalisation. ``head`` is "the last MLP"
    that fine-tuning gives a 10x learning rate.
 
+Yaw. Queries come in the VO's arbitrary yaw, sub-maps in the map's. Before step 1 every cloud is turned so the
+principal axis of its horizontal spread lies along x (``canonical_yaw``: on streets, the road's direction in both
+kinds of cloud); the remaining sign ambiguity is removed exactly by embedding the cloud and its 180-degree turn
+and summing the two (``forward``). Training with random yaws then only has to cover what the axis gets wrong
+(crossings, open squares), not every angle.
+
 Attention is written out (matmul, softmax) rather than taken from ``nn.MultiheadAttention`` so the mask handling
 is explicit and the ONNX graph is plain MatMul/Softmax that onnxruntime quantizes well.
 """
@@ -116,6 +122,17 @@ class Aggregator(nn.Module):
         self.head = nn.Sequential(nn.Linear(2 * dim, 256), nn.GELU(), nn.Linear(256, DESCRIPTOR_DIM))
 
     def forward(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, 6) -> (B, 256): the embeddings of the yaw-canonical cloud and of it turned by 180 degrees, summed
+        and normalised, so the descriptor is exactly invariant to the principal axis's sign."""
+        canon = canonical_yaw(points, valid)
+        flipped = torch.cat([-canon[..., :2], canon[..., 2:]], dim=-1)
+        b = points.shape[0]
+        both = torch.cat([canon, flipped], dim=0)
+        v2 = None if valid is None else torch.cat([valid, valid], dim=0)
+        raw = self.embed_raw(both, v2)
+        return F.normalize(raw[:b] + raw[b:], dim=1)
+
+    def embed_raw(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         x, _ = self.tnet(self.embed(points), valid)
         x = self.lift(x)
         z = self.latents.unsqueeze(0).expand(points.shape[0], -1, -1)
@@ -125,11 +142,35 @@ class Aggregator(nn.Module):
                 z = layer(z)
         z = self.norm(z)
         g = torch.cat([z.mean(dim=1), z.max(dim=1).values], dim=1)
-        return F.normalize(self.head(g), dim=1)
+        return self.head(g)
 
     def transforms(self, points, valid=None):
         """The T-Net matrices (for the orthogonality regulariser)."""
         return self.tnet(self.embed(points), valid)[1]
+
+
+def canonical_yaw(points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Turn each cloud about the box centre so the principal axis of its horizontal spread lies along +-x.
+
+    The angle comes in closed form from the 2x2 covariance of x, y (no atan2, which ONNX lacks): with
+    a = var x, c = var y, b = cov xy, cos 2phi = (a - c) / r and sin 2phi = 2b / r. Streets make this axis the
+    road's direction in LiDAR sub-maps and VO query clouds alike; its sign is left to ``Aggregator.forward``.
+    """
+    xy = points[..., :2]
+    w = torch.ones_like(xy[..., 0]) if valid is None else valid.to(points.dtype)
+    n = w.sum(dim=1).clamp(min=1.0)
+    mean = (xy * w[..., None]).sum(dim=1) / n[:, None]
+    d = (xy - mean[:, None, :]) * w[..., None]
+    a = (d[..., 0] * d[..., 0]).sum(dim=1) / n
+    c = (d[..., 1] * d[..., 1]).sum(dim=1) / n
+    b = (d[..., 0] * d[..., 1]).sum(dim=1) / n
+    r = torch.sqrt((a - c) ** 2 + 4 * b * b + 1e-12)
+    cos2, sin2 = (a - c) / r, 2 * b / r
+    cos = torch.sqrt(torch.clamp((1 + cos2) * 0.5, min=0.0))[:, None]
+    sin = (torch.where(sin2 >= 0, 1.0, -1.0) * torch.sqrt(torch.clamp((1 - cos2) * 0.5, min=0.0)))[:, None]
+    x, y = points[..., 0], points[..., 1]
+    turned = torch.stack([cos * x + sin * y, cos * y - sin * x], dim=-1)
+    return torch.cat([turned, points[..., 2:]], dim=-1)
 
 
 def count_parameters(model: nn.Module) -> int:
