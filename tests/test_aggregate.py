@@ -49,6 +49,17 @@ def test_quadruplet_loss_uses_the_hardest_positive_and_negative():
     assert quadruplet_loss(a, p, n, s, alpha=0.1, beta=0.0) == pytest.approx(0.0)
 
 
+def test_pair_averaged_loss():
+    a = np.array([0.0, 0.0])
+    p = np.array([[0.1, 0.0], [0.4, 0.0]])
+    n = np.array([[0.0, 0.6], [0.0, 2.0]])
+    s = np.array([0.0, 1.0])                          # d(s, n) = 0.4, 1.0
+    first = np.mean([max(dp - dn + 0.5, 0) for dp in (0.1, 0.4) for dn in (0.6, 2.0)])
+    second = np.mean([max(dp - dn + 0.2, 0) for dp in (0.1, 0.4) for dn in (0.4, 1.0)])
+    assert quadruplet_loss(a, p, n, s, lazy=False) == pytest.approx(first + second)
+    assert quadruplet_loss(a, p, n, s, lazy=False) < quadruplet_loss(a, p, n, s)
+
+
 def test_tuple_rules_respect_20_and_50_m():
     centres = np.c_[np.arange(0, 200, 5.0), np.zeros(40), np.zeros(40)]   # one cloud every 5 m on a line
     worlds = np.array(["00"] * 40)

@@ -10,17 +10,20 @@
 twins (00-06, 08, 09) are read for training; 07 and 10 appear only in the optional ``--monitor`` recall printout,
 which never selects a checkpoint (``last.pt`` is what gets exported).
 
-Tuples (per anchor): 2 positives (same world, centres < 20 m), 18 negatives (> 50 m, or another world), and one
-more negative far from all of them (another world than the anchor's and the negatives'). The negatives are mined
+Tuples (per anchor): 2 positives (same world, centres < 20 m), 18 negatives (same world, > 50 m; another world only
+where the anchor's has too few), and one more negative far from all of them (another world than the anchor's and
+the negatives'). The negatives are mined
 from the current embedding: a bank of descriptors of every cloud, refreshed every ``--bank-every`` steps, gives
 the 12 negatives closest to the anchor plus 6 random ones; the 4 closest of those 18 (by the bank) are embedded
 again with gradients, and the loss takes the hardest positive and negative among the fresh embeddings:
 
     L = max(d(a, p_h) - d(a, n_h) + alpha, 0) + max(d(a, p_h) - min_j d(s, n_j) + beta, 0),  alpha 0.5, beta 0.2
 
-with Euclidean distances between unit descriptors. From a random init the first ``--warmup-mean`` steps average
-the hinge over all (positive, negative) pairs instead (see ``aggregator_tuples.quadruplet_loss``: the lazy
-loss alone collapses an untrained model). In pre-training the two positives are the anchor itself under another
+with Euclidean distances between unit descriptors. By default the hinge is averaged over all (positive, negative)
+pairs instead of taken at the hardest pair (``aggregator_tuples.quadruplet_loss(lazy=False)``): on this CPU
+budget the lazy form collapsed every descriptor onto one point, twice, even after 150 warm-up steps of the
+averaged form (mean pairwise distance of the 07 sub-maps 0.03 at step 200); ``--lazy-after N`` switches to the
+lazy form after N steps for runs long enough to get there. In pre-training the two positives are the anchor itself under another
 yaw and a neighbouring sub-map (< 20 m; they are ~20 m apart, so some have none: then the anchor twice). Augmentation: one of the
 cached yaw variants at random, a random subset of ``--max-points`` points, and a scale jitter of +-5% on query
 clouds (the VO's metric scale error). Checkpoints every 50 steps (``last.pt``); a run resumes where it stopped.
@@ -118,6 +121,11 @@ def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
         positives = list(rng.choice(pos, min(N_POS, len(pos)), replace=False))
     while len(positives) < N_POS:
         positives.append(-1)
+    # the negatives come from the anchor's own world where it has enough (a map is searched one city at a time:
+    # telling cities apart teaches nothing), else from all
+    own = neg[target.world[neg] == anchor_pool.world[a]]
+    if len(own) >= N_NEG:
+        neg = own
     bank_d = np.linalg.norm(target.bank[neg] - anchor_pool.bank[a], axis=1)
     hard = neg[np.argsort(bank_d)[:N_HARD]]
     rest = np.setdiff1d(neg, hard)
@@ -206,9 +214,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=6, help="tuples per step")
     ap.add_argument("--lr", type=float, default=None, help="default 1e-3 pre-training, 2e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
-    ap.add_argument("--bank-every", type=int, default=100)
-    ap.add_argument("--warmup-mean", type=int, default=None, help="steps of the non-lazy (mean) loss before the "
-                    "lazy one (default: 150 from scratch, 0 from a checkpoint)")
+    ap.add_argument("--bank-every", type=int, default=75)
+    ap.add_argument("--lazy-after", type=int, default=-1, help="switch from the pair-averaged to the lazy "
+                    "quadruplet loss after this many steps (default -1: never; see the module docstring)")
     ap.add_argument("--monitor-every", type=int, default=0, help="print the 07/10 recall every N steps (0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
@@ -229,8 +237,6 @@ def main(argv=None) -> int:
     head_params = list(model.head.parameters())
     base_params = [p for n, p in model.named_parameters() if not n.startswith("head.")]
     lr = args.lr or (3e-4 if args.stage == "pretrain" else 1e-4)
-    if args.warmup_mean is None:
-        args.warmup_mean = 150 if (args.stage == "pretrain" or args.init in (None, "none")) else 0
     head_lr = lr * (10.0 if args.stage == "finetune" else 1.0)
     opt = torch.optim.AdamW([{"params": base_params, "lr": lr}, {"params": head_params, "lr": head_lr}],
                             weight_decay=1e-4)
@@ -270,7 +276,7 @@ def main(argv=None) -> int:
             tup = [build_tuple(anchors, a, t, rng) for t in targets]
             if tup[0] is not None:
                 tuples.append(tup)
-        loss = tuple_loss(model, tuples, anchors, targets, rng, args.max_points, lazy=step >= args.warmup_mean)
+        loss = tuple_loss(model, tuples, anchors, targets, rng, args.max_points, lazy=0 <= args.lazy_after <= step)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
