@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import socket
 import tempfile
 import threading
@@ -46,8 +45,10 @@ Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
 
 def cache_dir() -> Path:
-    """``$VOLOC_CACHE`` or ``~/.cache/voloc``."""
-    return Path(os.environ.get("VOLOC_CACHE") or Path.home() / ".cache" / "voloc")
+    """``$VOLOC_CACHE`` or ``~/.cache/voloc`` (the same root as the map cache)."""
+    from .mapcache import default_cache_root
+
+    return default_cache_root()
 
 
 def demo_world_root(seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_M, laps: float = DEMO_LAPS) -> Path:
