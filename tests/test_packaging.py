@@ -63,6 +63,8 @@ def test_installed_models_are_found_through_the_package(tmp_path, monkeypatch):
 
 
 def test_a_source_checkout_falls_back_to_the_top_level_models(monkeypatch):
+    if Path(modelpaths.__file__).resolve().parents[2] != REPO:
+        pytest.skip("voloc is installed from a wheel here (as in CI), not run from this checkout")
     monkeypatch.delenv(modelpaths.MODELS_ENV, raising=False)
     monkeypatch.setattr(modelpaths.importlib.util, "find_spec", lambda name, *args: None)
     assert modelpaths.shipped_models_dir() == REPO / "models"
