@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import socket
@@ -19,6 +18,7 @@ from pathlib import Path
 
 from voloc.loadbench import free_port, write_random_map
 from voloc.mapfile import MapFile
+from voloc.server import serve_in_thread
 
 
 def make_map(path: Path, n_segments: int = 60, *, seed: int = 0, map_id: str = "test"):
@@ -27,26 +27,9 @@ def make_map(path: Path, n_segments: int = 60, *, seed: int = 0, map_id: str = "
     return path, desc, centers
 
 
-@contextlib.contextmanager
 def uvicorn_server(app):
     """Run an ASGI app on a free loopback port in a background thread; yields its base URL."""
-    import uvicorn
-
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           access_log=False, lifespan="off"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
+    return serve_in_thread(app)
 
 
 class FaultyMapServer:

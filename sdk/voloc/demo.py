@@ -23,9 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import socket
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,36 +111,13 @@ def demo_map(seq, progress: Progress | None = None, *, encoder_path=None,
     return path, False, time.perf_counter() - t0
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextlib.contextmanager
 def serve_on_loopback(map_path: Path, aggregator=None, timeout_s: float = 30.0):
     """The voloc map server for ``map_path`` on a free 127.0.0.1 port in a background thread; yields its URL."""
-    import uvicorn
+    from .server import create_app, serve_in_thread
 
-    from .server import create_app
-
-    app = create_app([map_path], aggregator=aggregator)
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           access_log=False, lifespan="off"))
-    thread = threading.Thread(target=server.run, name="voloc-demo-server", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + timeout_s
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            server.should_exit = True
-            raise RuntimeError(f"the demo's map server did not start on 127.0.0.1:{port}")
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
+    with serve_in_thread(create_app([map_path], aggregator=aggregator), timeout_s, name="voloc-demo-server") as url:
+        yield url
 
 
 def server_available() -> str | None:

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .server import free_port  # noqa: F401  (re-exported for the benchmark's callers)
+
 log = logging.getLogger("voloc.loadbench")
 
 TARGETS = {"rps_min": 1000, "p99_ms_max": 20.0, "errors_max": 0}
@@ -55,12 +57,6 @@ def write_random_map(path: str | os.PathLike, n_segments: int = 10_000, *, dim: 
     report = write_map(path, segments, points, desc, map_id=map_id, created="2000-01-01T00:00:00+00:00",
                        compression_level=compression_level)
     return report, desc, centers
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(map_paths, *, port: int, workers: int = 1, extra_args=(), timeout: float = 120.0):

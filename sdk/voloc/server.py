@@ -35,6 +35,7 @@ Measured by ``voloc bench load`` (``voloc.loadbench``).
 """
 
 import asyncio
+import contextlib
 import hashlib
 import hmac
 import json
@@ -639,16 +640,55 @@ def app_from_env():
     configuration is the JSON in ``$VOLOC_SERVE_CONFIG`` (``maps``, ``api_key_file``, ``max_body_bytes``,
     ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds)."""
     config = json.loads(os.environ["VOLOC_SERVE_CONFIG"])
-    agg = config.get("aggregator")
-    if agg == "default":
-        aggregator = default_aggregator()
-    elif agg:
-        from .aggregate import Aggregator
-
-        aggregator = Aggregator(agg)
-    else:
-        aggregator = None
+    aggregator = aggregator_from_arg(config.get("aggregator"))
     keys = read_api_keys(config["api_key_file"]) if config.get("api_key_file") else None
     return create_app(config["maps"], api_keys=keys,
                       max_body_bytes=config.get("max_body_bytes", DEFAULT_MAX_BODY_BYTES), aggregator=aggregator,
                       batch_window=config.get("batch_window", DEFAULT_BATCH_WINDOW_S))
+
+
+def aggregator_from_arg(arg: str | None):
+    """The server's aggregator from its CLI/config value: ``"default"`` the shipped one, a path that file,
+    empty or None no aggregator (``/v1/localize/qpc`` then answers 503)."""
+    if arg == "default":
+        return default_aggregator()
+    if arg:
+        from .aggregate import Aggregator
+
+        return Aggregator(arg)
+    return None
+
+
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 right now."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def serve_in_thread(app, timeout_s: float = 30.0, name: str = "voloc-server"):
+    """Run an ASGI ``app`` under uvicorn on a free 127.0.0.1 port in a daemon thread; yields its base URL and
+    stops the server on exit (the demo and the tests use it)."""
+    import threading
+    import time
+
+    uvicorn = require("uvicorn", "server")
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
+                                           access_log=False, lifespan="off"))
+    thread = threading.Thread(target=server.run, name=name, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout_s
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            server.should_exit = True
+            raise RuntimeError(f"the map server did not start on 127.0.0.1:{port}")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)

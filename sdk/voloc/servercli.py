@@ -48,7 +48,7 @@ def register(subparsers) -> None:
 
 def _serve(args) -> int:
     from .errors import require
-    from .server import DEFAULT_MAX_BODY_BYTES, create_app, default_aggregator, read_api_keys
+    from .server import DEFAULT_MAX_BODY_BYTES, aggregator_from_arg, create_app, read_api_keys
 
     uvicorn = require("uvicorn", "server")
     require("fastapi", "server")
@@ -73,14 +73,7 @@ def _serve(args) -> int:
         os.environ["VOLOC_SERVE_CONFIG"] = json.dumps(config)
         uvicorn.run("voloc.server:app_from_env", factory=True, workers=args.workers, **options)
         return 0
-    if agg_arg == "default":
-        aggregator = default_aggregator()
-    elif agg_arg:
-        from .aggregate import Aggregator
-
-        aggregator = Aggregator(agg_arg)
-    else:
-        aggregator = None
+    aggregator = aggregator_from_arg(agg_arg)
     app = create_app(args.maps, api_keys=keys, max_body_bytes=max_body, aggregator=aggregator,
                      batch_window=args.batch_window_ms / 1000)
     maps = app.state.maps
