@@ -52,39 +52,59 @@ def register(subparsers) -> None:
 # ----------------------------------------------------------------------------------------------------- queries
 
 
-def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
-    """The QPCs of a camera sequence and their true box centres in the map frame."""
+def map_from_cam(seq) -> np.ndarray:
+    """(n, 4, 4) camera-0 poses of a sequence in the map frame (``inv(Tr) @ pose``; identity Tr where absent)."""
+    tr = seq.calib.Tr if seq.calib.Tr is not None else np.eye(4)
+    return np.linalg.inv(tr) @ seq.poses
+
+
+def true_centres(seq, qpcs) -> np.ndarray:
+    """(Q, 3) the true box centre of each QPC: its centre frame's camera in the map frame, raised like the QPC."""
+    from .qpc import QPCConfig
+
+    poses = map_from_cam(seq)
+    up = np.array([0.0, 0.0, QPCConfig().box_centre_above_camera_m])
+    return np.array([poses[q.centre_frame, :3, 3] + up for q in qpcs]).reshape(-1, 3)
+
+
+def run_vo_cached(seq, vo_cache=None, progress=None):
+    """Our VO over a sequence on one thread, read from / written to ``vo_cache`` (``.npz``) when given.
+    ``progress(frame, frames)`` is called every 500 frames."""
     import cv2
 
-    from .kitti import load_sequence
-    from .qpc import QPCConfig, build_qpc, travelled_distance, window_starts
     from .vo import VisualOdometry, config_from_preset
     from .vo.io import load_result, save_result
+
+    if vo_cache and Path(vo_cache).is_file():
+        return load_result(vo_cache)
+    cv2.setNumThreads(1)
+    vo = VisualOdometry(seq.calib.K, config_from_preset("kitti"))
+    for i in range(len(seq)):
+        vo.track(seq.image(i))
+        if progress is not None and i % 500 == 0:
+            progress(i, len(seq))
+    result = vo.result()
+    if vo_cache:
+        save_result(vo_cache, result)
+    return result
+
+
+def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
+    """The QPCs of a camera sequence and their true box centres in the map frame."""
+    from .kitti import load_sequence
+    from .qpc import QPCConfig, build_qpc, travelled_distance, window_starts
 
     seq = load_sequence(seq_dir, poses=poses)
     if seq.poses is None:
         from .errors import DatasetError
 
         raise DatasetError("the query sequence needs a pose file for the ground truth (--poses)", seq_dir)
-    if vo_cache and Path(vo_cache).is_file():
-        result = load_result(vo_cache)
-    else:
-        cv2.setNumThreads(1)
-        vo = VisualOdometry(seq.calib.K, config_from_preset("kitti"))
-        for i in range(len(seq)):
-            vo.track(seq.image(i))
-        result = vo.result()
-        if vo_cache:
-            save_result(vo_cache, result)
+    result = run_vo_cached(seq, vo_cache)
     config = QPCConfig()
     dist = travelled_distance(result)
     qpcs = [q for s in window_starts(float(dist[-1]), config)
             if (q := build_qpc(result, s, config, dist, refined=refined)) is not None]
-    tr = seq.calib.Tr if seq.calib.Tr is not None else np.eye(4)
-    map_from_cam = np.linalg.inv(tr) @ seq.poses
-    truth = np.array([map_from_cam[q.centre_frame, :3, 3] + [0.0, 0.0, config.box_centre_above_camera_m]
-                      for q in qpcs]).reshape(-1, 3)
-    return seq, result, qpcs, truth
+    return seq, result, qpcs, true_centres(seq, qpcs)
 
 
 def lidar_queries(lidar_dir, qpcs, truth) -> list[np.ndarray]:
@@ -107,7 +127,7 @@ def _eval_recall(args) -> int:
     from .aggregate import Aggregator, PlaceEncoder, default_aggregator_path
     from .errors import MapFormatError
     from .mapfile import MapFile
-    from .recall import nearest, plot_recall_curves, recall_at_k
+    from .recall import plot_recall_curves, recall_at_k
 
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors

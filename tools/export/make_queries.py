@@ -27,42 +27,17 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from voloc.atomic import write_atomic
 from voloc.kitti import load_sequence
 from voloc.qpc import QPCConfig, build_qpc, refine, travelled_distance, window_starts
-from voloc.vo import VisualOdometry, config_from_preset
-from voloc.vo.io import load_result, save_result
+from voloc.recallcli import run_vo_cached, true_centres
 
 
-def map_from_cam(seq) -> np.ndarray:
-    """(n, 4, 4) camera-0 poses in the map frame (``inv(Tr) @ pose``)."""
-    return np.linalg.inv(seq.calib.Tr) @ seq.poses
-
-
-def run_vo_cached(seq, path: Path):
-    if path.is_file():
-        return load_result(path)
-    cv2.setNumThreads(1)
-    vo = VisualOdometry(seq.calib.K, config_from_preset("kitti"))
-    t0 = time.perf_counter()
-    for i in range(len(seq)):
-        vo.track(seq.image(i))
-        if i % 500 == 0:
-            print(f"  {seq.name}: frame {i}/{len(seq)} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    result = vo.result()
-    save_result(path, result)
-    print(f"  {seq.name}: VO {len(seq)} frames in {time.perf_counter() - t0:.0f} s, tracked "
-          f"{result.tracked_fraction:.3f}", flush=True)
-    return result
-
-
-def cut_queries(seq, result, out: Path, step_m: float, up_m: float) -> dict:
+def cut_queries(seq, result, out: Path, step_m: float) -> dict:
     config = QPCConfig(step_m=step_m)
     dist = travelled_distance(result)
-    poses = map_from_cam(seq)
     written, empty = 0, 0
     for start in window_starts(float(dist[-1]), config):
         qpc = build_qpc(result, start, config, dist, refined=False)
@@ -72,7 +47,7 @@ def cut_queries(seq, result, out: Path, step_m: float, up_m: float) -> dict:
         raw = qpc.points
         refined, _ = refine(raw, config)
         refined = refined[np.all(np.abs(refined) <= np.asarray(config.box_m) / 2, axis=1)]
-        centre = poses[qpc.centre_frame, :3, 3] + np.array([0.0, 0.0, up_m])
+        (centre,) = true_centres(seq, [qpc])
         buf = io.BytesIO()
         np.savez_compressed(buf, raw=raw.astype(np.float32), refined=refined.astype(np.float32),
                             centre=centre, frame=qpc.centre_frame, start_m=start)
@@ -96,8 +71,10 @@ def main(argv=None) -> int:
             continue
         out.mkdir(parents=True, exist_ok=True)
         seq = load_sequence(twins / "sequences" / name, poses=twins / "poses" / f"{name}.txt")
-        result = run_vo_cached(seq, out / "vo.npz")
-        stats = cut_queries(seq, result, out, args.step, QPCConfig().box_centre_above_camera_m)
+        t0 = time.perf_counter()
+        result = run_vo_cached(seq, out / "vo.npz", progress=lambda i, n: print(
+            f"  {name}: frame {i}/{n} ({time.perf_counter() - t0:.0f} s)", flush=True))
+        stats = cut_queries(seq, result, out, args.step)
         stats.update(sequence=name, frames=len(seq), tracked_fraction=result.tracked_fraction)
         (out / "DONE").write_text(json.dumps(stats, indent=2) + "\n")
         print(f"{name}: {stats}", flush=True)
