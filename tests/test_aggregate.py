@@ -18,7 +18,7 @@ from voloc.scancontext import distances, rank, scan_context
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools" / "export"))
 
-from aggregator_tuples import partners, quadruplet_loss  # noqa: E402
+from aggregator_tuples import negative_mask, partners, pick_places, quadruplet_loss, second_negative  # noqa: E402
 
 MODELS = ROOT / "models"
 
@@ -75,6 +75,49 @@ def test_tuple_rules_respect_20_and_50_m():
 
 
 # --------------------------------------------------------------------------------------------- the recall
+
+
+def test_in_batch_negatives_follow_the_50_m_rule_and_worlds():
+    worlds = np.array(["a", "a", "a", "b"])
+    centres = np.array([[0.0, 0, 0], [30.0, 0, 0], [60.0, 0, 0], [0.0, 0, 0]])
+    neg = negative_mask(worlds, centres, worlds, centres)
+    assert not neg[0, 1] and neg[0, 2] and neg[0, 3]   # 30 m: neither; 60 m: negative; other world: negative
+    assert not neg.diagonal().any()
+    assert (neg == neg.T).all()
+
+
+def test_batch_places_are_far_apart_within_each_world():
+    rng = np.random.default_rng(0)
+    # two worlds along a line, a cloud every 5 m
+    worlds = np.repeat(["a", "b"], 200)
+    centres = np.zeros((400, 3))
+    centres[:, 0] = np.tile(np.arange(200) * 5.0, 2)
+    bank = rng.normal(size=(400, 8))
+    eligible = np.ones(400, bool)
+    eligible[:10] = False
+    for hard in (0.0, 1.0):
+        places = pick_places(worlds, centres, 8, rng, eligible=eligible, bank=bank, hard_fraction=hard)
+        assert len(places) == 8 and eligible[places].all()
+        assert set(worlds[places]) == {"a", "b"}
+        for w in ("a", "b"):
+            c = centres[places[worlds[places] == w]]
+            d = np.linalg.norm(c[:, None] - c[None], axis=2)
+            assert (d[~np.eye(len(c), dtype=bool)] > 50).all()
+
+
+def test_second_negative_is_far_from_the_anchor_and_its_negatives():
+    rng = np.random.default_rng(0)
+    worlds = np.array(["a"] * 5 + ["b"])
+    centres = np.array([[0.0, 0, 0], [100, 0, 0], [130, 0, 0], [200, 0, 0], [10, 0, 0], [0, 0, 0]])
+    neg = negative_mask(worlds, centres, worlds, centres)
+    # anchor 0, negatives 1 and 2: cloud 3 (100 m from 1, 70 m from 2) and the other world's 5 are far from all
+    for _ in range(20):
+        s = second_negative(0, np.array([1, 2]), neg, rng)
+        assert s in (3, 5) and neg[0, s] and neg[1, s] and neg[2, s]
+    # negatives 1 and 3: only the other world's cloud is far from all (2 is 30 m from 1)
+    assert second_negative(0, np.array([1, 3]), neg, rng) == 5
+    only_near = np.zeros_like(neg)
+    assert second_negative(0, np.array([], dtype=int), only_near, rng) is None
 
 
 def test_recall_on_a_hand_built_case():

@@ -106,11 +106,14 @@ class FeatureTNet(nn.Module):
 
 class Aggregator(nn.Module):
     def __init__(self, dim: int = 128, latents: int = 64, heads: int = 4, self_layers: int = 4, blocks: int = 2,
-                 tnet_dim: int = 32, point_dim: int = 64):
+                 tnet_dim: int = 32, point_dim: int = 64, fourier: int = 0):
         super().__init__()
         self.config = dict(dim=dim, latents=latents, heads=heads, self_layers=self_layers, blocks=blocks,
-                           tnet_dim=tnet_dim, point_dim=point_dim)
-        self.embed = nn.Sequential(nn.Linear(INPUT_DIM, tnet_dim), nn.GELU())
+                           tnet_dim=tnet_dim, point_dim=point_dim, fourier=fourier)
+        # sin and cos of the (yaw-canonical) xyz at pi * 2^k, k < fourier: periods from the whole box down to
+        # 1/2^(fourier-1) of it (2.5 m across a 40 m box at 6), so the point MLP can tell fine layout apart
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(fourier, dtype=torch.float32), persistent=False)
+        self.embed = nn.Sequential(nn.Linear(INPUT_DIM + 6 * fourier, tnet_dim), nn.GELU())
         self.tnet = FeatureTNet(tnet_dim)
         self.lift = nn.Sequential(nn.Linear(tnet_dim, point_dim), nn.GELU(), nn.Linear(point_dim, point_dim))
         self.latents = nn.Parameter(torch.randn(latents, dim) * 0.02)
@@ -132,8 +135,15 @@ class Aggregator(nn.Module):
         raw = self.embed_raw(both, v2)
         return F.normalize(raw[:b] + raw[b:], dim=1)
 
+    def features(self, points: torch.Tensor) -> torch.Tensor:
+        """The per-point input of the first MLP: the 6 input values, then the Fourier features of xyz."""
+        if not len(self.freqs):
+            return points
+        ang = (points[..., :3, None] * self.freqs).flatten(-2)  # (B, N, 3 * fourier)
+        return torch.cat([points, torch.sin(ang), torch.cos(ang)], dim=-1)
+
     def embed_raw(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-        x, _ = self.tnet(self.embed(points), valid)
+        x, _ = self.tnet(self.embed(self.features(points)), valid)
         x = self.lift(x)
         z = self.latents.unsqueeze(0).expand(points.shape[0], -1, -1)
         for block in self.blocks:
@@ -146,7 +156,7 @@ class Aggregator(nn.Module):
 
     def transforms(self, points, valid=None):
         """The T-Net matrices (for the orthogonality regulariser)."""
-        return self.tnet(self.embed(points), valid)[1]
+        return self.tnet(self.embed(self.features(points)), valid)[1]
 
 
 def canonical_yaw(points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:

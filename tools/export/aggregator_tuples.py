@@ -51,3 +51,62 @@ def quadruplet_loss(a, p, n, s, alpha: float = ALPHA, beta: float = BETA, lazy: 
         return _relu(d_ap.max() - d_an.min() + alpha) + _relu(d_ap.max() - d_sn.min() + beta)
     return (_relu(d_ap[:, None] - d_an[None, :] + alpha).mean()
             + _relu(d_ap[:, None] - d_sn[None, :] + beta).mean())
+
+
+# ------------------------------------------------------------------------------------------- in-batch tuples
+#
+# One training step embeds the clouds of a few places and builds every anchor's tuple from the other places'
+# clouds in the same batch: each cloud is embedded once and serves as a negative for every anchor it is far from,
+# and the negatives are the hardest by the embedding being trained (not a stale bank).
+
+
+def negative_mask(worlds_a, centres_a, worlds_b, centres_b) -> np.ndarray:
+    """(A, B) bool: cloud b is a negative of cloud a (another world, or the same one and > 50 m apart)."""
+    same = np.asarray(worlds_a)[:, None] == np.asarray(worlds_b)[None, :]
+    d = np.linalg.norm(np.asarray(centres_a)[:, None, :] - np.asarray(centres_b)[None, :, :], axis=2)
+    return ~same | (d > NEG_M)
+
+
+def pick_places(worlds, centres, n_places: int, rng: np.random.Generator, eligible=None, bank=None,
+                hard_fraction: float = 0.5, groups: int = 2) -> np.ndarray:
+    """Anchor indices for one in-batch step: ``groups`` worlds, ``n_places // groups`` anchors from each, every two
+    anchors of a world more than 50 m apart. In each world the first anchor is random; with a descriptor ``bank``
+    (one row per cloud), each later one is with probability ``hard_fraction`` the remaining candidate whose
+    descriptor is nearest the first's (a place the model confuses with it), else a random one. ``eligible``: bool
+    mask of the clouds that may be anchors (e.g. those with positives)."""
+    worlds, centres = np.asarray(worlds), np.asarray(centres)
+    ok = np.ones(len(worlds), bool) if eligible is None else np.asarray(eligible, bool)
+    names = np.unique(worlds[ok])
+    weight = np.array([np.count_nonzero(ok & (worlds == w)) for w in names], float)
+    chosen_worlds = rng.choice(names, min(groups, len(names)), replace=False, p=weight / weight.sum())
+    out = []
+    per = max(n_places // len(chosen_worlds), 1)
+    for w in chosen_worlds:
+        cand = np.flatnonzero(ok & (worlds == w))
+        first = int(rng.choice(cand))
+        picked = [first]
+        while len(picked) < per:
+            far = np.linalg.norm(centres[cand][:, None] - centres[picked][None], axis=2).min(axis=1) > NEG_M
+            cand = cand[far]
+            if len(cand) == 0:
+                break
+            if bank is not None and rng.random() < hard_fraction:
+                nxt = int(cand[np.argmin(np.linalg.norm(bank[cand] - bank[first], axis=1))])
+            else:
+                nxt = int(rng.choice(cand))
+            picked.append(nxt)
+        out.extend(picked)
+    return np.array(out, dtype=np.int64)
+
+
+def second_negative(anchor: int, negatives: np.ndarray, neg: np.ndarray, rng: np.random.Generator) -> int | None:
+    """The extra negative of the quadruplet among a batch: a cloud that is a negative of the anchor and of every
+    chosen negative (``neg``: the batch's (B, B) :func:`negative_mask`); failing that, the anchor's negative that
+    is a negative of most of them. None when the anchor has no negative at all."""
+    cand = np.flatnonzero(neg[anchor])
+    cand = cand[~np.isin(cand, negatives)]
+    if len(cand) == 0:
+        return None
+    score = neg[np.ix_(cand, np.asarray(negatives, dtype=np.int64))].sum(axis=1)
+    best = cand[score == score.max()]
+    return int(rng.choice(best))

@@ -10,21 +10,27 @@
 twins (00-06, 08, 09) are read for training; 07 and 10 appear only in the optional ``--monitor`` recall printout,
 which never selects a checkpoint (``last.pt`` is what gets exported).
 
-Tuples (per anchor): 2 positives (same world, centres < 20 m), 18 negatives (same world, > 50 m; another world only
-where the anchor's has too few), and one more negative far from all of them (another world than the anchor's and
-the negatives'). The negatives are mined
-from the current embedding: a bank of descriptors of every cloud, refreshed every ``--bank-every`` steps, gives
-the 12 negatives closest to the anchor plus 6 random ones; the 4 closest of those 18 (by the bank) are embedded
-again with gradients, and the loss takes the hardest positive and negative among the fresh embeddings:
+Tuples (per anchor): 2 positives (same world, centres < 20 m), 18 negatives (same world, > 50 m; another world
+only where the anchor's has too few), and one more negative far from all of them. The loss, with Euclidean
+distances between unit descriptors:
 
     L = max(d(a, p_h) - d(a, n_h) + alpha, 0) + max(d(a, p_h) - min_j d(s, n_j) + beta, 0),  alpha 0.5, beta 0.2
 
-with Euclidean distances between unit descriptors. By default the hinge is averaged over all (positive, negative)
-pairs instead of taken at the hardest pair (``aggregator_tuples.quadruplet_loss(lazy=False)``): on this CPU
-budget the lazy form collapsed every descriptor onto one point, twice, even after 150 warm-up steps of the
-averaged form (mean pairwise distance of the 07 sub-maps 0.03 at step 200); ``--lazy-after N`` switches to the
-lazy form after N steps for runs long enough to get there. In pre-training the two positives are the anchor itself under another
-yaw and a neighbouring sub-map (< 20 m; they are ~20 m apart, so some have none: then the anchor twice). Augmentation: one of the
+By default the hinge is averaged over all (positive, negative) pairs instead of taken at the hardest pair
+(``aggregator_tuples.quadruplet_loss(lazy=False)``): on this CPU budget the lazy form collapsed every descriptor
+onto one point, twice (mean pairwise distance of the 07 sub-maps 0.03 at step 200); ``--lazy-after N`` switches
+to the lazy form after N steps.
+
+Mining (``--mining``). ``batch`` (default): each step takes ``--places`` anchors from two worlds, pairwise > 50 m
+apart within a world, half of them the places whose bank descriptors are nearest a random first one
+(``aggregator_tuples.pick_places``), embeds each anchor and its positives once, and builds every anchor's tuple
+from the other places' clouds of the same step: the 18 negatives are the ones nearest the anchor in the
+embedding being trained (with gradients), the extra negative one that is far from the anchor and all of them.
+Every cloud so serves as a negative for every anchor it is far from: about 4x the tuples per embedded cloud of
+``bank``, the previous scheme, kept for comparison: per anchor, the 12 negatives nearest it in a descriptor bank
+refreshed every ``--bank-every`` steps plus 6 random ones, of which the 4 nearest are embedded with gradients.
+In pre-training the two positives are the anchor itself under another yaw and a neighbouring sub-map (< 20 m;
+they are ~20 m apart, so some have none: then the anchor twice). Augmentation: one of the
 cached yaw variants at random, a random subset of ``--max-points`` points, and a scale jitter of +-5% on query
 clouds (the VO's metric scale error). Checkpoints every 50 steps (``last.pt``); a run resumes where it stopped.
 """
@@ -45,7 +51,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
-from aggregator_tuples import NEG_M, partners, quadruplet_loss  # noqa: E402
+from aggregator_tuples import (NEG_M, POS_M, negative_mask, partners, pick_places, quadruplet_loss,  # noqa: E402
+                               second_negative)
 
 from voloc.aggregate import aggregator_input  # noqa: E402
 
@@ -142,6 +149,18 @@ def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
     return {"anchor": a, "positives": positives, "fresh": fresh.tolist(), "second": int(rng.choice(others))}
 
 
+def bank_tuples(anchors: Pool, targets: list[Pool], rng, n: int) -> list:
+    """``n`` anchors at random, each with a tuple per target pool (``build_tuple``; anchors without any positive
+    are passed over)."""
+    tuples = []
+    while len(tuples) < n:
+        a = int(rng.integers(len(anchors)))
+        tup = [build_tuple(anchors, a, t, rng) for t in targets]
+        if tup[0] is not None:
+            tuples.append(tup)
+    return tuples
+
+
 def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_points: int,
                lazy: bool = True) -> torch.Tensor:
     """One batch: every cloud the tuples need, embedded once, then the loss per (tuple, target pool)."""
@@ -172,6 +191,78 @@ def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_p
             if idx is not None:
                 losses.append(quadruplet_loss(emb[ai], emb[idx["positives"]], emb[idx["fresh"]], emb[idx["second"]],
                                               lazy=lazy))
+    return torch.stack(losses).mean()
+
+
+def has_positive(anchor_pool: Pool, target: Pool) -> np.ndarray:
+    """(len(anchor_pool),) bool: the anchor has a cloud of ``target`` closer than 20 m in its world (itself
+    excluded)."""
+    out = np.zeros(len(anchor_pool), bool)
+    for w in np.unique(anchor_pool.world):
+        a, t = np.flatnonzero(anchor_pool.world == w), np.flatnonzero(target.world == w)
+        if len(t):
+            d = np.linalg.norm(anchor_pool.centres[a][:, None] - target.centres[t][None], axis=2)
+            if target is anchor_pool:
+                d[np.arange(len(a)), np.searchsorted(t, a)] = np.inf
+            out[a] = (d < POS_M).any(axis=1)
+    return out
+
+
+def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: int, n_places: int,
+               eligible: np.ndarray, lazy: bool = False) -> torch.Tensor:
+    """One in-batch step (``aggregator_tuples``): ``n_places`` anchors, each with N_POS positives from every target
+    pool (pre-training: itself under another yaw and a neighbour), all embedded once; then each anchor's tuple
+    per target takes the N_NEG other-place clouds of that pool nearest it in the current embedding as its
+    negatives, and a cloud far from all of them as the extra one."""
+    pre = targets[0] is anchor_pool
+    places = pick_places(anchor_pool.world, anchor_pool.centres, n_places, rng, eligible=eligible,
+                         bank=anchor_pool.bank)
+    clouds, tag, worlds, centres = [], [], [], []
+
+    def add(pool_no: int, pool: Pool, j: int, cloud: np.ndarray) -> int:
+        clouds.append(cloud)
+        tag.append(pool_no)
+        worlds.append(pool.world[j])
+        centres.append(pool.centres[j])
+        return len(clouds) - 1
+
+    # pool numbers: the anchors' pool is 0 in pre-training (one pool), else 0 = maps, 1 = queries
+    anchor_no = 0 if pre else 1
+    rows = []
+    for a in places:
+        ai = add(anchor_no, anchor_pool, a, anchor_pool.cloud(a, rng, max_points))
+        pos_slots = []
+        for t, pool in enumerate(targets):
+            pool_no = 0 if pool is not anchor_pool else anchor_no
+            pos, _ = partners(anchor_pool.world[a], anchor_pool.centres[a], pool.world, pool.centres,
+                              exclude=a if pool is anchor_pool else None)
+            if pre:  # itself under another yaw, and a neighbour (or itself again)
+                picks = [a] + (list(rng.choice(pos, 1)) if len(pos) else [a])
+            elif len(pos):
+                picks = list(rng.choice(pos, N_POS, replace=len(pos) < N_POS))
+            else:
+                pos_slots.append(None)
+                continue
+            pos_slots.append([add(pool_no, pool, int(j), pool.cloud(int(j), rng, max_points)) for j in picks])
+        rows.append((ai, pos_slots))
+    emb = embed(model, clouds)
+    tag, neg = np.array(tag), negative_mask(worlds, centres, worlds, centres)
+    dist = torch.cdist(emb, emb).detach().numpy()
+    losses = []
+    for ai, pos_slots in rows:
+        for t, slots in enumerate(pos_slots):
+            if slots is None:
+                continue
+            pool_no = 0 if targets[t] is not anchor_pool else anchor_no
+            neg_t = neg & (tag == pool_no)[None, :]
+            cand = np.flatnonzero(neg_t[ai])
+            if len(cand) == 0:
+                continue
+            hard = cand[np.argsort(dist[ai, cand])[:N_NEG]]
+            s = second_negative(ai, hard, neg_t, rng)
+            if s is None:
+                continue
+            losses.append(quadruplet_loss(emb[ai], emb[slots], emb[hard], emb[s], lazy=lazy))
     return torch.stack(losses).mean()
 
 
@@ -211,7 +302,14 @@ def main(argv=None) -> int:
     ap.add_argument("--loss", choices=("vtol", "combined"), default="combined", help="fine-tuning loss")
     ap.add_argument("--queries", choices=("qref", "qraw"), default="qref", help="fine-tuning query clouds")
     ap.add_argument("--steps", type=int, default=600)
-    ap.add_argument("--batch", type=int, default=6, help="tuples per step")
+    ap.add_argument("--mining", choices=("batch", "bank"), default="batch", help="batch: tuples from the other "
+                    "places of each step's batch, negatives mined by the current embedding (default); bank: "
+                    "per-anchor tuples with negatives mined from a descriptor bank")
+    ap.add_argument("--places", type=int, default=16, help="places (anchors) per step with --mining batch")
+    ap.add_argument("--batch", type=int, default=6, help="tuples per step with --mining bank")
+    ap.add_argument("--fourier", type=int, default=6, help="Fourier frequencies of xyz in the point embedding "
+                    "(new models only; 0: none)")
+    ap.add_argument("--hold-out", default="", help="comma-separated training twins to leave out (validation)")
     ap.add_argument("--lr", type=float, default=None, help="default 1e-3 pre-training, 2e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
     ap.add_argument("--bank-every", type=int, default=75)
@@ -227,56 +325,56 @@ def main(argv=None) -> int:
     cache, out = Path(args.cache), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    maps = Pool(cache, "map", TRAIN_SEQS)
+    seqs = [q for q in TRAIN_SEQS if q not in args.hold_out.split(",")]
+    maps = Pool(cache, "map", seqs)
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
     else:
-        anchors = Pool(cache, args.queries, TRAIN_SEQS)
+        anchors = Pool(cache, args.queries, seqs)
         targets = [maps] + ([anchors] if args.loss == "combined" else [])
-    model = Aggregator()
-    head_params = list(model.head.parameters())
-    base_params = [p for n, p in model.named_parameters() if not n.startswith("head.")]
     lr = args.lr or (3e-4 if args.stage == "pretrain" else 1e-4)
     head_lr = lr * (10.0 if args.stage == "finetune" else 1.0)
-    opt = torch.optim.AdamW([{"params": base_params, "lr": lr}, {"params": head_params, "lr": head_lr}],
-                            weight_decay=1e-4)
     base_lrs = [lr, head_lr]
     step, history = 0, []
     last = out / "last.pt"
+    ck = None
     if last.is_file():
         ck = torch.load(last, weights_only=False)
+        print(f"resumed at step {ck['step']}")
+    elif args.init and args.init != "none":
+        ck = torch.load(args.init, weights_only=False)
+        print(f"initialised from {args.init}")
+    model = Aggregator(**ck["config"]) if ck else Aggregator(fourier=args.fourier)
+    if ck:
         model.load_state_dict(ck["model"])
+    opt = torch.optim.AdamW([{"params": [p for n, p in model.named_parameters() if not n.startswith("head.")],
+                              "lr": lr}, {"params": list(model.head.parameters()), "lr": head_lr}],
+                            weight_decay=1e-4)
+    if last.is_file():
         opt.load_state_dict(ck["opt"])
         step, history = ck["step"], ck["history"]
         rng = np.random.default_rng(args.seed + step)
-        print(f"resumed at step {step}")
-    elif args.init and args.init != "none":
-        model.load_state_dict(torch.load(args.init, weights_only=False)["model"])
-        print(f"initialised from {args.init}")
+    eligible = np.ones(len(anchors), bool) if args.stage == "pretrain" else has_positive(anchors, maps)
     print(f"{args.stage}: {len(anchors)} anchors ({anchors.kind}), targets {[t.kind for t in targets]} "
           f"({[len(t) for t in targets]}), {count_parameters(model)} parameters", flush=True)
     (out / "config.json").write_text(json.dumps({"args": vars(args), "model": model.config,
-                                                 "train_sequences": TRAIN_SEQS}, indent=2) + "\n")
+                                                 "train_sequences": seqs}, indent=2) + "\n")
     model.train()
     t0 = time.perf_counter()
-    order = rng.permutation(len(anchors))
-    cursor, running = 0, []
+    running = []
     while step < args.steps:
-        if step % args.bank_every == 0 or any(p.bank is None for p in [anchors, *targets]):
-            for p in {id(x): x for x in [anchors, *targets]}.values():
+        banked = [anchors] if args.mining == "batch" else list({id(x): x for x in [anchors, *targets]}.values())
+        if step % args.bank_every == 0 or any(p.bank is None for p in banked):
+            for p in banked:
                 refresh_bank(model, p, rng, args.max_points)
         for g, base in zip(opt.param_groups, base_lrs):  # warm-up 20 steps, then cosine
             g["lr"] = base * min(1.0, (step + 1) / 20) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
-        tuples = []
-        while len(tuples) < args.batch:
-            if cursor >= len(order):
-                order, cursor = rng.permutation(len(anchors)), 0
-            a = int(order[cursor])
-            cursor += 1
-            tup = [build_tuple(anchors, a, t, rng) for t in targets]
-            if tup[0] is not None:
-                tuples.append(tup)
-        loss = tuple_loss(model, tuples, anchors, targets, rng, args.max_points, lazy=0 <= args.lazy_after <= step)
+        lazy = 0 <= args.lazy_after <= step
+        if args.mining == "batch":
+            loss = batch_loss(model, anchors, targets, rng, args.max_points, args.places, eligible, lazy=lazy)
+        else:
+            loss = tuple_loss(model, bank_tuples(anchors, targets, rng, args.batch), anchors, targets, rng,
+                              args.max_points, lazy=lazy)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
