@@ -64,6 +64,12 @@ def test_knn_with_exact_duplicates_excludes_only_the_point_itself():
         copies = {5, *range(100, 110)} - {i}
         assert set(idx[i, :10]) == copies and np.all(dist[i, :10] == 0)
     np.testing.assert_allclose(dist, _brute_knn_self(pts, 12)[0], atol=1e-6)
+    # FLANN's whole answer (the ``out`` buffers) holds each point itself in column 0, even among copies
+    d_out, i_out = np.empty((300, 13), np.float32), np.empty((300, 13), np.int32)
+    d2, nbr = NeighborIndex(pts).query_self_sq(12, out=(d_out, i_out))
+    np.testing.assert_array_equal(i_out[:, 0], np.arange(300))
+    np.testing.assert_array_equal(d_out[:, 0], 0.0)
+    np.testing.assert_array_equal(np.sqrt(d2), dist.astype(np.float32))
 
 
 def test_neighbor_index_queries_and_row_subsets():
@@ -100,6 +106,10 @@ def test_neighbor_index_from_columns_into_given_buffers():
     assert np.shares_memory(d2, d_out) and np.shares_memory(idx, i_out)
     np.testing.assert_array_equal(idx, ref_idx)
     np.testing.assert_array_equal(d2, ref_d2)
+    # the whole rows: the point itself first, at distance 0
+    np.testing.assert_array_equal(i_out[:, 0], np.arange(800))
+    np.testing.assert_array_equal(d_out[:, 0], 0.0)
+    np.testing.assert_array_equal(i_out[:, 1:], idx)
     with pytest.raises(ValueError, match="data_out"):
         NeighborIndex(pts, data_out=np.empty((800, 3)))
     with pytest.raises(ValueError, match="out must"):
@@ -183,10 +193,11 @@ def test_distinct_pairs_weigh_every_midpoint_as_the_full_densification_even_with
     rng = np.random.default_rng(15)
     pts = np.vstack([grid.astype(float), rng.uniform(0, 8, (60, 3))])
     for k in (1, 6, 10):
-        d2, nbr = NeighborIndex(pts).query_self_sq(k)
+        rows_d2, rows_nbr = np.empty((len(pts), k + 1), np.float32), np.empty((len(pts), k + 1), np.int32)
+        _, nbr = NeighborIndex(pts).query_self_sq(k, out=(rows_d2, rows_nbr))  # whole rows: the point first
         keep = np.ones(len(pts), dtype=bool)
         full = Counter((min(i, j), max(i, j)) for i in range(len(pts)) for j in nbr[i].tolist())
-        i1, j1, i2, j2 = _distinct_pairs(d2, nbr, keep)
+        i1, j1, i2, j2 = _distinct_pairs(rows_d2, rows_nbr, keep)
         got = Counter()
         for w, (a, b) in [(1, (i1, j1)), (2, (i2, j2))]:
             for i, j in zip(a.tolist(), b.tolist()):
@@ -195,11 +206,17 @@ def test_distinct_pairs_weigh_every_midpoint_as_the_full_densification_even_with
         assert len(i1) + len(i2) < sum(full.values())  # and the mutual pairs' copies are not computed
 
 
-def test_refine_equals_the_full_densification_on_the_same_float32_grid():
+def _long_street(rng, n):
+    """A 2 km road: 20000 voxels along x, too many for the int16 voxel words (the mixed-radix keys instead)."""
+    return np.column_stack([rng.uniform(0, 2000, n), rng.uniform(-6, 6, n), rng.normal(0, 0.02, n)])
+
+
+@pytest.mark.parametrize("cloud", [_street_like, _long_street])
+def test_refine_equals_the_full_densification_on_the_same_float32_grid(cloud):
     """Without outlier removal (mu huge), refine is exactly: K nearest neighbours, every midpoint in float32 voxel
     units from the points' corner, one centroid per voxel, in voxel-key order."""
     rng = np.random.default_rng(16)
-    pts = _street_like(rng, 3000)
+    pts = cloud(rng, 3000)
     out, stats = refine(pts, QPCConfig(outlier_mu=1e9))
     assert stats["after_outliers"] == 3000
     _, idx = NeighborIndex(pts).query_self(20)

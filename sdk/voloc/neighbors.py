@@ -95,7 +95,9 @@ class NeighborIndex:
         """:meth:`query_self` as FLANN computes it, without conversions: squared distances (M, k) float32 (from
         the float32 coordinates, the same value for a pair whichever point asks) and indices (M, k) int32: views
         of FLANN's (M, k + 1) answer, the caller's to modify. ``out``: (M, k + 1) C-contiguous float32 and int32
-        arrays to hold that answer (reusable buffers: no allocation, no page faults on big queries)."""
+        arrays to hold that answer (reusable buffers: no allocation, no page faults on big queries); their column 0
+        then holds each point itself (at squared distance 0), the k neighbours follow: whole rows, for callers
+        that prefer contiguous (M, k + 1) arrays to the (M, k) views."""
         if not 1 <= k < self.n:
             raise ValueError(f"k must be in 1..{self.n - 1} (the other points), got {k}")
         if rows is None:
@@ -120,6 +122,7 @@ class NeighborIndex:
             order = np.argsort(idx[odd] == me[:, None], axis=1, kind="stable")
             d2[odd, 1:] = np.take_along_axis(d2[odd], order, axis=1)[:, :k]
             idx[odd, 1:] = np.take_along_axis(idx[odd], order, axis=1)[:, :k]
+            d2[odd, 0], idx[odd, 0] = 0.0, me  # and column 0 of FLANN's answer holds the point itself, always
         return d2[:, 1:], idx[:, 1:]
 
 

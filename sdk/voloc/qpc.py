@@ -21,13 +21,16 @@ Normalisations, in order (every one documented, none hidden):
 from __future__ import annotations
 
 import logging
-import threading
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from .neighbors import NeighborIndex
+from .refine_workspace import Workspace as _Workspace
+from .refine_workspace import release_workspace  # noqa: F401  (part of this module's API)
+from .refine_workspace import workspace as _workspace
 from .vo.result import VOResult
 
 log = logging.getLogger("voloc.qpc")
@@ -161,78 +164,7 @@ def _voxel_centroids(units: np.ndarray, span: np.ndarray, weights: np.ndarray | 
     return out
 
 
-class _Workspace:
-    """Scratch memory that outlives a :func:`refine` call, one per thread (:func:`_workspace`).
-
-    A refine of a 20k-point cloud goes through about 30 MB of temporaries. Allocated afresh on every call, glibc
-    serves the big ones by ``mmap`` or hands them back to the system when the top of its heap is freed, and the
-    kernel zero-fills every page again on its first touch: thousands of page faults per call (7-13 ms at 20k
-    points). Kept here and overwritten instead, they cost nothing after the first call, and no process-wide
-    allocator setting is touched.
-
-    ``array(name, shape, dtype)`` is a view of the byte buffer ``name`` (grown, with 25 % headroom, when too
-    small); its contents are whatever the last user left. Temporaries whose lifetimes do not overlap share a name
-    (whatever their dtypes), which keeps the memory touched per call, and so the cache misses, down. A buffer that
-    would take the workspace beyond ``max_bytes`` is not kept (allocated afresh each time), so one huge cloud
-    does not pin its memory.
-    """
-
-    def __init__(self, max_bytes: int):
-        self.max_bytes = int(max_bytes)
-        self._buffers: dict[str, np.ndarray] = {}
-        self._ranges: dict[str, np.ndarray] = {}
-
-    @property
-    def nbytes(self) -> int:
-        return sum(b.nbytes for b in self._buffers.values()) + sum(r.nbytes for r in self._ranges.values())
-
-    def array(self, name: str, shape, dtype) -> np.ndarray:
-        dtype = np.dtype(dtype)
-        shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(s) for s in shape)
-        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        buf = self._buffers.get(name)
-        if buf is None or len(buf) < nbytes:
-            grown = nbytes + nbytes // 4 + 4096
-            if self.nbytes - (len(buf) if buf is not None else 0) + grown > self.max_bytes:
-                return np.empty(shape, dtype=dtype)
-            self._buffers[name] = buf = np.empty(grown, dtype=np.uint8)
-        return buf[:nbytes].view(dtype).reshape(shape)
-
-    def arange(self, n: int, dtype=np.intp) -> np.ndarray:
-        """``np.arange(n, dtype=dtype)`` (read-only), from a cached longer range."""
-        dtype = np.dtype(dtype)
-        r = self._ranges.get(dtype.str)
-        if r is None or len(r) < n:
-            r = np.arange(n + n // 4 + 64, dtype=dtype)
-            r.flags.writeable = False
-            if self.nbytes + r.nbytes > self.max_bytes:
-                return r[:n]
-            self._ranges[dtype.str] = r
-        return r[:n]
-
-    def clear(self) -> None:
-        self._buffers.clear()
-        self._ranges.clear()
-
-
 _LEAF_SIZE = 16  # the refine's k-d tree: a little faster to build than NeighborIndex's default, as fast to query
-_WORKSPACE_MAX_BYTES = 160 << 20  # about 1.3 KB per point: clouds up to ~120k points keep all their buffers
-_local = threading.local()
-
-
-def _workspace() -> _Workspace:
-    ws = getattr(_local, "workspace", None)
-    if ws is None:
-        ws = _local.workspace = _Workspace(_WORKSPACE_MAX_BYTES)
-    return ws
-
-
-def release_workspace() -> None:
-    """Free the calling thread's refine scratch memory (:func:`refine` keeps it between calls, sized by the
-    largest cloud refined so far, so that later calls cause no page faults)."""
-    ws = getattr(_local, "workspace", None)
-    if ws is not None:
-        ws.clear()
 
 
 def _take(a: np.ndarray, indices: np.ndarray, out: np.ndarray, axis: int | None = None) -> np.ndarray:
@@ -305,8 +237,8 @@ def _nearest_among(index: NeighborIndex, rows: np.ndarray, allowed: np.ndarray,
 
 
 def _rows_with_outliers(nbr: np.ndarray, keep: np.ndarray, scratch: np.ndarray) -> np.ndarray:
-    """The inliers (``keep``) with an outlier among their neighbours ``nbr`` (N, k), sorted; ``scratch``: an
-    (N, k) bool buffer."""
+    """The inliers (``keep``) with an outlier among their neighbours ``nbr`` (N, k) (or whole rows (N, k + 1), the
+    point itself first: an inlier is no outlier), sorted; ``scratch``: a bool buffer of ``nbr``'s shape."""
     hit = np.flatnonzero(_take(~keep, nbr, scratch)) // nbr.shape[1]
     return np.unique(hit[np.take(keep, hit)])
 
@@ -315,12 +247,14 @@ def _distinct_pairs(d2: np.ndarray, nbr: np.ndarray, keep: np.ndarray, ws: _Work
                     slots: tuple[str, str, str] = ("pairs_word", "pairs_bool_a", "pairs_bool_b")
                     ) -> tuple[np.ndarray, ...]:
     """The (point, neighbour) pairs of the densification with each distinct midpoint once: (i1, j1) the pairs of
-    weight 1, (i2, j2) those of weight 2, as intp index arrays. ``d2``, ``nbr`` (N, k): every point's squared
-    distances to and indices of its K neighbours, nearest first (the final lists: an inlier's K nearest inliers),
-    as :meth:`NeighborIndex.query_self_sq` gives them (any integer type; intp is the fastest); ``keep`` (N,): the
+    weight 1, (i2, j2) those of weight 2, as intp index arrays. ``d2``, ``nbr`` (N, k + 1): whole rows as FLANN
+    answers a self query (:meth:`NeighborIndex.query_self_sq` with ``out``): each point itself first (at squared
+    distance 0), then its squared distances to and indices of its k neighbours, nearest first (the final lists:
+    an inlier's k nearest inliers); any integer type, intp C-contiguous is the fastest; ``keep`` (N,): the
     inliers, the only rows used. ``ws``: where the temporaries and the results live (the results stay valid until
-    the workspace's next use); ``slots``: the names of its buffers for an (N, k) word and two (N, k) bool
-    temporaries.
+    the workspace's next use); ``slots``: the names of its buffers for an (N, k + 1) word and two (N, k + 1) bool
+    temporaries. Whole rows make every pass one flat, contiguous loop (numpy runs (N, k) views of them row by
+    row, several times slower).
 
     Point ``i``'s neighbour ``j`` gives the same midpoint as ``j``'s neighbour ``i`` when the pair is mutual; in a
     street cloud about 85 % of the pairs are, so about 40 % of the midpoints are copies. ``i`` is certainly in
@@ -332,34 +266,39 @@ def _distinct_pairs(d2: np.ndarray, nbr: np.ndarray, keep: np.ndarray, ws: _Work
     """
     ws = ws or _Workspace(0)
     word, bool_a, bool_b = slots
-    n, k = nbr.shape
+    n, w = nbr.shape  # w = k + 1: the point itself, then its k neighbours
     if nbr.dtype != np.intp or not nbr.flags.c_contiguous:
-        nbr = _copy(nbr, ws.array("pairs_nbr", (n, k), np.intp))
-    rows = ws.arange(n)[:, None]
+        nbr = _copy(nbr, ws.array("pairs_nbr", (n, w), np.intp))
+    d2 = np.ascontiguousarray(d2)
+    flat_d2, flat_nbr = d2.reshape(-1), nbr.reshape(-1)
     last_d2, last = np.ascontiguousarray(d2[:, -1]), np.ascontiguousarray(nbr[:, -1])
-    reach = _take(last_d2, nbr, ws.array(word, (n, k), last_d2.dtype))  # j's k-th distance
-    mutual = np.less(d2, reach, out=ws.array(bool_a, (n, k), bool))  # i is certainly in j's list
-    flag = np.equal(d2, reach, out=ws.array(bool_b, (n, k), bool))
+    reach = _take(last_d2, flat_nbr, ws.array(word, n * w, last_d2.dtype))  # j's k-th distance
+    mutual = np.less(flat_d2, reach, out=ws.array(bool_a, n * w, bool))  # i is certainly in j's list
+    flag = np.equal(flat_d2, reach, out=ws.array(bool_b, n * w, bool))
     # ... or is j's k-th neighbour itself, then at exactly j's k-th distance (a few entries: test those only)
     at_last = np.flatnonzero(flag)
-    mutual.reshape(-1)[at_last] = np.take(last, np.take(nbr.reshape(-1), at_last)) == at_last // k
+    mutual[at_last] = np.take(last, np.take(flat_nbr, at_last)) == at_last // w
     # ... and j in i's: always, but where i's k-th distance is tied inside i's own list
-    tied = np.flatnonzero(d2[:, -2] == last_d2) if k > 1 else np.zeros(0, dtype=np.intp)
+    tied = np.flatnonzero(d2[:, -2] == last_d2) if w > 2 else np.zeros(0, dtype=np.intp)
     if len(tied):
         sure = d2[tied] < last_d2[tied, None]
         sure[:, -1] = True
-        mutual[tied] &= sure
-    inlier = keep[:, None]
-    np.greater(inlier, mutual, out=flag)  # an inlier's pair, not mutual
+        mutual.reshape(n, w)[tied] &= sure
+    outliers = np.flatnonzero(~keep)
+    # weight 1: an inlier's pair, not mutual (the point itself, column 0, is no pair)
+    np.logical_not(mutual, out=flag)
+    rows = flag.reshape(n, w)
+    rows[:, 0] = False
+    rows[outliers] = False
     f1 = np.flatnonzero(flag)
-    np.greater(nbr, rows, out=flag)
+    # weight 2: an inlier's mutual pair with a larger neighbour index (never the point itself)
+    np.greater(nbr, ws.arange(n)[:, None], out=rows)
     flag &= mutual
-    flag &= inlier
+    rows[outliers] = False
     f2 = np.flatnonzero(flag)
-    flat_nbr = nbr.reshape(-1)
     out = []
     for name, f in (("1", f1), ("2", f2)):
-        out.append(np.floor_divide(f, k, out=ws.array("pairs_i" + name, len(f), np.intp)))
+        out.append(np.floor_divide(f, w, out=ws.array("pairs_i" + name, len(f), np.intp)))
         out.append(_take(flat_nbr, f, ws.array("pairs_j" + name, len(f), np.intp)))
     return tuple(out)
 
@@ -381,18 +320,22 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     computed once and counts twice in its voxel's centroid (:func:`_distinct_pairs`), which is the same centroid.
     The midpoints are float32 in voxel units from the inliers' minimum corner (a 40 m box at 0.1 m resolves to
     3 um), the centroids float64. The output is in voxel-key order (x, then y, then z), whatever the input order.
-    Every pass runs over contiguous coordinate columns (3, N), which numpy does several times faster than over
-    (N, 3) rows, into the calling thread's workspace (:class:`_Workspace`), kept between calls so that big
-    temporaries cause no page faults (:func:`release_workspace` frees it).
+    The passes run over contiguous arrays, which numpy does several times faster than over strided views: the
+    neighbour lists as FLANN's whole (N, K + 1) rows (the point itself first), the points and midpoints as
+    (w / 2, z, y, x) float32 quadruples (w the weight), each gathered as one 16-byte word and truncated to the
+    voxel's sort word in one conversion (:func:`_sort_voxels`). Everything lives in the calling thread's workspace
+    (:class:`voloc.refine_workspace.Workspace`), kept between calls so that big temporaries cause no page faults
+    (:func:`release_workspace` frees it).
     """
     cfg = config or QPCConfig()
     t0 = time.perf_counter()
     ws = _workspace()
     # Workspace slots, each reused by temporaries whose lives do not overlap (less memory touched per call):
-    # "A" (3, N) float64: the input columns, then the inliers', then the voxel units; "B" (N, 3) float32: the
-    # k-d tree's coordinates, then the voxel units in float32; "C", "D" FLANN's distances and indices (N, K+1),
-    # later the voxel sort's words and key order; "E", "F" (N, K) words: the neighbours as intp and gathers, later
-    # voxel keys, group numbers and per-voxel sums; "G", "H" (N, K) bool.
+    # "A" (3, N) float64: the input columns, then the inliers', then the voxel units; "B" (N, 3) float32: the k-d
+    # tree's coordinates, then the points as quadruples (N, 4); "C", "D" FLANN's distances and indices (N, K + 1),
+    # later the voxel sort's words and key order, then a float64 column; "E" the neighbours as intp (N, K + 1),
+    # later the int16 voxel cells and each point's voxel; "F" the distances (N, K + 1) and the pairs' distance
+    # word, later the midpoints' second points, the group numbers and the per-voxel sums; "G", "H" (N, K + 1) bool.
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = len(points)
     cols_in = _copy(points.T, ws.array("A", (3, n), np.float64))
@@ -404,85 +347,117 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     k_out, k_den = cfg.outlier_k, min(cfg.densify_k, max(n - 1, 0))
     k = max(k_out, k_den)
     keep = np.ones(n, dtype=bool)
-    d2 = nbr = None
+    d2 = nbr = None  # (N, k_den + 1) whole rows: the point itself, then its neighbours
     if n > k + 1:
         index = NeighborIndex(cols, leaf_size=_LEAF_SIZE, columns=True, data_out=ws.array("B", (n, 3), np.float32))
-        d2, nbr32 = index.query_self_sq(k, out=(ws.array("C", (n, k + 1), np.float32),
-                                                ws.array("D", (n, k + 1), np.int32)))
-        dist = np.sqrt(d2[:, :k_out], out=ws.array("F", (n, k_out), np.float32))
-        t = np.einsum("ij->i", dist, dtype=np.float64)  # the row sums, in float64 (faster than .sum(axis=1))
+        full_d2, full_nbr = ws.array("C", (n, k + 1), np.float32), ws.array("D", (n, k + 1), np.int32)
+        index.query_self_sq(k, out=(full_d2, full_nbr))  # column 0: the point itself, at distance 0
+        # the mean distances, the row sums in float64: over the whole rows where they are the K nearest (one flat
+        # pass, the point itself adds 0)
+        if k_out == k:
+            dist = np.sqrt(full_d2, out=ws.array("F", (n, k + 1), np.float32))
+        else:
+            dist = np.sqrt(full_d2[:, 1:k_out + 1], out=ws.array("F", (n, k_out), np.float32))
+        t = np.einsum("ij->i", dist, dtype=np.float64)  # faster than .sum(axis=1)
         t *= 1.0 / k_out
         keep = t < t.mean() + cfg.outlier_mu * t.std()
         if k_den > 0 and np.count_nonzero(keep) > k_den:
-            d2 = d2[:, :k_den]
-            nbr = _copy(nbr32[:, :k_den], ws.array("E", (n, k_den), np.intp))  # intp: numpy's index type
-            dirty = _rows_with_outliers(nbr, keep, ws.array("G", (n, k_den), bool))
+            d2 = full_d2 if k_den == k else _copy(full_d2[:, :k_den + 1],
+                                                          ws.array("d2_den", (n, k_den + 1), np.float32))
+            nbr = _copy(full_nbr[:, :k_den + 1], ws.array("E", (n, k_den + 1), np.intp))  # numpy's index type
+            dirty = _rows_with_outliers(nbr, keep, ws.array("G", (n, k_den + 1), bool))
             if len(dirty):
-                d2[dirty], nbr[dirty] = _nearest_among_sq(index, dirty, keep, k_den)
+                d2[dirty, 1:], nbr[dirty, 1:] = _nearest_among_sq(index, dirty, keep, k_den)
         del index  # it reads slot B
     elif k_den > 0 and n > 1:
-        d2, nbr = NeighborIndex(cols, columns=True).query_self_sq(k_den)
+        d2, nbr = np.empty((n, k_den + 1), np.float32), np.empty((n, k_den + 1), np.int32)
+        NeighborIndex(cols, columns=True).query_self_sq(k_den, out=(d2, nbr))
     t1 = time.perf_counter()
     kept_rows = np.flatnonzero(keep)
     n_kept = len(kept_rows)
     if n_kept == 0:
         return np.zeros((0, 3)), _refine_stats(n, 0, 0, 0, 0, (t0, t1, t1, t1))
     # Densify directly in voxel units from the inliers' corner: the midpoints lie between inliers, so the inliers'
-    # bounds are the dense cloud's, and the voxel coordinates are plain truncations.
+    # bounds are the dense cloud's, and the voxel coordinates are plain truncations. Each point is a float32
+    # quadruple (w / 2, z, y, x), w its weight, gathered as one 16-byte word (:func:`_words`).
     lo = _take(cols, kept_rows, ws.array("A", (3, n_kept), np.float64), axis=1).min(axis=1)
     units64 = np.subtract(cols, lo[:, None], out=ws.array("A", (3, n), np.float64))
     units64 *= 1.0 / cfg.voxel_m
-    units = _copy(units64, ws.array("B", (3, n), np.float32))
+    quads = ws.array("B", (n, 4), np.float32)
+    np.copyto(quads[:, :0:-1], units64.T, casting="unsafe")  # x, y, z into lanes 3, 2, 1
+    quads[:, 0] = 0.5
     i1 = j1 = i2 = j2 = np.zeros(0, dtype=np.intp)
     if nbr is not None:
         i1, j1, i2, j2 = _distinct_pairs(d2, nbr, keep, ws, slots=("F", "G", "H"))
     m1 = n_kept + len(i1)  # the inliers and the midpoints of weight 1, then those of weight 2
     total = m1 + len(i2)
-    # A weight-2 midpoint is stored as the sum of its two points (twice the midpoint, exactly: its share of its
-    # voxel's sum), which skips its halving.
-    dense = ws.array("dense", (3, total), np.float32)
-    other = ws.array("F", max(len(i1), len(i2)), np.float32)
-    for d in range(3):
-        c, col = units[d], dense[d]
-        _take(c, kept_rows, col[:n_kept])
-        mids = _take(c, i1, col[n_kept:m1])
-        mids += _take(c, j1, other[:len(j1)])
-        mids *= 0.5
-        sums = _take(c, i2, col[m1:])
-        sums += _take(c, j2, other[:len(j2)])
+    # A weight-2 midpoint is stored as the sum of its two points (twice the midpoint, exactly, and w / 2 = 1: its
+    # share of its voxel's sums), which skips its halving.
+    dense = ws.array("dense", (total, 4), np.float32)
+    other = ws.array("F", (max(len(i1), len(i2)), 4), np.float32)
+    words, dense_words, other_words = (_words(a) for a in (quads, dense, other))
+    _take(words, kept_rows, dense_words[:n_kept])
+    mids = dense[n_kept:m1]
+    _take(words, i1, dense_words[n_kept:m1])
+    mids += _take(words, j1, other_words[:len(j1)]).view(np.float32).reshape(-1, 4)
+    mids *= 0.5
+    _take(words, i2, dense_words[m1:])
+    dense[m1:] += _take(words, j2, other_words[:len(j2)]).view(np.float32).reshape(-1, 4)
     t2 = time.perf_counter()
-    # One mixed-radix voxel key (x major) per point: the floor of each coordinate (non-negative: truncation),
-    # floor(s / 2) for a weight-2 sum s >= 0 (= floor(floor(s) / 2): the voxel of the midpoint s / 2).
-    span = [int(dense[d, :n_kept].max()) + 1 for d in range(3)]  # the inliers' bounds are the cloud's
-    narrow = float(span[0]) * span[1] * span[2] < 2.0**31
-    key = ws.array("E", total, np.int32 if narrow else np.int64)
-    cell = ws.array("F", total, key.dtype)
-    for d in range(3):
-        q = key if d == 0 else cell
-        np.copyto(q, dense[d], casting="unsafe")
-        q[m1:] >>= 1
-        if d:
-            key *= span[d]
-            key += cell
-    order, number = _sort_groups(key, ws, slots=("C", "D", "G", "F"))
+    order, number = _sort_voxels(dense, n_kept, m1, ws)
     m = int(number[-1]) + 1
     voxel_of = ws.array("E", total, np.intp)
     voxel_of[order] = number
-    # Sums per voxel into kept buffers (:func:`_sum_by`): the weights (1, or 2 for a weight-2 sum), then the
-    # coordinates.
-    weights = ws.array("C", total, np.float64)
-    weights[:m1] = 1.0
-    weights[m1:] = 2.0
+    # Sums per voxel into kept buffers (:func:`_sum_by`): the half weights, then the coordinates.
+    column = ws.array("C", total, np.float64)
     counts, sums = ws.array("F", (2, m), np.float64)
-    scale = np.divide(cfg.voxel_m, _sum_by(voxel_of, weights, counts), out=counts)
+    scale = np.divide(0.5 * cfg.voxel_m, _sum_by(voxel_of, _copy(dense[:, 0], column), counts), out=counts)
     out = np.empty((m, 3))
     for d in range(3):
-        _sum_by(voxel_of, _copy(dense[d], weights), sums)
+        _sum_by(voxel_of, _copy(dense[:, 3 - d], column), sums)
         sums *= scale
         np.add(sums, lo[d], out=out[:, d])
     t3 = time.perf_counter()
-    return out, _refine_stats(n, n_kept, n_kept * (1 + (nbr.shape[1] if nbr is not None else 0)), total, m,
+    return out, _refine_stats(n, n_kept, n_kept * (1 + (nbr.shape[1] - 1 if nbr is not None else 0)), total, m,
                               (t0, t1, t2, t3))
+
+
+def _sort_voxels(dense: np.ndarray, n_kept: int, m1: int, ws: _Workspace) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sort_groups` of the densified cloud's quadruples (w / 2, z, y, x) (M, 4) float32 in voxel units
+    (the inliers ``[:n_kept]``, the weight-1 midpoints, then from ``m1`` the weight-2 sums) by voxel, in voxel-key
+    order (x, then y, then z): the floor of each coordinate (non-negative: truncation), floor(s / 2) for a
+    weight-2 sum s >= 0 (= floor(floor(s) / 2): the voxel of the midpoint s / 2).
+
+    Truncated to int16, a quadruple is a little-endian 64-bit word x << 48 | y << 32 | z << 16 (the weight lane
+    truncates to 0), already ordered as the voxel keys: shifted to make room for the index below it, it is the
+    sort word itself. Too wide a grid for that (or a big-endian machine) takes mixed-radix int64 keys instead."""
+    total = len(dense)
+    span = [int(dense[:n_kept, 3 - d].max()) + 1 for d in range(3)]  # the inliers' bounds are the cloud's
+    bits = max(int(total - 1).bit_length(), 1)
+    slots = ("C", "D", "G", "F")
+    if sys.byteorder == "little" and 2 * max(span) < 2**15 and bits <= 31 and span[0] <= 2 ** (31 - bits):
+        cells = _copy(dense, ws.array("E", (total, 4), np.int16))
+        cells[m1:] >>= 1
+        cell_words = cells.view(np.int64).reshape(total)
+        packed = ws.array("C", total, np.int64)
+        if bits >= 16:
+            np.left_shift(cell_words, bits - 16, out=packed)
+        else:
+            np.right_shift(cell_words, 16 - bits, out=packed)
+        packed |= ws.arange(total, np.int64)
+        return _group_packed(packed, bits, ws, slots[1:])
+    cells = _copy(dense[:, 1:], ws.array("E", (total, 3), np.int64))
+    cells[m1:] >>= 1
+    key = cells[:, 2] * (span[1] * span[2])
+    key += cells[:, 1] * span[2]
+    key += cells[:, 0]
+    return _sort_groups(key, ws, slots)
+
+
+def _words(quads: np.ndarray) -> np.ndarray:
+    """An (M, 4) float32 array as M 16-byte words (complex128, never computed with: numpy gathers those with one
+    copy each, about three times faster than the three coordinates one by one)."""
+    return quads.view(np.complex128).reshape(len(quads))
 
 
 _FAST_ADD_AT = np.lib.NumpyVersion(np.__version__) >= "1.25.0"  # ufunc.at's fast loops
@@ -521,17 +496,32 @@ def _sort_groups(key: np.ndarray, ws: _Workspace | None = None,
         packed = key if key.dtype == np.int64 else _copy(key, ws.array(packed_slot, n, np.int64))
         packed <<= bits
         packed |= ws.arange(n, np.int64)
-        packed.sort()
-        order = np.bitwise_and(packed, (1 << bits) - 1, out=ws.array(order_slot, n, np.int64))
-        packed >>= bits
-        skey = packed
-    else:  # a huge extent: key and index do not fit one word
-        order = np.argsort(key, kind="stable")
-        skey = key[order]
+        return _group_packed(packed, bits, ws, (order_slot, new_slot, number_slot))
+    # a huge extent: key and index do not fit one word
+    order = np.argsort(key, kind="stable")
+    return order, _number_groups(key[order], ws, (new_slot, number_slot))
+
+
+def _group_packed(packed: np.ndarray, bits: int, ws: _Workspace,
+                  slots: tuple[str, str, str]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sort_groups` of int64 sort words ``packed`` (n,) >= 0 that hold a key above the ``bits``-bit index
+    of its point (sorted in place, then made the keys); ``slots``: the workspace's buffers for the order, a bool
+    temporary and the group numbers."""
+    order_slot, new_slot, number_slot = slots
+    packed.sort()
+    order = np.bitwise_and(packed, (1 << bits) - 1, out=ws.array(order_slot, len(packed), np.int64))
+    packed >>= bits
+    return order, _number_groups(packed, ws, (new_slot, number_slot))
+
+
+def _number_groups(skey: np.ndarray, ws: _Workspace, slots: tuple[str, str]) -> np.ndarray:
+    """The group number (intp) of each of the sorted keys ``skey`` (n,), numbered from 0 in key order."""
+    new_slot, number_slot = slots
+    n = len(skey)
     new = ws.array(new_slot, n, bool)  # a group starts here, but the first one (numbered 0)
     new[0] = False
     np.not_equal(skey[1:], skey[:-1], out=new[1:])
-    return order, np.cumsum(new, dtype=np.intp, out=ws.array(number_slot, n, np.intp))
+    return np.cumsum(new, dtype=np.intp, out=ws.array(number_slot, n, np.intp))
 
 
 def _group_by_key(key: np.ndarray, ws: _Workspace | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
