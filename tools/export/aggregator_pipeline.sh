@@ -10,9 +10,9 @@
 set -euo pipefail
 DATA=${1:?usage: aggregator_pipeline.sh DATA}
 HERE=$(cd "$(dirname "$0")" && pwd)
-TRAIN_CAMERA=${TRAIN_CAMERA:-"06 09 05 03 00"}    # camera twins rendered for fine-tuning queries
+TRAIN_CAMERA=${TRAIN_CAMERA:-"06 09 05 03 00 08"} # camera twins rendered for fine-tuning queries (03: validation)
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-700}
-FINETUNE_STEPS=${FINETUNE_STEPS:-400}
+FINETUNE_STEPS=${FINETUNE_STEPS:-900}
 ALL_MAPS="00 01 02 03 04 05 06 07 08 09 10"
 
 # 1. camera twins (same worlds as the LiDAR twins: seed 0) and the test twins' camera and LiDAR
@@ -34,9 +34,9 @@ python "$HERE/aggregator_data.py" --submaps "$DATA/submaps" --queries "$DATA/que
   --kinds qraw,qref --variants 1 07 10
 
 # 4. LiDAR pre-training, then the ablation rows (the last one is the shipped model)
-T="python $HERE/train_aggregator.py --cache $DATA/aggcache"
-$T --out "$DATA/runs/pretrain" --stage pretrain --steps "$PRETRAIN_STEPS"
-$T --out "$DATA/runs/base" --stage finetune --init none --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
+T="python $HERE/train_aggregator.py --cache $DATA/aggcache --hold-out 03 --places 16 --threads 2"
+$T --out "$DATA/runs/pretrain" --stage pretrain --steps "$PRETRAIN_STEPS" --fourier 6
+$T --out "$DATA/runs/base" --stage finetune --init none --fourier 6 --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
 $T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
 $T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS"
 $T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS"
