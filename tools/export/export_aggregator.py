@@ -129,11 +129,16 @@ def main(argv=None) -> int:
     (args.out / "aggregator_golden.json").write_text(json.dumps(golden, indent=1) + "\n")
     (args.out / "aggregator_parity.json").write_text(json.dumps(report, indent=2) + "\n")
     training = {"checkpoint": str(args.checkpoint), "step": state["step"], "args": state["args"]}
+    cfg = {"blocks": 2, "latents": 64, "dim": 128, "self_layers": 4, "heads": 4, **state["config"]}
     lines = ["## Aggregator (place descriptor)", "",
              f"Exported {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')} by "
-             "`tools/export/export_aggregator.py`. T-Net feature transform + 2 Perceiver blocks (64 latents, "
-             "1 cross + 4 self attention layers each, 4 heads) + MLP head; input (1, N, 6): GPC xyz / box half-size "
-             "and the 3 GPC features; output a 256-d unit descriptor.", "",
+             "`tools/export/export_aggregator.py`. Principal-axis yaw canonicalisation and 180-degree "
+             "symmetrisation, "
+             + (f"Fourier features of xyz ({cfg['fourier']} octaves), " if cfg.get("fourier") else "")
+             + f"T-Net feature transform + {cfg['blocks']} Perceiver blocks ({cfg['latents']} latents x "
+             f"{cfg['dim']}, 1 cross + {cfg['self_layers']} self attention layers each, {cfg['heads']} heads) + MLP "
+             "head; input (1, N, 6): GPC xyz / box half-size and the 3 GPC features; output a 256-d unit "
+             "descriptor.", "",
              "| file | bytes | SHA-256 |", "|---|---|---|"]
     for path in (fp32_path, int8_path):
         lines.append(f"| `{path.name}` | {path.stat().st_size} | `{file_sha256(path)}` |")
