@@ -73,6 +73,7 @@ class Pool:
         self.centres = np.concatenate([cs.centres for cs in self.sets])
         self.keys = np.concatenate([cs.keys for cs in self.sets])
         self.bank: np.ndarray | None = None  # descriptors of every cloud, refreshed during training
+        self.feature_dropout = 0.0  # probability that a training cloud comes with its GPC features zeroed
 
     def __len__(self) -> int:
         return len(self.index)
@@ -89,6 +90,8 @@ class Pool:
         x = aggregator_input(c[:, :3], c[:, 3:])
         if self.kind != "map":
             x[:, :3] *= rng.uniform(0.95, 1.05)
+        if self.feature_dropout and rng.random() < self.feature_dropout:
+            x[:, 3:] = 0.0
         return x
 
 
@@ -113,7 +116,9 @@ def embed(model, clouds: list[np.ndarray], chunk: int = 48) -> torch.Tensor:
 @torch.no_grad()
 def refresh_bank(model, pool: Pool, rng, max_points: int) -> None:
     model.eval()
+    dropout, pool.feature_dropout = pool.feature_dropout, 0.0  # the bank sees the clouds as they are
     pool.bank = embed(model, [pool.cloud(j, rng, max_points) for j in range(len(pool))]).numpy()
+    pool.feature_dropout = dropout
     model.train()
 
 
@@ -309,6 +314,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=6, help="tuples per step with --mining bank")
     ap.add_argument("--fourier", type=int, default=6, help="Fourier frequencies of xyz in the point embedding "
                     "(new models only; 0: none)")
+    ap.add_argument("--feature-dropout", type=float, default=0.0, help="probability of zeroing a training "
+                    "cloud's 3 GPC features (their distribution differs between LiDAR and VO clouds; xyz does not)")
     ap.add_argument("--hold-out", default="", help="comma-separated training twins to leave out (validation)")
     ap.add_argument("--lr", type=float, default=None, help="default 1e-3 pre-training, 2e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
@@ -354,6 +361,8 @@ def main(argv=None) -> int:
         opt.load_state_dict(ck["opt"])
         step, history = ck["step"], ck["history"]
         rng = np.random.default_rng(args.seed + step)
+    for pool in {id(x): x for x in [anchors, *targets]}.values():
+        pool.feature_dropout = args.feature_dropout
     eligible = np.ones(len(anchors), bool) if args.stage == "pretrain" else has_positive(anchors, maps)
     print(f"{args.stage}: {len(anchors)} anchors ({anchors.kind}), targets {[t.kind for t in targets]} "
           f"({[len(t) for t in targets]}), {count_parameters(model)} parameters", flush=True)
