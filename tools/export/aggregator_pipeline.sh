@@ -12,7 +12,7 @@ DATA=${1:?usage: aggregator_pipeline.sh DATA}
 HERE=$(cd "$(dirname "$0")" && pwd)
 TRAIN_CAMERA=${TRAIN_CAMERA:-"06 09 05 03 00 08"} # camera twins rendered for fine-tuning queries (03: validation)
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-700}
-FINETUNE_STEPS=${FINETUNE_STEPS:-900}
+FINETUNE_STEPS=${FINETUNE_STEPS:-500}
 ALL_MAPS="00 01 02 03 04 05 06 07 08 09 10"
 
 # 1. camera twins (same worlds as the LiDAR twins: seed 0) and the test twins' camera and LiDAR
@@ -35,11 +35,12 @@ python "$HERE/aggregator_data.py" --submaps "$DATA/submaps" --queries "$DATA/que
 
 # 4. LiDAR pre-training, then the ablation rows (the last one is the shipped model)
 T="python $HERE/train_aggregator.py --cache $DATA/aggcache --hold-out 03 --places 16 --threads 2"
+FT="--lr 3e-4"                                       # fine-tuning learning rate (head 10x)
 $T --out "$DATA/runs/pretrain" --stage pretrain --steps "$PRETRAIN_STEPS" --fourier 6
-$T --out "$DATA/runs/base" --stage finetune --init none --fourier 6 --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
-$T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss vtol --queries qraw --steps "$FINETUNE_STEPS"
-$T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS"
-$T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS"
+$T --out "$DATA/runs/base" --stage finetune --init none --fourier 6 --loss vtol --queries qraw --steps "$FINETUNE_STEPS" $FT
+$T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss vtol --queries qraw --steps "$FINETUNE_STEPS" $FT
+$T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS" $FT
+$T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS" $FT
 
 # 5. export each row, build the test maps with it and run the benchmark (rows 1-3 use unrefined queries)
 for row in base tl tl_combined full; do
