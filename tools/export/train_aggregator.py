@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
-from aggregator_tuples import (NEG_M, POS_M, negative_mask, partners, pick_places, quadruplet_loss,  # noqa: E402
+from aggregator_tuples import (NEG_M, negative_mask, partners, pick_places, quadruplet_loss,  # noqa: E402
                                second_negative)
 
 from voloc.aggregate import aggregator_input  # noqa: E402
@@ -154,12 +154,18 @@ def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
     return {"anchor": a, "positives": positives, "fresh": fresh.tolist(), "second": int(rng.choice(others))}
 
 
-def bank_tuples(anchors: Pool, targets: list[Pool], rng, n: int) -> list:
-    """``n`` anchors at random, each with a tuple per target pool (``build_tuple``; anchors without any positive
-    are passed over)."""
+def epochs(n: int, rng):
+    """Indices 0..n-1 forever, in a fresh random order each pass."""
+    while True:
+        yield from (int(i) for i in rng.permutation(n))
+
+
+def bank_tuples(anchors: Pool, targets: list[Pool], rng, n: int, order) -> list:
+    """The next ``n`` anchors of ``order`` (:func:`epochs`), each with a tuple per target pool (``build_tuple``;
+    anchors without any positive are passed over)."""
     tuples = []
     while len(tuples) < n:
-        a = int(rng.integers(len(anchors)))
+        a = next(order)
         tup = [build_tuple(anchors, a, t, rng) for t in targets]
         if tup[0] is not None:
             tuples.append(tup)
@@ -200,17 +206,10 @@ def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_p
 
 
 def has_positive(anchor_pool: Pool, target: Pool) -> np.ndarray:
-    """(len(anchor_pool),) bool: the anchor has a cloud of ``target`` closer than 20 m in its world (itself
-    excluded)."""
-    out = np.zeros(len(anchor_pool), bool)
-    for w in np.unique(anchor_pool.world):
-        a, t = np.flatnonzero(anchor_pool.world == w), np.flatnonzero(target.world == w)
-        if len(t):
-            d = np.linalg.norm(anchor_pool.centres[a][:, None] - target.centres[t][None], axis=2)
-            if target is anchor_pool:
-                d[np.arange(len(a)), np.searchsorted(t, a)] = np.inf
-            out[a] = (d < POS_M).any(axis=1)
-    return out
+    """(len(anchor_pool),) bool: the anchor has a positive among ``target`` (``partners``; itself excluded)."""
+    return np.array([len(partners(anchor_pool.world[a], anchor_pool.centres[a], target.world, target.centres,
+                                  exclude=a if target is anchor_pool else None)[0]) > 0
+                     for a in range(len(anchor_pool))])
 
 
 def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: int, n_places: int,
@@ -233,12 +232,12 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
 
     # pool numbers: the anchors' pool is 0 in pre-training (one pool), else 0 = maps, 1 = queries
     anchor_no = 0 if pre else 1
+    target_no = [anchor_no if pool is anchor_pool else 0 for pool in targets]
     rows = []
     for a in places:
         ai = add(anchor_no, anchor_pool, a, anchor_pool.cloud(a, rng, max_points))
         pos_slots = []
         for t, pool in enumerate(targets):
-            pool_no = 0 if pool is not anchor_pool else anchor_no
             pos, _ = partners(anchor_pool.world[a], anchor_pool.centres[a], pool.world, pool.centres,
                               exclude=a if pool is anchor_pool else None)
             if pre:  # itself under another yaw, and a neighbour (or itself again)
@@ -248,7 +247,7 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
             else:
                 pos_slots.append(None)
                 continue
-            pos_slots.append([add(pool_no, pool, int(j), pool.cloud(int(j), rng, max_points)) for j in picks])
+            pos_slots.append([add(target_no[t], pool, int(j), pool.cloud(int(j), rng, max_points)) for j in picks])
         rows.append((ai, pos_slots))
     emb = embed(model, clouds)
     tag, neg = np.array(tag), negative_mask(worlds, centres, worlds, centres)
@@ -258,8 +257,7 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
         for t, slots in enumerate(pos_slots):
             if slots is None:
                 continue
-            pool_no = 0 if targets[t] is not anchor_pool else anchor_no
-            neg_t = neg & (tag == pool_no)[None, :]
+            neg_t = neg & (tag == target_no[t])[None, :]
             cand = np.flatnonzero(neg_t[ai])
             if len(cand) == 0:
                 continue
@@ -268,6 +266,9 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
             if s is None:
                 continue
             losses.append(quadruplet_loss(emb[ai], emb[slots], emb[hard], emb[s], lazy=lazy))
+    if not losses:
+        raise SystemExit(f"--places {n_places}: no anchor of this step had {N_NEG} negatives and one more far "
+                         "from them among the other places' clouds; use more places (16 works)")
     return torch.stack(losses).mean()
 
 
@@ -317,7 +318,7 @@ def main(argv=None) -> int:
     ap.add_argument("--feature-dropout", type=float, default=0.0, help="probability of zeroing a training "
                     "cloud's 3 GPC features (their distribution differs between LiDAR and VO clouds; xyz does not)")
     ap.add_argument("--hold-out", default="", help="comma-separated training twins to leave out (validation)")
-    ap.add_argument("--lr", type=float, default=None, help="default 1e-3 pre-training, 2e-4 fine-tuning")
+    ap.add_argument("--lr", type=float, default=None, help="default 3e-4 pre-training, 1e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
     ap.add_argument("--bank-every", type=int, default=75)
     ap.add_argument("--lazy-after", type=int, default=-1, help="switch from the pair-averaged to the lazy "
@@ -361,8 +362,10 @@ def main(argv=None) -> int:
         opt.load_state_dict(ck["opt"])
         step, history = ck["step"], ck["history"]
         rng = np.random.default_rng(args.seed + step)
-    for pool in {id(x): x for x in [anchors, *targets]}.values():
+    pools = list({id(x): x for x in [anchors, *targets]}.values())  # each pool once
+    for pool in pools:
         pool.feature_dropout = args.feature_dropout
+    banked = [anchors] if args.mining == "batch" else pools  # the pools whose descriptor bank the mining reads
     eligible = np.ones(len(anchors), bool) if args.stage == "pretrain" else has_positive(anchors, maps)
     print(f"{args.stage}: {len(anchors)} anchors ({anchors.kind}), targets {[t.kind for t in targets]} "
           f"({[len(t) for t in targets]}), {count_parameters(model)} parameters", flush=True)
@@ -370,9 +373,8 @@ def main(argv=None) -> int:
                                                  "train_sequences": seqs}, indent=2) + "\n")
     model.train()
     t0 = time.perf_counter()
-    running = []
+    running, order = [], epochs(len(anchors), rng)
     while step < args.steps:
-        banked = [anchors] if args.mining == "batch" else list({id(x): x for x in [anchors, *targets]}.values())
         if step % args.bank_every == 0 or any(p.bank is None for p in banked):
             for p in banked:
                 refresh_bank(model, p, rng, args.max_points)
@@ -382,7 +384,7 @@ def main(argv=None) -> int:
         if args.mining == "batch":
             loss = batch_loss(model, anchors, targets, rng, args.max_points, args.places, eligible, lazy=lazy)
         else:
-            loss = tuple_loss(model, bank_tuples(anchors, targets, rng, args.batch), anchors, targets, rng,
+            loss = tuple_loss(model, bank_tuples(anchors, targets, rng, args.batch, order), anchors, targets, rng,
                               args.max_points, lazy=lazy)
         opt.zero_grad()
         loss.backward()
