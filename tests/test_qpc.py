@@ -251,6 +251,35 @@ def test_refine_output_owns_its_memory_and_repeats_exactly_through_the_workspace
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="page-fault counts from getrusage (Linux)")
+def test_neighbor_search_split_between_threads_gives_the_same_answer(monkeypatch):
+    import voloc.neighbors as neighbors
+
+    monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 100)  # split even this small cloud
+    pts = _street_like(np.random.default_rng(23), 1000)
+    index = NeighborIndex(pts)
+    want_d2, want_idx = index.query_self_sq(15, threads=1)
+    for threads in (2, 3, 7):
+        d_out, i_out = np.empty((1000, 16), np.float32), np.empty((1000, 16), np.int32)
+        d2, idx = index.query_self_sq(15, out=(d_out, i_out), threads=threads)
+        assert np.shares_memory(idx, i_out)
+        np.testing.assert_array_equal(idx, want_idx)
+        np.testing.assert_array_equal(d2, want_d2)
+        np.testing.assert_array_equal(index.query_self_sq(15, threads=threads)[1], want_idx)  # into new arrays
+    assert neighbors.resolve_threads(0) >= 1 and neighbors.resolve_threads(3) == 3
+    with pytest.raises(ValueError, match="threads must be >= 0"):
+        index.query_self_sq(15, threads=-1)
+
+
+def test_refine_is_the_same_on_any_number_of_threads(monkeypatch):
+    import voloc.neighbors as neighbors
+
+    monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 200)
+    pts = _street_like(np.random.default_rng(24), 3000)
+    want, _ = refine(pts, QPCConfig(threads=1))
+    for threads in (0, 2, 5):
+        np.testing.assert_array_equal(refine(pts, QPCConfig(threads=threads))[0], want)
+
+
 def test_refine_keeps_its_temporaries_between_calls():
     """The workspace's point: once it has grown, a refine page-faults in at most the cloud it returns, where
     fresh temporaries can fault in tens of MB on every call (glibc hands big freed blocks back to the system)."""
@@ -445,5 +474,5 @@ def test_bench_qpc_command(tmp_path):
     report = json.loads(out.read_text())
     s = report["synthetic"]
     assert s["points_before"] == 3000 and s["points_after"] > s["points_before"]
-    assert s["refine_ms"] > 0
+    assert s["refine_ms"] > 0 and s["one_thread"]["refine_ms"] > 0 and s["threads"] >= 1
     assert (tmp_path / "bench.png").stat().st_size > 1000

@@ -14,15 +14,53 @@ For callers that run many queries of the same size (:func:`voloc.qpc.refine`), t
 coordinate columns (3, N) into a given float32 buffer and :meth:`NeighborIndex.query_self_sq` can write FLANN's
 answer into given arrays: a 20k-point, 21-neighbour query returns 3.4 MB, which would otherwise be fresh pages,
 page-faulted in on every call.
+
+A big query can be split between threads (``threads`` > 1): FLANN's search is single-threaded but OpenCV lets go
+of Python's GIL while it runs, and searches of the same tree do not interfere, so row blocks searched on separate
+cores give the same answer, bit for bit, in about 1 / threads of the time (20k points, K=21: 29 -> 17 ms on two
+cores).
 """
 
 from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
 
 _FLANN_INDEX_KDTREE_SINGLE = 4
 _FLANN_CHECKS_UNLIMITED = -1
+_MIN_ROWS_PER_THREAD = 2048  # smaller blocks: the hand-over costs more than the search saves
+_MAX_THREADS = 8
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the system has one: ``taskset -c 0`` gives
+    1), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_threads(threads: int) -> int:
+    """``threads`` as a count: 0 means :func:`available_cores` (at most 8); a negative count is an error."""
+    threads = int(threads)
+    if threads < 0:
+        raise ValueError(f"threads must be >= 0 (0: the available cores), got {threads}")
+    return min(available_cores(), _MAX_THREADS) if threads == 0 else threads
+
+
+def _search_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(_MAX_THREADS, thread_name_prefix="voloc-knn")
+        return _pool
 
 
 class NeighborIndex:
@@ -55,6 +93,7 @@ class NeighborIndex:
         self._data = data_out  # (N, 3) C order; FLANN keeps a pointer
         self._index = cv2.flann_Index(self._data, dict(algorithm=_FLANN_INDEX_KDTREE_SINGLE,
                                                        leaf_max_size=int(leaf_size)))
+        self._params = dict(checks=_FLANN_CHECKS_UNLIMITED, eps=0.0)
 
     def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Distances (M, k) float64 and indices (M, k) int64 of the ``k`` nearest indexed points of each query
@@ -70,13 +109,27 @@ class NeighborIndex:
         d2, idx = self._search_sq(q32, k)
         return np.sqrt(d2, dtype=np.float64), idx.astype(np.int64)
 
-    def _search_sq(self, q32: np.ndarray, k: int, out: tuple[np.ndarray, np.ndarray] | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def _search_sq(self, q32: np.ndarray, k: int, out: tuple[np.ndarray, np.ndarray] | None = None,
+                   threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """FLANN's own answer: squared distances (M, k) float32 and indices (M, k) int32, written into ``out``
-        (two such arrays, C-contiguous) where given."""
-        d_out, i_out = out if out is not None else (None, None)
-        idx, d2 = self._index.knnSearch(q32, int(k), i_out, d_out,
-                                        params=dict(checks=_FLANN_CHECKS_UNLIMITED, eps=0.0))
+        (two such arrays, C-contiguous) where given; in row blocks on ``threads`` threads when the query is big
+        enough (the same answer)."""
+        m = len(q32)
+        parts = min(int(threads), m // _MIN_ROWS_PER_THREAD)
+        if parts <= 1:
+            d_out, i_out = out if out is not None else (None, None)
+            idx, d2 = self._index.knnSearch(q32, int(k), i_out, d_out, params=self._params)
+            return d2, idx
+        d2, idx = out if out is not None else (np.empty((m, k), np.float32), np.empty((m, k), np.int32))
+        bounds = np.linspace(0, m, parts + 1).astype(int)
+
+        def block(a: int, b: int) -> None:
+            got_i, got_d = self._index.knnSearch(q32[a:b], int(k), idx[a:b], d2[a:b], params=self._params)
+            if got_i.ctypes.data != idx[a:b].ctypes.data:  # OpenCV answered in new arrays after all
+                idx[a:b], d2[a:b] = got_i, got_d
+
+        for job in [_search_pool().submit(block, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
+            job.result()
         return d2, idx
 
     def query_self(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -91,13 +144,15 @@ class NeighborIndex:
         return np.sqrt(d2, dtype=np.float64), idx.astype(np.int64)
 
     def query_self_sq(self, k: int, rows: np.ndarray | None = None,
-                      out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      out: tuple[np.ndarray, np.ndarray] | None = None, threads: int = 1
+                      ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`query_self` as FLANN computes it, without conversions: squared distances (M, k) float32 (from
         the float32 coordinates, the same value for a pair whichever point asks) and indices (M, k) int32: views
         of FLANN's (M, k + 1) answer, the caller's to modify. ``out``: (M, k + 1) C-contiguous float32 and int32
         arrays to hold that answer (reusable buffers: no allocation, no page faults on big queries); their column 0
         then holds each point itself (at squared distance 0), the k neighbours follow: whole rows, for callers
-        that prefer contiguous (M, k + 1) arrays to the (M, k) views."""
+        that prefer contiguous (M, k + 1) arrays to the (M, k) views. ``threads``: search row blocks on that many
+        threads (0: :func:`resolve_threads`), the same answer."""
         if not 1 <= k < self.n:
             raise ValueError(f"k must be in 1..{self.n - 1} (the other points), got {k}")
         if rows is None:
@@ -112,7 +167,7 @@ class NeighborIndex:
             if (d_out.shape != (m, k + 1) or i_out.shape != (m, k + 1) or d_out.dtype != np.float32
                     or i_out.dtype != np.int32 or not (d_out.flags.c_contiguous and i_out.flags.c_contiguous)):
                 raise ValueError(f"out must be C-contiguous ({m}, {k + 1}) float32 and int32 arrays")
-        d2, idx = self._search_sq(q32, k + 1, out)
+        d2, idx = self._search_sq(q32, k + 1, out, resolve_threads(threads))
         first = idx[:, 0]
         odd = np.flatnonzero(first != (np.arange(self.n, dtype=np.int32) if rows is None else rows))
         if len(odd):

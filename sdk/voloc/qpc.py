@@ -47,6 +47,7 @@ class QPCConfig:
     densify_k: int = 20      # the paper: 20 for ORB-SLAM / VINS clouds, 10 for DSO
     voxel_m: float = 0.1
     min_points: int = 30     # fewer points in a window: no QPC for it
+    threads: int = 0         # the refine's kNN search: 0 = the cores this process may use (at most 8), 1 = one
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -325,7 +326,9 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     (w / 2, z, y, x) float32 quadruples (w the weight), each gathered as one 16-byte word and truncated to the
     voxel's sort word in one conversion (:func:`_sort_voxels`). Everything lives in the calling thread's workspace
     (:class:`voloc.refine_workspace.Workspace`), kept between calls so that big temporaries cause no page faults
-    (:func:`release_workspace` frees it).
+    (:func:`release_workspace` frees it). The kNN search, most of the time, runs in row blocks on
+    ``config.threads`` threads (default: the cores this process may use), which gives the same answer bit for
+    bit; ``threads=1`` keeps the whole refine on the calling thread.
     """
     cfg = config or QPCConfig()
     t0 = time.perf_counter()
@@ -351,7 +354,8 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     if n > k + 1:
         index = NeighborIndex(cols, leaf_size=_LEAF_SIZE, columns=True, data_out=ws.array("B", (n, 3), np.float32))
         full_d2, full_nbr = ws.array("C", (n, k + 1), np.float32), ws.array("D", (n, k + 1), np.int32)
-        index.query_self_sq(k, out=(full_d2, full_nbr))  # column 0: the point itself, at distance 0
+        # column 0: the point itself, at distance 0; the same answer on any number of threads
+        index.query_self_sq(k, out=(full_d2, full_nbr), threads=cfg.threads)
         # the mean distances, the row sums in float64: over the whole rows where they are the K nearest (one flat
         # pass, the point itself adds 0)
         if k_out == k:

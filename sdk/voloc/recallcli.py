@@ -210,9 +210,10 @@ def _bench_query(args) -> int:
     import cv2
 
     from .aggregate import PlaceEncoder
-    from .qpc import refine
+    from .qpc import QPCConfig, refine
 
     cv2.setNumThreads(1)
+    one_core = QPCConfig(threads=1)  # the whole query on one core, the refine's kNN search too
     encoder = PlaceEncoder(threads=1)
     if args.seq:
         _, _, qpcs, _ = query_windows(args.seq, vo_cache=args.vo_cache, refined=False)
@@ -226,7 +227,7 @@ def _bench_query(args) -> int:
     for _ in range(args.repeat):
         for c in clouds:
             t0 = time.perf_counter()
-            refined, _ = refine(c)
+            refined, _ = refine(c, one_core)
             refined = refined[np.all(np.abs(refined) <= [20.0, 20.0, 7.5], axis=1)]
             t1 = time.perf_counter()
             compressed = encoder.compress(refined)

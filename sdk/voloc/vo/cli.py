@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -115,35 +116,30 @@ def synthetic_street_cloud(n: int, rng: np.random.Generator, outlier_fraction: f
 def _bench_qpc(args) -> int:
     import cv2
 
-    from ..qpc import QPCConfig, chunk, refine
+    from ..neighbors import resolve_threads
+    from ..qpc import QPCConfig, chunk
 
-    cv2.setNumThreads(1)  # one core, as on the device (FLANN's search is single-threaded anyway)
+    cv2.setNumThreads(1)  # OpenCV's own parallel loops off: the refine's threads are its kNN row blocks only
+
     config = QPCConfig()
-    rng = np.random.default_rng(0)
-    cloud = synthetic_street_cloud(args.points, rng)
-    refine(cloud, config)  # warm-up, untimed: first-call costs (imports, the refine's workspace growing)
-    times, cpu, runs, faults = [], [], [], []
-    for _ in range(max(1, args.repeat)):
-        f0 = _minor_faults()
-        c0 = time.thread_time()
-        refined, stats = refine(cloud, config)
-        cpu.append((time.thread_time() - c0) * 1e3)
-        if f0 is not None:
-            faults.append(_minor_faults() - f0)
-        times.append(stats["refine_ms"])
-        runs.append(stats)
-    stage = {k: float(np.median([r[k] for r in runs])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
+    cloud = synthetic_street_cloud(args.points, np.random.default_rng(0))
+    report_runs = {}
+    for threads in dict.fromkeys([resolve_threads(config.threads), 1]):  # the default, then one thread
+        report_runs[threads] = _time_refine(cloud, replace(config, threads=threads), args.repeat)
+    default = report_runs[resolve_threads(config.threads)]
+    refined, stats = default.pop("refined"), default.pop("stats")
+    one = report_runs[1]
     report = {"synthetic": {"points_before": int(len(cloud)), "points_after": int(len(refined)),
                             "after_outliers": stats["after_outliers"], "after_densify": stats["after_densify"],
-                            "refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
-                            "refine_cpu_ms": float(np.median(cpu)), "refine_cpu_ms_min": float(np.min(cpu)),
-                            "stage_ms": stage, "repeat": len(times),
-                            "page_faults_per_call": float(np.median(faults)) if faults else None,
-                            "timing": "per call, one thread; refine_ms: wall-clock median of the timed calls, "
-                                      "refine_cpu_ms: the calling thread's CPU time (less sensitive to other "
-                                      "jobs on the machine), stage_ms: medians, page_faults_per_call: "
-                                      "the process's minor page faults during a call, median (the returned "
-                                      "cloud's own pages are most of them)"},
+                            "threads": resolve_threads(config.threads), **default,
+                            "one_thread": {k: v for k, v in one.items() if k not in ("refined", "stats")},
+                            "timing": "per call, after one untimed warm-up call; threads: the kNN search's (the "
+                                      "default, QPCConfig.threads=0: the cores this process may use), one_thread: "
+                                      "the same with QPCConfig.threads=1; refine_ms: wall-clock median of the "
+                                      "timed calls, refine_cpu_ms: the process's CPU time (all threads; less "
+                                      "sensitive to other jobs on the machine), stage_ms: medians, "
+                                      "page_faults_per_call: the process's minor page faults during a call, median "
+                                      "(the returned cloud's own pages are most of them)"},
               "config": config.to_dict(), "target_refine_ms": 50.0, "qpcs": [],
               "machine": {"cpus": os.cpu_count(),
                           "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}}
@@ -169,11 +165,35 @@ def _bench_qpc(args) -> int:
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     _plot_qpc(shown, args.png or str(Path(args.json).with_suffix(".png")))
     s = report["synthetic"]
-    print(f"refine {s['points_before']} -> {s['points_after']} points in {s['refine_ms']:.1f} ms "
-          f"(min {s['refine_ms_min']:.1f}, CPU {s['refine_cpu_ms']:.1f}; outliers {s['stage_ms']['outlier_ms']:.1f}, "
-          f"densify {s['stage_ms']['densify_ms']:.1f}, "
-          f"voxel {s['stage_ms']['voxel_ms']:.1f} ms); {len(report['qpcs'])} QPCs from the sequence")
+    print(f"refine {s['points_before']} -> {s['points_after']} points in {s['refine_ms']:.1f} ms on {s['threads']} "
+          f"thread(s) (min {s['refine_ms_min']:.1f}, CPU {s['refine_cpu_ms']:.1f}; outliers "
+          f"{s['stage_ms']['outlier_ms']:.1f}, densify {s['stage_ms']['densify_ms']:.1f}, "
+          f"voxel {s['stage_ms']['voxel_ms']:.1f} ms); one thread {s['one_thread']['refine_ms']:.1f} ms "
+          f"(min {s['one_thread']['refine_ms_min']:.1f}); {len(report['qpcs'])} QPCs from the sequence")
     return 0
+
+
+def _time_refine(cloud: np.ndarray, config, repeat: int) -> dict:
+    """Median timings of ``refine(cloud, config)`` over ``repeat`` calls after an untimed warm-up (first-call costs:
+    imports, the workspace growing, the kNN threads starting)."""
+    from ..qpc import refine
+
+    refine(cloud, config)
+    times, cpu, runs, faults = [], [], [], []
+    for _ in range(max(1, repeat)):
+        f0 = _minor_faults()
+        c0 = time.process_time()
+        refined, stats = refine(cloud, config)
+        cpu.append((time.process_time() - c0) * 1e3)
+        if f0 is not None:
+            faults.append(_minor_faults() - f0)
+        times.append(stats["refine_ms"])
+        runs.append(stats)
+    stage = {k: float(np.median([r[k] for r in runs])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
+    return {"refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
+            "refine_cpu_ms": float(np.median(cpu)), "refine_cpu_ms_min": float(np.min(cpu)), "stage_ms": stage,
+            "repeat": len(times), "page_faults_per_call": float(np.median(faults)) if faults else None,
+            "refined": refined, "stats": stats}
 
 
 def _minor_faults() -> int | None:
