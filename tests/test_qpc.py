@@ -250,7 +250,6 @@ def test_refine_output_owns_its_memory_and_repeats_exactly_through_the_workspace
     np.testing.assert_array_equal(refine(a)[0], first)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="page-fault counts from getrusage (Linux)")
 def test_neighbor_search_split_between_threads_gives_the_same_answer(monkeypatch):
     import voloc.neighbors as neighbors
 
@@ -275,11 +274,41 @@ def test_refine_is_the_same_on_any_number_of_threads(monkeypatch):
 
     monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 200)
     pts = _street_like(np.random.default_rng(24), 3000)
-    want, _ = refine(pts, QPCConfig(threads=1))
+    want, stats = refine(pts, QPCConfig(threads=1))
+    assert stats["knn_threads"] == 1
     for threads in (0, 2, 5):
-        np.testing.assert_array_equal(refine(pts, QPCConfig(threads=threads))[0], want)
+        got, stats = refine(pts, QPCConfig(threads=threads))
+        np.testing.assert_array_equal(got, want)
+        assert stats["knn_threads"] == (neighbors.search_blocks(3000, 0) if threads == 0 else threads)
+    with pytest.raises(ValueError, match="threads must be >= 0"):
+        refine(pts, QPCConfig(threads=-2))
 
 
+def test_neighbor_search_in_a_forked_child_after_the_parent_used_the_threads(monkeypatch):
+    """The parent's pool threads do not exist in a forked child: the child makes its own pool (no hang)."""
+    import multiprocessing
+
+    import voloc.neighbors as neighbors
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("no fork on this system")
+    monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 100)
+    pts = _street_like(np.random.default_rng(25), 600)
+    want = NeighborIndex(pts).query_self_sq(8, threads=2)[1]  # the parent's pool has an idle thread now
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(1) as pool:  # a copied pool would count that thread as idle and hand the child's block to it
+        got = pool.apply_async(_child_search, (pts,)).get(timeout=30)
+    np.testing.assert_array_equal(got, want)
+
+
+def _child_search(pts):
+    import voloc.neighbors as neighbors
+
+    neighbors._MIN_ROWS_PER_THREAD = 100
+    return NeighborIndex(pts).query_self_sq(8, threads=2)[1]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="page-fault counts from getrusage (Linux)")
 def test_refine_keeps_its_temporaries_between_calls():
     """The workspace's point: once it has grown, a refine page-faults in at most the cloud it returns, where
     fresh temporaries can fault in tens of MB on every call (glibc hands big freed blocks back to the system)."""
@@ -474,5 +503,6 @@ def test_bench_qpc_command(tmp_path):
     report = json.loads(out.read_text())
     s = report["synthetic"]
     assert s["points_before"] == 3000 and s["points_after"] > s["points_before"]
-    assert s["refine_ms"] > 0 and s["one_thread"]["refine_ms"] > 0 and s["threads"] >= 1
+    assert s["refine_ms"] > 0 and s["one_thread"]["refine_ms"] > 0
+    assert s["threads"] == 1  # 3000 points: one block, the search stays on the calling thread
     assert (tmp_path / "bench.png").stat().st_size > 1000

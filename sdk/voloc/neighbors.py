@@ -17,15 +17,15 @@ page-faulted in on every call.
 
 A big query can be split between threads (``threads`` > 1): FLANN's search is single-threaded but OpenCV lets go
 of Python's GIL while it runs, and searches of the same tree do not interfere, so row blocks searched on separate
-cores give the same answer, bit for bit, in about 1 / threads of the time (20k points, K=21: 29 -> 17 ms on two
-cores).
+cores give the same answer, bit for bit, in about 1 / threads of the time (the search alone, 20k points, K=21:
+29 -> 17 ms on two cores). Blocks are at least 2048 rows: below that the hand-over costs more than it saves.
 """
 
 from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import cv2
 import numpy as np
@@ -39,12 +39,19 @@ _pool_lock = threading.Lock()
 
 
 def available_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask where the system has one: ``taskset -c 0`` gives
-    1), at least 1."""
+    """The CPU cores this process may run on, at least 1: its affinity mask where the system has one (``taskset -c
+    0`` gives 1), capped by a cgroup v2 CPU quota (a container limited to 1.5 CPUs gives 2)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+        cores = os.cpu_count() or 1
+    try:
+        quota, period = open("/sys/fs/cgroup/cpu.max", encoding="ascii").read().split()[:2]
+        if quota != "max":
+            cores = min(cores, -(-int(quota) // int(period)))
+    except (OSError, ValueError):
+        pass
+    return max(1, cores)
 
 
 def resolve_threads(threads: int) -> int:
@@ -55,12 +62,28 @@ def resolve_threads(threads: int) -> int:
     return min(available_cores(), _MAX_THREADS) if threads == 0 else threads
 
 
+def search_blocks(rows: int, threads: int) -> int:
+    """The row blocks (threads) a query of ``rows`` points is searched in with ``threads`` (0: the available
+    cores): one per thread, but none under ``_MIN_ROWS_PER_THREAD`` rows."""
+    return max(1, min(resolve_threads(threads), rows // _MIN_ROWS_PER_THREAD))
+
+
 def _search_pool() -> ThreadPoolExecutor:
     global _pool
     with _pool_lock:
         if _pool is None:
-            _pool = ThreadPoolExecutor(_MAX_THREADS, thread_name_prefix="voloc-knn")
+            _pool = ThreadPoolExecutor(_MAX_THREADS - 1, thread_name_prefix="voloc-knn")
         return _pool
+
+
+def _forget_pool() -> None:
+    """In a forked child: the parent's pool threads do not exist here (its executor would wait on them forever)."""
+    global _pool, _pool_lock
+    _pool, _pool_lock = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 class NeighborIndex:
@@ -115,7 +138,7 @@ class NeighborIndex:
         (two such arrays, C-contiguous) where given; in row blocks on ``threads`` threads when the query is big
         enough (the same answer)."""
         m = len(q32)
-        parts = min(int(threads), m // _MIN_ROWS_PER_THREAD)
+        parts = search_blocks(m, threads)
         if parts <= 1:
             d_out, i_out = out if out is not None else (None, None)
             idx, d2 = self._index.knnSearch(q32, int(k), i_out, d_out, params=self._params)
@@ -125,11 +148,22 @@ class NeighborIndex:
 
         def block(a: int, b: int) -> None:
             got_i, got_d = self._index.knnSearch(q32[a:b], int(k), idx[a:b], d2[a:b], params=self._params)
-            if got_i.ctypes.data != idx[a:b].ctypes.data:  # OpenCV answered in new arrays after all
-                idx[a:b], d2[a:b] = got_i, got_d
+            if got_i.ctypes.data != idx[a:b].ctypes.data or got_d.ctypes.data != d2[a:b].ctypes.data:
+                idx[a:b], d2[a:b] = got_i, got_d  # OpenCV answered in new arrays after all
 
-        for job in [_search_pool().submit(block, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
-            job.result()
+        jobs, here = [], [(bounds[0], bounds[1])]  # the first block on this thread, the others on the pool
+        for a, b in zip(bounds[1:-1], bounds[2:]):
+            try:
+                jobs.append(_search_pool().submit(block, a, b))
+            except RuntimeError:  # the interpreter is shutting down (no new threads): search it here
+                here.append((a, b))
+        try:
+            for a, b in here:
+                block(a, b)
+        finally:
+            wait(jobs)  # never leave a block writing into buffers the caller may reuse
+        for job in jobs:
+            job.result()  # re-raise a block's error
         return d2, idx
 
     def query_self(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

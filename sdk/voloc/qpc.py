@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .neighbors import NeighborIndex
+from .neighbors import NeighborIndex, search_blocks
 from .refine_workspace import Workspace as _Workspace
 from .refine_workspace import release_workspace  # noqa: F401  (part of this module's API)
 from .refine_workspace import workspace as _workspace
@@ -326,9 +326,10 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     (w / 2, z, y, x) float32 quadruples (w the weight), each gathered as one 16-byte word and truncated to the
     voxel's sort word in one conversion (:func:`_sort_voxels`). Everything lives in the calling thread's workspace
     (:class:`voloc.refine_workspace.Workspace`), kept between calls so that big temporaries cause no page faults
-    (:func:`release_workspace` frees it). The kNN search, most of the time, runs in row blocks on
-    ``config.threads`` threads (default: the cores this process may use), which gives the same answer bit for
-    bit; ``threads=1`` keeps the whole refine on the calling thread.
+    (:func:`release_workspace` frees it). The kNN search, most of the refine's time, runs in row blocks on
+    ``config.threads`` threads (default: the cores this process may use; blocks of at least 2048 points, so a
+    cloud under 4096 points stays on one), which gives the same answer bit for bit; ``threads=1`` keeps the
+    whole refine on the calling thread. ``stats["knn_threads"]``: the blocks it used.
     """
     cfg = config or QPCConfig()
     t0 = time.perf_counter()
@@ -350,6 +351,7 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     k_out, k_den = cfg.outlier_k, min(cfg.densify_k, max(n - 1, 0))
     k = max(k_out, k_den)
     keep = np.ones(n, dtype=bool)
+    blocks = search_blocks(n, cfg.threads) if n > k + 1 else 1  # checks cfg.threads, too
     d2 = nbr = None  # (N, k_den + 1) whole rows: the point itself, then its neighbours
     if n > k + 1:
         index = NeighborIndex(cols, leaf_size=_LEAF_SIZE, columns=True, data_out=ws.array("B", (n, 3), np.float32))
@@ -380,7 +382,7 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     kept_rows = np.flatnonzero(keep)
     n_kept = len(kept_rows)
     if n_kept == 0:
-        return np.zeros((0, 3)), _refine_stats(n, 0, 0, 0, 0, (t0, t1, t1, t1))
+        return np.zeros((0, 3)), _refine_stats(n, 0, 0, 0, 0, (t0, t1, t1, t1), blocks)
     # Densify directly in voxel units from the inliers' corner: the midpoints lie between inliers, so the inliers'
     # bounds are the dense cloud's, and the voxel coordinates are plain truncations. Each point is a float32
     # quadruple (w / 2, z, y, x), w its weight, gathered as one 16-byte word (:func:`_words`).
@@ -423,7 +425,7 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
         np.add(sums, lo[d], out=out[:, d])
     t3 = time.perf_counter()
     return out, _refine_stats(n, n_kept, n_kept * (1 + (nbr.shape[1] - 1 if nbr is not None else 0)), total, m,
-                              (t0, t1, t2, t3))
+                              (t0, t1, t2, t3), blocks)
 
 
 def _sort_voxels(dense: np.ndarray, n_kept: int, m1: int, ws: _Workspace) -> tuple[np.ndarray, np.ndarray]:
@@ -537,9 +539,9 @@ def _group_by_key(key: np.ndarray, ws: _Workspace | None = None) -> tuple[np.nda
     return order, number, np.flatnonzero(first)
 
 
-def _refine_stats(n_in, n_kept, n_dense, n_distinct, n_out, times) -> dict:
+def _refine_stats(n_in, n_kept, n_dense, n_distinct, n_out, times, knn_threads) -> dict:
     t0, t1, t2, t3 = times
-    return {"input": int(n_in), "after_outliers": int(n_kept), "after_densify": int(n_dense),
+    return {"input": int(n_in), "knn_threads": int(knn_threads), "after_outliers": int(n_kept), "after_densify": int(n_dense),
             "distinct_after_densify": int(n_distinct), "output": int(n_out), "outlier_ms": (t1 - t0) * 1e3,
             "densify_ms": (t2 - t1) * 1e3, "voxel_ms": (t3 - t2) * 1e3, "refine_ms": (t3 - t0) * 1e3}
 

@@ -100,7 +100,7 @@ def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
 
         raise DatasetError("the query sequence needs a pose file for the ground truth (--poses)", seq_dir)
     result = run_vo_cached(seq, vo_cache)
-    config = QPCConfig()
+    config = QPCConfig(threads=1)  # query_ms is one thread's
     dist = travelled_distance(result)
     qpcs = [q for s in window_starts(float(dist[-1]), config)
             if (q := build_qpc(result, s, config, dist, refined=refined)) is not None]

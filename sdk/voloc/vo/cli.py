@@ -116,22 +116,23 @@ def synthetic_street_cloud(n: int, rng: np.random.Generator, outlier_fraction: f
 def _bench_qpc(args) -> int:
     import cv2
 
-    from ..neighbors import resolve_threads
+    from ..neighbors import search_blocks
     from ..qpc import QPCConfig, chunk
 
     cv2.setNumThreads(1)  # OpenCV's own parallel loops off: the refine's threads are its kNN row blocks only
 
     config = QPCConfig()
     cloud = synthetic_street_cloud(args.points, np.random.default_rng(0))
+    threads = search_blocks(len(cloud), config.threads)  # the default's kNN threads for this cloud
     report_runs = {}
-    for threads in dict.fromkeys([resolve_threads(config.threads), 1]):  # the default, then one thread
-        report_runs[threads] = _time_refine(cloud, replace(config, threads=threads), args.repeat)
-    default = report_runs[resolve_threads(config.threads)]
+    for t in dict.fromkeys([threads, 1]):  # the default, then one thread (the same run where they coincide)
+        report_runs[t] = _time_refine(cloud, replace(config, threads=t), args.repeat)
+    default = report_runs[threads]
     refined, stats = default.pop("refined"), default.pop("stats")
     one = report_runs[1]
     report = {"synthetic": {"points_before": int(len(cloud)), "points_after": int(len(refined)),
                             "after_outliers": stats["after_outliers"], "after_densify": stats["after_densify"],
-                            "threads": resolve_threads(config.threads), **default,
+                            "threads": stats["knn_threads"], **default,
                             "one_thread": {k: v for k, v in one.items() if k not in ("refined", "stats")},
                             "timing": "per call, after one untimed warm-up call; threads: the kNN search's (the "
                                       "default, QPCConfig.threads=0: the cores this process may use), one_thread: "
@@ -140,7 +141,8 @@ def _bench_qpc(args) -> int:
                                       "sensitive to other jobs on the machine), stage_ms: medians, "
                                       "page_faults_per_call: the process's minor page faults during a call, median "
                                       "(the returned cloud's own pages are most of them)"},
-              "config": config.to_dict(), "target_refine_ms": 50.0, "qpcs": [],
+              "config": config.to_dict(), "target_refine_ms": 50.0,
+              "target_note": "compared with synthetic.refine_ms (the default threads)", "qpcs": [],
               "machine": {"cpus": os.cpu_count(),
                           "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}}
     shown = (cloud, refined, "synthetic street cloud")
