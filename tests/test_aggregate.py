@@ -12,7 +12,7 @@ import pytest
 from voloc.aggregate import Aggregator, aggregator_input, default_aggregator_path, snap_to_map_grid
 from voloc.aggregate import reference_cloud as golden_input
 from voloc.errors import ModelError
-from voloc.recall import recall_at_k
+from voloc.recall import recall_at_k, wilson_interval
 from voloc.scancontext import distances, rank, scan_context
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,6 +134,17 @@ def test_recall_on_a_hand_built_case():
     assert r["curve"][1] == pytest.approx(200 / 3)
     assert r["curve"][2] == pytest.approx(100.0)
     assert r["one_percent_k"] == 1 and r["recall_at_1pct"] == r["recall_at_1"]
+    # chance: 2, 3 and 2 of the 5 sub-maps are within 25 m of the answered queries
+    assert r["chance_recall_at_1"] == pytest.approx(100 * 7 / 15)
+    lo, hi = r["recall_at_1_ci95"]
+    assert lo < 100 / 3 < hi and (lo, hi) == pytest.approx(wilson_interval(1, 3))
+
+
+def test_wilson_interval_against_known_values():
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 27.75), abs=0.01)    # the textbook 0 of 10
+    lo, hi = wilson_interval(9, 33)
+    assert (lo, hi) == pytest.approx((15.06, 44.21), abs=0.01)
+    assert wilson_interval(10, 10)[1] == pytest.approx(100.0) and wilson_interval(10, 10)[0] == pytest.approx(72.25, abs=0.01)
 
 
 def test_recall_with_an_external_ranking_and_bad_input():

@@ -4,6 +4,10 @@ A query is a hit at K when one of its K nearest database descriptors (Euclidean 
 whose centre lies within ``radius_m`` (25 m) of the query's true position. Queries without any database entry
 within the radius cannot be answered: they are skipped and counted. Recall@1% uses K = max(round(N / 100), 1)
 for a database of N entries. Recalls are in percent.
+
+Small benchmarks are noisy (the twins of KITTI 07 and 10 have 33 and 45 queries: one query is 3.0 and 2.2
+points), so each result also carries the Wilson 95% interval of Recall@1 and its chance level, the Recall@1 a
+random ranking would reach in expectation.
 """
 
 from __future__ import annotations
@@ -26,9 +30,21 @@ def nearest(db_descriptors: np.ndarray, query_descriptors: np.ndarray, k: int) -
     return idx, np.sqrt(np.maximum(d2[rows, idx], 0.0))
 
 
+def wilson_interval(hits: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (percent) of a proportion of ``hits`` in ``n`` trials (95% for z = 1.96)."""
+    if n <= 0:
+        return 0.0, 100.0
+    p = hits / n
+    scale = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / scale
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / scale
+    return 100.0 * max(float(centre - half), 0.0), 100.0 * min(float(centre + half), 1.0)
+
+
 def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors, max_k: int = 25,
                 radius_m: float = TRUE_POSITIVE_RADIUS_M, ranking: np.ndarray | None = None) -> dict:
-    """Recall@1..max_k (percent), Recall@1%, the counts, and per-query hits at 1.
+    """Recall@1..max_k (percent), Recall@1%, the counts, per-query hits at 1, the Wilson 95% interval of
+    Recall@1 and its chance level (the mean share of true entries in the database over the answered queries).
 
     ``ranking`` (Q, >= max_k) database indices per query replaces the descriptor search (for baselines with their
     own distance, such as Scan Context)."""
@@ -49,8 +65,11 @@ def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors
     first_hit = first_hit[answerable]
     n = int(answerable.sum())
     curve = [100.0 * float(np.mean(first_hit <= k)) if n else 0.0 for k in range(1, k_max + 1)]
+    positives = (dist[answerable] <= radius_m).sum(axis=1)
     return {"n_database": n_db, "n_queries": n, "n_skipped": int(len(q_pos) - n),
             "recall_at_1": curve[0], "recall_at_5": curve[min(5, k_max) - 1],
+            "recall_at_1_ci95": list(wilson_interval(int(np.sum(first_hit <= 1)), n)),
+            "chance_recall_at_1": 100.0 * float(np.mean(positives / n_db)) if n else 0.0,
             "recall_at_1pct": curve[one_pct - 1], "one_percent_k": one_pct,
             "curve": curve[:max_k], "hit_at_1": (true_at[:, 0] & answerable).tolist(),
             "answerable": answerable.tolist()}

@@ -160,7 +160,8 @@ def _eval_recall(args) -> int:
            "query_ms": float(np.median(times))}
     details = {"map": str(args.map), "queries": str(args.queries), "refined": not args.unrefined,
                "vo_tracked_fraction": result.tracked_fraction, "vo_seconds": round(vo_s, 1),
-               "one_percent_k": main["one_percent_k"], "query_ms_note": "median per QPC, one thread: refine + "
+               "one_percent_k": main["one_percent_k"], "recall_at_1_ci95": main["recall_at_1_ci95"],
+               "chance_recall_at_1": main["chance_recall_at_1"], "query_ms_note": "median per QPC, one thread: refine + "
                "GPC encode + map-grid snap + int8 aggregate (VO excluded)",
                "aggregator": encoder.aggregator.path.name, "aggregator_sha256": encoder.aggregator.sha256,
                "fp32_aggregator": fp32.path.name, "curves": curves, "hit_at_1": main["hit_at_1"],
@@ -172,10 +173,12 @@ def _eval_recall(args) -> int:
         lq = np.array([encoder.encode(c)[1] for c in clouds])
         lr = recall_at_k(db_pos, db_desc, truth, lq)
         out["lidar_query_recall_at_1"] = lr["recall_at_1"]
+        details["lidar_query_recall_at_1_ci95"] = lr["recall_at_1_ci95"]
         curves["LiDAR query (GPC + aggregator)"] = lr["curve"]
         sub_pos, sub_clouds = _uncompressed_submaps(args.submaps, args.lidar)
         sc = recall_at_k(sub_pos, None, truth, None, ranking=rank(clouds, sub_clouds, 25))
         out["scan_context_recall_at_1"] = sc["recall_at_1"]
+        details["scan_context_recall_at_1_ci95"] = sc["recall_at_1_ci95"]
         curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
         details["scan_context_database"] = sc["n_database"]
     out["details"] = details
@@ -183,10 +186,15 @@ def _eval_recall(args) -> int:
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     if args.plot:
         plot_recall_curves(curves, args.plot, title=f"{Path(args.map).stem}: Recall@K, {main['n_queries']} queries")
+    def pct(v):
+        return "-" if v is None else f"{v:.2f}"
+
+    lo, hi = main["recall_at_1_ci95"]
     print(f"{main['n_queries']} queries ({main['n_skipped']} skipped) against {main['n_database']} sub-maps: "
-          f"R@1 {out['recall_at_1']:.2f}  R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  "
-          f"fp32 R@1 {out['fp32_recall_at_1']:.2f}  LiDAR R@1 {out['lidar_query_recall_at_1']}  "
-          f"Scan Context R@1 {out['scan_context_recall_at_1']}  query {out['query_ms']:.1f} ms")
+          f"R@1 {out['recall_at_1']:.2f} (95% {lo:.1f}-{hi:.1f}, chance {main['chance_recall_at_1']:.1f})  "
+          f"R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
+          f"LiDAR R@1 {pct(out['lidar_query_recall_at_1'])}  Scan Context R@1 {pct(out['scan_context_recall_at_1'])}  "
+          f"query {out['query_ms']:.1f} ms")
     return 0
 
 
