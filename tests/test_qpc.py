@@ -269,6 +269,21 @@ def test_neighbor_search_split_between_threads_gives_the_same_answer(monkeypatch
         index.query_self_sq(15, threads=-1)
 
 
+def test_available_cores_honour_a_cgroup_cpu_quota(monkeypatch, tmp_path):
+    import voloc.neighbors as neighbors
+
+    quota = tmp_path / "cpu.max"
+    monkeypatch.setattr(neighbors, "_CGROUP_CPU_MAX", str(quota))
+    monkeypatch.setattr(neighbors.os, "sched_getaffinity", lambda pid: set(range(6)), raising=False)
+    assert neighbors.available_cores() == 6  # no quota file: the affinity mask
+    quota.write_text("max 100000\n")
+    assert neighbors.available_cores() == 6
+    quota.write_text("150000 100000\n")  # 1.5 CPUs
+    assert neighbors.available_cores() == 2 and neighbors.resolve_threads(0) == 2
+    quota.write_text("20000 100000\n")
+    assert neighbors.available_cores() == 1
+
+
 def test_refine_is_the_same_on_any_number_of_threads(monkeypatch):
     import voloc.neighbors as neighbors
 

@@ -34,6 +34,7 @@ _FLANN_INDEX_KDTREE_SINGLE = 4
 _FLANN_CHECKS_UNLIMITED = -1
 _MIN_ROWS_PER_THREAD = 2048  # smaller blocks: the hand-over costs more than the search saves
 _MAX_THREADS = 8
+_CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"  # cgroup v2: "<quota> <period>" in microseconds, or "max <period>"
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
 
@@ -46,7 +47,8 @@ def available_cores() -> int:
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
     try:
-        quota, period = open("/sys/fs/cgroup/cpu.max", encoding="ascii").read().split()[:2]
+        with open(_CGROUP_CPU_MAX, encoding="ascii") as f:
+            quota, period = f.read().split()[:2]
         if quota != "max":
             cores = min(cores, -(-int(quota) // int(period)))
     except (OSError, ValueError):
