@@ -203,7 +203,7 @@ class NeighborIndex:
             if (d_out.shape != (m, k + 1) or i_out.shape != (m, k + 1) or d_out.dtype != np.float32
                     or i_out.dtype != np.int32 or not (d_out.flags.c_contiguous and i_out.flags.c_contiguous)):
                 raise ValueError(f"out must be C-contiguous ({m}, {k + 1}) float32 and int32 arrays")
-        d2, idx = self._search_sq(q32, k + 1, out, resolve_threads(threads))
+        d2, idx = self._search_sq(q32, k + 1, out, threads)
         first = idx[:, 0]
         odd = np.flatnonzero(first != (np.arange(self.n, dtype=np.int32) if rows is None else rows))
         if len(odd):

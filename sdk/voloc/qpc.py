@@ -351,13 +351,13 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     k_out, k_den = cfg.outlier_k, min(cfg.densify_k, max(n - 1, 0))
     k = max(k_out, k_den)
     keep = np.ones(n, dtype=bool)
-    blocks = search_blocks(n, cfg.threads) if n > k + 1 else 1  # checks cfg.threads, too
+    blocks = search_blocks(n, cfg.threads)  # the kNN search's threads (1 for a small cloud); checks cfg.threads
     d2 = nbr = None  # (N, k_den + 1) whole rows: the point itself, then its neighbours
     if n > k + 1:
         index = NeighborIndex(cols, leaf_size=_LEAF_SIZE, columns=True, data_out=ws.array("B", (n, 3), np.float32))
         full_d2, full_nbr = ws.array("C", (n, k + 1), np.float32), ws.array("D", (n, k + 1), np.int32)
         # column 0: the point itself, at distance 0; the same answer on any number of threads
-        index.query_self_sq(k, out=(full_d2, full_nbr), threads=cfg.threads)
+        index.query_self_sq(k, out=(full_d2, full_nbr), threads=blocks)
         # the mean distances, the row sums in float64: over the whole rows where they are the K nearest (one flat
         # pass, the point itself adds 0)
         if k_out == k:
@@ -541,9 +541,10 @@ def _group_by_key(key: np.ndarray, ws: _Workspace | None = None) -> tuple[np.nda
 
 def _refine_stats(n_in, n_kept, n_dense, n_distinct, n_out, times, knn_threads) -> dict:
     t0, t1, t2, t3 = times
-    return {"input": int(n_in), "knn_threads": int(knn_threads), "after_outliers": int(n_kept), "after_densify": int(n_dense),
-            "distinct_after_densify": int(n_distinct), "output": int(n_out), "outlier_ms": (t1 - t0) * 1e3,
-            "densify_ms": (t2 - t1) * 1e3, "voxel_ms": (t3 - t2) * 1e3, "refine_ms": (t3 - t0) * 1e3}
+    return {"input": int(n_in), "knn_threads": int(knn_threads), "after_outliers": int(n_kept),
+            "after_densify": int(n_dense), "distinct_after_densify": int(n_distinct), "output": int(n_out),
+            "outlier_ms": (t1 - t0) * 1e3, "densify_ms": (t2 - t1) * 1e3, "voxel_ms": (t3 - t2) * 1e3,
+            "refine_ms": (t3 - t0) * 1e3}
 
 
 # ----------------------------------------------------------------------------------------------------------------

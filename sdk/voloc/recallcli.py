@@ -161,8 +161,9 @@ def _eval_recall(args) -> int:
     details = {"map": str(args.map), "queries": str(args.queries), "refined": not args.unrefined,
                "vo_tracked_fraction": result.tracked_fraction, "vo_seconds": round(vo_s, 1),
                "one_percent_k": main["one_percent_k"], "recall_at_1_ci95": main["recall_at_1_ci95"],
-               "chance_recall_at_1": main["chance_recall_at_1"], "query_ms_note": "median per QPC, one thread: refine + "
-               "GPC encode + map-grid snap + int8 aggregate (VO excluded)",
+               "chance_recall_at_1": main["chance_recall_at_1"],
+               "query_ms_note": "median per QPC, one thread: refine + GPC encode + map-grid snap + int8 aggregate "
+               "(VO excluded)",
                "aggregator": encoder.aggregator.path.name, "aggregator_sha256": encoder.aggregator.sha256,
                "fp32_aggregator": fp32.path.name, "curves": curves, "hit_at_1": main["hit_at_1"],
                "truth": truth.round(2).tolist()}
@@ -186,6 +187,7 @@ def _eval_recall(args) -> int:
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     if args.plot:
         plot_recall_curves(curves, args.plot, title=f"{Path(args.map).stem}: Recall@K, {main['n_queries']} queries")
+
     def pct(v):
         return "-" if v is None else f"{v:.2f}"
 

@@ -124,16 +124,12 @@ def _bench_qpc(args) -> int:
     config = QPCConfig()
     cloud = synthetic_street_cloud(args.points, np.random.default_rng(0))
     threads = search_blocks(len(cloud), config.threads)  # the default's kNN threads for this cloud
-    report_runs = {}
-    for t in dict.fromkeys([threads, 1]):  # the default, then one thread (the same run where they coincide)
-        report_runs[t] = _time_refine(cloud, replace(config, threads=t), args.repeat)
-    default = report_runs[threads]
-    refined, stats = default.pop("refined"), default.pop("stats")
-    one = report_runs[1]
+    default, refined, stats = _time_refine(cloud, replace(config, threads=threads), args.repeat)
+    one = default if threads == 1 else _time_refine(cloud, replace(config, threads=1), args.repeat)[0]
     report = {"synthetic": {"points_before": int(len(cloud)), "points_after": int(len(refined)),
                             "after_outliers": stats["after_outliers"], "after_densify": stats["after_densify"],
                             "threads": stats["knn_threads"], **default,
-                            "one_thread": {k: v for k, v in one.items() if k not in ("refined", "stats")},
+                            "one_thread": one,
                             "timing": "per call, after one untimed warm-up call; threads: the kNN search's (the "
                                       "default, QPCConfig.threads=0: the cores this process may use), one_thread: "
                                       "the same with QPCConfig.threads=1; refine_ms: wall-clock median of the "
@@ -175,9 +171,9 @@ def _bench_qpc(args) -> int:
     return 0
 
 
-def _time_refine(cloud: np.ndarray, config, repeat: int) -> dict:
+def _time_refine(cloud: np.ndarray, config, repeat: int) -> tuple[dict, np.ndarray, dict]:
     """Median timings of ``refine(cloud, config)`` over ``repeat`` calls after an untimed warm-up (first-call costs:
-    imports, the workspace growing, the kNN threads starting)."""
+    imports, the workspace growing, the kNN threads starting), and the last call's cloud and stats."""
     from ..qpc import refine
 
     refine(cloud, config)
@@ -194,8 +190,7 @@ def _time_refine(cloud: np.ndarray, config, repeat: int) -> dict:
     stage = {k: float(np.median([r[k] for r in runs])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
     return {"refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
             "refine_cpu_ms": float(np.median(cpu)), "refine_cpu_ms_min": float(np.min(cpu)), "stage_ms": stage,
-            "repeat": len(times), "page_faults_per_call": float(np.median(faults)) if faults else None,
-            "refined": refined, "stats": stats}
+            "repeat": len(times), "page_faults_per_call": float(np.median(faults)) if faults else None}, refined, stats
 
 
 def _minor_faults() -> int | None:
