@@ -254,6 +254,7 @@ def test_neighbor_search_split_between_threads_gives_the_same_answer(monkeypatch
     import voloc.neighbors as neighbors
 
     monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 100)  # split even this small cloud
+    monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_CHUNK", 30)  # in more chunks than threads (4 per thread)
     pts = _street_like(np.random.default_rng(23), 1000)
     index = NeighborIndex(pts)
     want_d2, want_idx = index.query_self_sq(15, threads=1)
@@ -267,6 +268,34 @@ def test_neighbor_search_split_between_threads_gives_the_same_answer(monkeypatch
     assert neighbors.resolve_threads(0) >= 1 and neighbors.resolve_threads(3) == 3
     with pytest.raises(ValueError, match="threads must be >= 0"):
         index.query_self_sq(15, threads=-1)
+
+
+def test_neighbor_search_error_in_one_chunk_reaches_the_caller_after_every_chunk_stopped(monkeypatch):
+    import threading
+
+    import voloc.neighbors as neighbors
+
+    monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 100)
+    monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_CHUNK", 30)
+    index = NeighborIndex(_street_like(np.random.default_rng(26), 1000))
+    real, running, calls = index._index, [], []
+
+    class Flaky:  # FLANN's index, failing on the chunk that starts at row 500
+        def knnSearch(self, q, k, idx, d2, params):
+            running.append(threading.get_ident())
+            calls.append(len(q))
+            try:
+                if idx.ctypes.data == out[1][500:].ctypes.data:
+                    raise RuntimeError("chunk failed")
+                return real.knnSearch(q, k, idx, d2, params=params)
+            finally:
+                running.remove(threading.get_ident())
+
+    out = (np.empty((1000, 16), np.float32), np.empty((1000, 16), np.int32))
+    index._index = Flaky()
+    with pytest.raises(RuntimeError, match="chunk failed"):
+        index.query_self_sq(15, out=out, threads=2)
+    assert running == [] and len(calls) == 8  # nothing still writing; the other chunks were all searched
 
 
 def test_available_cores_honour_a_cgroup_cpu_quota(monkeypatch, tmp_path):

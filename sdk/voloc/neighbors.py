@@ -18,7 +18,10 @@ page-faulted in on every call.
 A big query can be split between threads (``threads`` > 1): FLANN's search is single-threaded but OpenCV lets go
 of Python's GIL while it runs, and searches of the same tree do not interfere, so row blocks searched on separate
 cores give the same answer, bit for bit, in about 1 / threads of the time (the search alone, 20k points, K=21:
-29 -> 17 ms on two cores). Blocks are at least 2048 rows: below that the hand-over costs more than it saves.
+31 -> 20 ms on two cores of this machine). Each thread gets at least 2048 rows (below that the hand-over costs more
+than it saves); the rows are cut into up to 4 chunks per thread, at least 512 rows each, which the threads take as
+they come free, so that one thread started late or slowed by another process does not keep the other waiting
+(against two fixed halves: 21.6 -> 17.1 ms for the search alone, median of 20).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ import numpy as np
 _FLANN_INDEX_KDTREE_SINGLE = 4
 _FLANN_CHECKS_UNLIMITED = -1
 _MIN_ROWS_PER_THREAD = 2048  # smaller blocks: the hand-over costs more than the search saves
+_CHUNKS_PER_THREAD = 4  # a split query is searched in this many chunks per thread, taken as threads come free
+_MIN_ROWS_PER_CHUNK = 512
 _MAX_THREADS = 8
 _CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"  # cgroup v2: "<quota> <period>" in microseconds, or "max <period>"
 _pool: ThreadPoolExecutor | None = None
@@ -137,8 +142,8 @@ class NeighborIndex:
     def _search_sq(self, q32: np.ndarray, k: int, out: tuple[np.ndarray, np.ndarray] | None = None,
                    threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """FLANN's own answer: squared distances (M, k) float32 and indices (M, k) int32, written into ``out``
-        (two such arrays, C-contiguous) where given; in row blocks on ``threads`` threads when the query is big
-        enough (the same answer)."""
+        (two such arrays, C-contiguous) where given; in row chunks on ``threads`` threads when the query is big
+        enough (the same answer). An error in one chunk reaches the caller once every thread has stopped."""
         m = len(q32)
         parts = search_blocks(m, threads)
         if parts <= 1:
@@ -146,24 +151,33 @@ class NeighborIndex:
             idx, d2 = self._index.knnSearch(q32, int(k), i_out, d_out, params=self._params)
             return d2, idx
         d2, idx = out if out is not None else (np.empty((m, k), np.float32), np.empty((m, k), np.int32))
-        bounds = np.linspace(0, m, parts + 1).astype(int)
+        # More chunks than threads, each thread taking the next one free (see the module's docstring)
+        n_chunks = max(parts, min(_CHUNKS_PER_THREAD * parts, m // _MIN_ROWS_PER_CHUNK))
+        bounds = np.linspace(0, m, n_chunks + 1).astype(int)
+        chunks = iter(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
+        lock = threading.Lock()
 
-        def block(a: int, b: int) -> None:
-            got_i, got_d = self._index.knnSearch(q32[a:b], int(k), idx[a:b], d2[a:b], params=self._params)
-            if got_i.ctypes.data != idx[a:b].ctypes.data or got_d.ctypes.data != d2[a:b].ctypes.data:
-                idx[a:b], d2[a:b] = got_i, got_d  # OpenCV answered in new arrays after all
+        def worker() -> None:
+            while True:
+                with lock:
+                    ab = next(chunks, None)
+                if ab is None:
+                    return
+                a, b = ab
+                got_i, got_d = self._index.knnSearch(q32[a:b], int(k), idx[a:b], d2[a:b], params=self._params)
+                if got_i.ctypes.data != idx[a:b].ctypes.data or got_d.ctypes.data != d2[a:b].ctypes.data:
+                    idx[a:b], d2[a:b] = got_i, got_d  # OpenCV answered in new arrays after all
 
-        jobs, here = [], [(bounds[0], bounds[1])]  # the first block on this thread, the others on the pool
-        for a, b in zip(bounds[1:-1], bounds[2:]):
+        jobs = []  # this thread works too; the pool's threads join it
+        for _ in range(parts - 1):
             try:
-                jobs.append(_search_pool().submit(block, a, b))
-            except RuntimeError:  # the interpreter is shutting down (no new threads): search it here
-                here.append((a, b))
+                jobs.append(_search_pool().submit(worker))
+            except RuntimeError:  # the interpreter is shutting down (no new threads): this thread does it all
+                break
         try:
-            for a, b in here:
-                block(a, b)
+            worker()
         finally:
-            wait(jobs)  # never leave a block writing into buffers the caller may reuse
+            wait(jobs)  # never leave a chunk writing into buffers the caller may reuse
         for job in jobs:
             job.result()  # re-raise a block's error
         return d2, idx
