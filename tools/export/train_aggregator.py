@@ -74,17 +74,21 @@ class Pool:
         self.keys = np.concatenate([cs.keys for cs in self.sets])
         self.bank: np.ndarray | None = None  # descriptors of every cloud, refreshed during training
         self.feature_dropout = 0.0  # probability that a training cloud comes with its GPC features zeroed
+        self.crop = 0.0  # probability that an anchor cloud is cut to a random half-plane (a camera's partial view)
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def cloud(self, j: int, rng: np.random.Generator, max_points: int, variant: int | None = None) -> np.ndarray:
+    def cloud(self, j: int, rng: np.random.Generator, max_points: int, variant: int | None = None,
+              anchor: bool = False) -> np.ndarray:
         k, i = self.index[j]
         cs = self.sets[k]
         v = rng.integers(cs.variants) if variant is None else variant
         c = cs.cloud(i, v)
         if len(c) == 0:
             c = cs.cloud(i, 0)
+        if anchor and self.crop and rng.random() < self.crop:
+            c = half_view(c, rng)
         if len(c) > max_points:
             c = c[rng.choice(len(c), max_points, replace=False)]
         x = aggregator_input(c[:, :3], c[:, 3:])
@@ -93,6 +97,16 @@ class Pool:
         if self.feature_dropout and rng.random() < self.feature_dropout:
             x[:, 3:] = 0.0
         return x
+
+
+def half_view(c: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The points of ``c`` on one side of a random vertical plane within 5 m of the box centre: a VO query
+    cloud covers about half of the box a LiDAR sub-map fills (the camera looks one way along the road), so a
+    LiDAR anchor cut this way spans part of the gap during pre-training. Falls back to ``c`` if the cut keeps
+    fewer than a quarter of its points."""
+    a = rng.uniform(0.0, 2.0 * np.pi)
+    side = c[:, 0] * np.cos(a) + c[:, 1] * np.sin(a) > rng.uniform(-5.0, 5.0)
+    return c[side] if side.sum() >= len(c) // 4 else c
 
 
 def pad(clouds: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -235,7 +249,7 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
     target_no = [anchor_no if pool is anchor_pool else 0 for pool in targets]
     rows = []
     for a in places:
-        ai = add(anchor_no, anchor_pool, a, anchor_pool.cloud(a, rng, max_points))
+        ai = add(anchor_no, anchor_pool, a, anchor_pool.cloud(a, rng, max_points, anchor=True))
         pos_slots = []
         for t, pool in enumerate(targets):
             pos, _ = partners(anchor_pool.world[a], anchor_pool.centres[a], pool.world, pool.centres,
@@ -317,6 +331,8 @@ def main(argv=None) -> int:
                     "(new models only; 0: none)")
     ap.add_argument("--feature-dropout", type=float, default=0.0, help="probability of zeroing a training "
                     "cloud's 3 GPC features (their distribution differs between LiDAR and VO clouds; xyz does not)")
+    ap.add_argument("--crop-anchors", type=float, default=0.0, help="pre-training: probability of cutting an "
+                    "anchor sub-map to a random half-plane (the partial view of a VO query; default 0: never)")
     ap.add_argument("--hold-out", default="", help="comma-separated training twins to leave out (validation)")
     ap.add_argument("--lr", type=float, default=None, help="default 3e-4 pre-training, 1e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
@@ -365,6 +381,7 @@ def main(argv=None) -> int:
     pools = list({id(x): x for x in [anchors, *targets]}.values())  # each pool once
     for pool in pools:
         pool.feature_dropout = args.feature_dropout
+    anchors.crop = args.crop_anchors if args.stage == "pretrain" else 0.0
     banked = [anchors] if args.mining == "batch" else pools  # the pools whose descriptor bank the mining reads
     eligible = np.ones(len(anchors), bool) if args.stage == "pretrain" else has_positive(anchors, maps)
     print(f"{args.stage}: {len(anchors)} anchors ({anchors.kind}), targets {[t.kind for t in targets]} "
