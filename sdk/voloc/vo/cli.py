@@ -124,14 +124,17 @@ def _bench_qpc(args) -> int:
     config = QPCConfig()
     cloud = synthetic_street_cloud(args.points, np.random.default_rng(0))
     threads = search_blocks(len(cloud), config.threads)  # the default's kNN threads for this cloud
-    default, refined, stats = _time_refine(cloud, replace(config, threads=threads), args.repeat)
-    one = default if threads == 1 else _time_refine(cloud, replace(config, threads=1), args.repeat)[0]
+    configs = [replace(config, threads=threads)] + ([replace(config, threads=1)] if threads > 1 else [])
+    timed = _time_refine(cloud, configs, args.repeat)  # the two take turns, call by call
+    default, refined, stats = timed[0]
+    one = timed[-1][0]
     report = {"synthetic": {"points_before": int(len(cloud)), "points_after": int(len(refined)),
                             "after_outliers": stats["after_outliers"], "after_densify": stats["after_densify"],
                             "threads": stats["knn_threads"], **default,
                             "one_thread": one,
-                            "timing": "per call, after one untimed warm-up call; threads: the kNN search's (the "
-                                      "default, QPCConfig.threads=0: the cores this process may use), one_thread: "
+                            "timing": "per call, after one untimed warm-up call of each, the default and the "
+                                      "one-thread calls taking turns; threads: the kNN search's (the default, "
+                                      "QPCConfig.threads=0: the cores this process may use), one_thread: "
                                       "the same with QPCConfig.threads=1; refine_ms: wall-clock median of the "
                                       "timed calls, refine_cpu_ms: the process's CPU time (all threads; less "
                                       "sensitive to other jobs on the machine), stage_ms: medians, "
@@ -171,26 +174,36 @@ def _bench_qpc(args) -> int:
     return 0
 
 
-def _time_refine(cloud: np.ndarray, config, repeat: int) -> tuple[dict, np.ndarray, dict]:
-    """Median timings of ``refine(cloud, config)`` over ``repeat`` calls after an untimed warm-up (first-call costs:
-    imports, the workspace growing, the kNN threads starting), and the last call's cloud and stats."""
+def _time_refine(cloud: np.ndarray, configs: list, repeat: int) -> list[tuple[dict, np.ndarray, dict]]:
+    """Median timings of ``refine(cloud, config)`` for each of ``configs`` over ``repeat`` calls each, after an
+    untimed warm-up call of each (first-call costs: imports, the workspace growing, the kNN threads starting), and
+    each one's last cloud and stats. The calls take turns (one of each config, ``repeat`` rounds), so that a burst
+    of other load on the host falls on all of them alike and a side-by-side comparison stays fair."""
     from ..qpc import refine
 
-    refine(cloud, config)
-    times, cpu, runs, faults = [], [], [], []
+    for config in configs:
+        refine(cloud, config)
+    rec = [{"times": [], "cpu": [], "runs": [], "faults": [], "last": None} for _ in configs]
     for _ in range(max(1, repeat)):
-        f0 = _minor_faults()
-        c0 = time.process_time()
-        refined, stats = refine(cloud, config)
-        cpu.append((time.process_time() - c0) * 1e3)
-        if f0 is not None:
-            faults.append(_minor_faults() - f0)
-        times.append(stats["refine_ms"])
-        runs.append(stats)
-    stage = {k: float(np.median([r[k] for r in runs])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
-    return {"refine_ms": float(np.median(times)), "refine_ms_min": float(np.min(times)),
-            "refine_cpu_ms": float(np.median(cpu)), "refine_cpu_ms_min": float(np.min(cpu)), "stage_ms": stage,
-            "repeat": len(times), "page_faults_per_call": float(np.median(faults)) if faults else None}, refined, stats
+        for config, r in zip(configs, rec):
+            f0 = _minor_faults()
+            c0 = time.process_time()
+            refined, stats = refine(cloud, config)
+            r["cpu"].append((time.process_time() - c0) * 1e3)
+            if f0 is not None:
+                r["faults"].append(_minor_faults() - f0)
+            r["times"].append(stats["refine_ms"])
+            r["runs"].append(stats)
+            r["last"] = (refined, stats)
+    out = []
+    for r in rec:
+        stage = {k: float(np.median([s[k] for s in r["runs"]])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
+        timings = {"refine_ms": float(np.median(r["times"])), "refine_ms_min": float(np.min(r["times"])),
+                   "refine_cpu_ms": float(np.median(r["cpu"])), "refine_cpu_ms_min": float(np.min(r["cpu"])),
+                   "stage_ms": stage, "repeat": len(r["times"]),
+                   "page_faults_per_call": float(np.median(r["faults"])) if r["faults"] else None}
+        out.append((timings, *r["last"]))
+    return out
 
 
 def _minor_faults() -> int | None:
