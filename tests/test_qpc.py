@@ -272,30 +272,44 @@ def test_neighbor_search_split_between_threads_gives_the_same_answer(monkeypatch
 
 def test_neighbor_search_error_in_one_chunk_reaches_the_caller_after_every_chunk_stopped(monkeypatch):
     import threading
+    import time
 
     import voloc.neighbors as neighbors
 
     monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_THREAD", 100)
     monkeypatch.setattr(neighbors, "_MIN_ROWS_PER_CHUNK", 30)
     index = NeighborIndex(_street_like(np.random.default_rng(26), 1000))
-    real, running, calls = index._index, [], []
+    real, caller = index._index, threading.get_ident()
+    running, calls, fail = [], [], []
 
-    class Flaky:  # FLANN's index, failing on the chunk that starts at row 500
+    class Slow:  # FLANN's index; a pool thread's search takes 50 ms; asked to, the caller fails while one runs
         def knnSearch(self, q, k, idx, d2, params):
-            running.append(threading.get_ident())
-            calls.append(len(q))
+            me = threading.get_ident()
+            calls.append(me)
+            if me == caller and fail:
+                fail.clear()
+                deadline = time.monotonic() + 5.0
+                while not any(t != caller for t in running) and time.monotonic() < deadline:
+                    time.sleep(0.001)
+                raise RuntimeError("chunk failed")
+            running.append(me)
             try:
-                if idx.ctypes.data == out[1][500:].ctypes.data:
-                    raise RuntimeError("chunk failed")
+                time.sleep(0.05 if me != caller else 0.0)
                 return real.knnSearch(q, k, idx, d2, params=params)
             finally:
-                running.remove(threading.get_ident())
+                running.remove(me)
 
-    out = (np.empty((1000, 16), np.float32), np.empty((1000, 16), np.int32))
-    index._index = Flaky()
+    index._index = Slow()
+    want = real.knnSearch(index._data, 16, params=index._params)[0]
+    got = index.query_self_sq(15, threads=2)[1]
+    np.testing.assert_array_equal(got, want[:, 1:])
+    assert len(calls) == 8  # 4 chunks per thread
+    calls.clear()
+    fail.append(True)
     with pytest.raises(RuntimeError, match="chunk failed"):
-        index.query_self_sq(15, out=out, threads=2)
-    assert running == [] and len(calls) == 8  # nothing still writing; the other chunks were all searched
+        index.query_self_sq(15, threads=2)
+    assert running == []  # the pool's chunk in progress was waited for
+    assert len(calls) < 8  # and no new chunk was started after the error (the pool's thread had time for one)
 
 
 def test_available_cores_honour_a_cgroup_cpu_quota(monkeypatch, tmp_path):

@@ -18,9 +18,9 @@ page-faulted in on every call.
 A big query can be split between threads (``threads`` > 1): FLANN's search is single-threaded but OpenCV lets go
 of Python's GIL while it runs, and searches of the same tree do not interfere, so row blocks searched on separate
 cores give the same answer, bit for bit, in about 1 / threads of the time (the search alone, 20k points, K=21:
-31 -> 20 ms on two cores of this machine). Each thread gets at least 2048 rows (below that the hand-over costs more
-than it saves); the rows are cut into up to 4 chunks per thread, at least 512 rows each, which the threads take as
-they come free, so that one thread started late or slowed by another process does not keep the other waiting
+31 -> 20 ms on two cores of this machine). A query is split only where each thread's share is at least 2048 rows
+(below that the hand-over costs more than it saves); the rows are cut into up to 4 chunks per thread, at least 512
+rows each, which the threads take as they come free, so that one thread started late or slowed by another process does not keep the other waiting
 (against two fixed halves: 21.6 -> 17.1 ms for the search alone, median of 20).
 """
 
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -93,6 +93,43 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pool)
 
 
+class _Chunks:
+    """Row chunks ``bounds[i]:bounds[i + 1]`` handed to whichever thread asks next. After an error no new chunk is
+    handed out; :meth:`finish` waits until no thread is searching one (whether or not its pool job ever started:
+    a job that starts late finds nothing left) and re-raises the first error."""
+
+    def __init__(self, bounds: list[int]):
+        self._bounds, self._next, self._busy = bounds, 0, 0
+        self._stopped, self._error = False, None
+        self._cond = threading.Condition()
+
+    def work(self, search) -> None:
+        while True:
+            with self._cond:
+                if self._stopped or self._next == len(self._bounds) - 1:
+                    return
+                c, self._next, self._busy = self._next, self._next + 1, self._busy + 1
+            try:
+                search(self._bounds[c], self._bounds[c + 1])
+            except BaseException as e:  # noqa: BLE001 - handed to finish(), which re-raises it in the caller
+                with self._cond:
+                    self._stopped = True
+                    self._error = self._error or e
+                return
+            finally:
+                with self._cond:
+                    self._busy -= 1
+                    self._cond.notify_all()
+
+    def finish(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.wait_for(lambda: self._busy == 0)
+            error = self._error
+        if error is not None:
+            raise error
+
+
 class NeighborIndex:
     """A k-d tree over ``points`` (N, 3); :meth:`query` answers exact kNN queries against it."""
 
@@ -143,7 +180,8 @@ class NeighborIndex:
                    threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """FLANN's own answer: squared distances (M, k) float32 and indices (M, k) int32, written into ``out``
         (two such arrays, C-contiguous) where given; in row chunks on ``threads`` threads when the query is big
-        enough (the same answer). An error in one chunk reaches the caller once every thread has stopped."""
+        enough (the same answer). After an error in one chunk no other chunk is started, and the error reaches the
+        caller once no thread is searching any more."""
         m = len(q32)
         parts = search_blocks(m, threads)
         if parts <= 1:
@@ -153,33 +191,22 @@ class NeighborIndex:
         d2, idx = out if out is not None else (np.empty((m, k), np.float32), np.empty((m, k), np.int32))
         # More chunks than threads, each thread taking the next one free (see the module's docstring)
         n_chunks = max(parts, min(_CHUNKS_PER_THREAD * parts, m // _MIN_ROWS_PER_CHUNK))
-        bounds = np.linspace(0, m, n_chunks + 1).astype(int)
-        chunks = iter(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
-        lock = threading.Lock()
+        chunks = _Chunks(np.linspace(0, m, n_chunks + 1).astype(int).tolist())
 
-        def worker() -> None:
-            while True:
-                with lock:
-                    ab = next(chunks, None)
-                if ab is None:
-                    return
-                a, b = ab
-                got_i, got_d = self._index.knnSearch(q32[a:b], int(k), idx[a:b], d2[a:b], params=self._params)
-                if got_i.ctypes.data != idx[a:b].ctypes.data or got_d.ctypes.data != d2[a:b].ctypes.data:
-                    idx[a:b], d2[a:b] = got_i, got_d  # OpenCV answered in new arrays after all
+        def search(a: int, b: int) -> None:
+            got_i, got_d = self._index.knnSearch(q32[a:b], int(k), idx[a:b], d2[a:b], params=self._params)
+            if got_i.ctypes.data != idx[a:b].ctypes.data or got_d.ctypes.data != d2[a:b].ctypes.data:
+                idx[a:b], d2[a:b] = got_i, got_d  # OpenCV answered in new arrays after all
 
-        jobs = []  # this thread works too; the pool's threads join it
-        for _ in range(parts - 1):
+        for _ in range(parts - 1):  # this thread works too; the pool's threads join it
             try:
-                jobs.append(_search_pool().submit(worker))
-            except RuntimeError:  # the interpreter is shutting down (no new threads): this thread does it all
+                _search_pool().submit(chunks.work, search)
+            except RuntimeError:  # shutting down, or no thread to be had: this thread does the rest
                 break
         try:
-            worker()
+            chunks.work(search)
         finally:
-            wait(jobs)  # never leave a chunk writing into buffers the caller may reuse
-        for job in jobs:
-            job.result()  # re-raise a block's error
+            chunks.finish()  # no chunk is still being written into buffers the caller may reuse
         return d2, idx
 
     def query_self(self, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -327,9 +327,10 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     voxel's sort word in one conversion (:func:`_sort_voxels`). Everything lives in the calling thread's workspace
     (:class:`voloc.refine_workspace.Workspace`), kept between calls so that big temporaries cause no page faults
     (:func:`release_workspace` frees it). The kNN search, most of the refine's time, runs in row blocks on
-    ``config.threads`` threads (default: the cores this process may use; blocks of at least 2048 points, so a
-    cloud under 4096 points stays on one), which gives the same answer bit for bit; ``threads=1`` keeps the
-    whole refine on the calling thread. ``stats["knn_threads"]``: the blocks it used.
+    ``config.threads`` threads (default: the cores this process may use; at least 2048 points per thread, so a
+    cloud under 4096 points stays on one; the rows in chunks the threads take as they come free), which gives the
+    same answer bit for bit; ``threads=1`` keeps the whole refine on the calling thread.
+    ``stats["knn_threads"]``: the threads it used.
     """
     cfg = config or QPCConfig()
     t0 = time.perf_counter()
