@@ -20,8 +20,8 @@ of Python's GIL while it runs, and searches of the same tree do not interfere, s
 cores give the same answer, bit for bit, in about 1 / threads of the time (the search alone, 20k points, K=21:
 31 -> 20 ms on two cores of this machine). A query is split only where each thread's share is at least 2048 rows
 (below that the hand-over costs more than it saves); the rows are cut into up to 4 chunks per thread, at least 512
-rows each, which the threads take as they come free, so that one thread started late or slowed by another process does not keep the other waiting
-(against two fixed halves: 21.6 -> 17.1 ms for the search alone, median of 20).
+rows each, which the threads take as they come free, so that one thread started late or slowed by another process
+does not keep the other waiting (against two fixed halves: 21.6 -> 17.1 ms for the search alone, median of 20).
 """
 
 from __future__ import annotations

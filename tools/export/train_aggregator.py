@@ -193,7 +193,7 @@ def tuple_loss(model, tuples, anchor_pool: Pool, targets: list[Pool], rng, max_p
     for tup in tuples:
         a = tup[0]["anchor"]
         ai = len(clouds)
-        clouds.append(anchor_pool.cloud(a, rng, max_points))
+        clouds.append(anchor_pool.cloud(a, rng, max_points, anchor=True))
         per_target = []
         for t, pool in zip(tup, targets):
             if t is None:

@@ -183,7 +183,7 @@ def _time_refine(cloud: np.ndarray, configs: list, repeat: int) -> list[tuple[di
 
     for config in configs:
         refine(cloud, config)
-    rec = [{"times": [], "cpu": [], "runs": [], "faults": [], "last": None} for _ in configs]
+    rec = [{"times": [], "cpu": [], "runs": [], "faults": [], "refined": None} for _ in configs]
     for _ in range(max(1, repeat)):
         for config, r in zip(configs, rec):
             f0 = _minor_faults()
@@ -194,7 +194,7 @@ def _time_refine(cloud: np.ndarray, configs: list, repeat: int) -> list[tuple[di
                 r["faults"].append(_minor_faults() - f0)
             r["times"].append(stats["refine_ms"])
             r["runs"].append(stats)
-            r["last"] = (refined, stats)
+            r["refined"] = refined
     out = []
     for r in rec:
         stage = {k: float(np.median([s[k] for s in r["runs"]])) for k in ("outlier_ms", "densify_ms", "voxel_ms")}
@@ -202,7 +202,7 @@ def _time_refine(cloud: np.ndarray, configs: list, repeat: int) -> list[tuple[di
                    "refine_cpu_ms": float(np.median(r["cpu"])), "refine_cpu_ms_min": float(np.min(r["cpu"])),
                    "stage_ms": stage, "repeat": len(r["times"]),
                    "page_faults_per_call": float(np.median(r["faults"])) if r["faults"] else None}
-        out.append((timings, *r["last"]))
+        out.append((timings, r["refined"], r["runs"][-1]))
     return out
 
 
