@@ -1,0 +1,160 @@
+"""Pseudo query clouds without camera images: what our VO would triangulate, cast straight from a twin's world.
+
+    python tools/export/make_pseudo_queries.py --poses ../shared/data/kitti/poses --out PSEUDO 00 01 02 04 05 06 08 09
+
+A camera twin costs ~0.3 s of rendering per frame and our VO ~30 ms more (an hour for the eight training twins
+on two cores); this costs a few ms per frame. For each window of 40 m of travel (every ``--step`` m, as
+``make_queries.py`` cuts them) it takes every ``--keyframe-every``-th camera pose of the window, casts rays
+through a jittered grid of pixels into the world, keeps a hit with a probability by material (ORB finds corners
+on textured facades, foliage and cars far more often than on asphalt), and moves it along its ray by a depth
+error that grows with the square of the distance, as a triangulation over a short baseline does. The cloud is
+then cropped, gravity-aligned and refined exactly like a VO query (``voloc.qpc``) and written in the format of
+``make_queries.py`` (``raw``, ``refined``, ``centre``, ``frame``, ``start_m``), so ``aggregator_data.py
+--queries PSEUDO`` caches it as a query kind.
+
+Statistics to match (``--calibrate QUERIES/<seq>``): the raw point count per window and the share of points near
+the ground of our VO's real windows of the same twin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from voloc.atomic import write_atomic
+from voloc.qpc import QPCConfig, refine
+from voloc.sim import world as W
+from voloc.sim.render import Renderer
+from voloc.sim.trajectory import kitti_camera, kitti_twin_trajectory
+from voloc.sim.world import build_world
+
+# Probability that a cast hit becomes a VO point, by material (index = voloc.sim.world material id).
+KEEP = np.zeros(12, np.float32)
+KEEP[[W.FACADE, W.WALL, W.FENCE, W.FOLIAGE, W.BARK, W.CAR, W.SIGN, W.POLE, W.CURB]] = 0.8
+KEEP[[W.ROOF, W.GLASS]] = 0.4
+KEEP[W.GROUND] = 1.0
+
+
+def cast_window(renderer: Renderer, cams: np.ndarray, K: np.ndarray, size, grid_px: int, rng,
+                max_range: float, depth_noise: float) -> np.ndarray:
+    """VO-like points (map frame) seen from the camera poses ``cams`` (n, 4, 4)."""
+    width, height = size
+    out = []
+    for pose in cams:
+        # One ray per grid cell, at a random place inside it (stratified), never outside the image.
+        uu, vv = np.meshgrid(np.arange(0.0, width, grid_px), np.arange(0.0, height, grid_px))
+        uu = np.minimum(uu.ravel() + rng.uniform(0, grid_px, uu.size), width - 1)
+        vv = np.minimum(vv.ravel() + rng.uniform(0, grid_px, vv.size), height - 1)
+        rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], 1)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        dirs = rays @ pose[:3, :3].T
+        origin = pose[:3, 3]
+        t, prim = renderer.cast(np.broadcast_to(origin, dirs.shape), dirs)
+        ok = (prim >= 0) & (t < max_range) & (t > 1.0)
+        keep = ok & (rng.random(len(t)) < KEEP[renderer.world.material[np.where(ok, prim, 0)]])
+        t, dirs = t[keep].astype(np.float64), dirs[keep]
+        t = t + rng.normal(0.0, 1.0, len(t)) * depth_noise * t ** 2
+        out.append(origin + dirs * t[:, None])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float = 5.0, keyframe_every: int = 3,
+                   grid_px: int = 34, max_range: float = 40.0, depth_noise: float = 0.004):
+    """Yield one dict per window of travel (``start_m``, ``frame``, ``centre``, ``raw``, ``refined``), clouds in
+    the gravity-aligned frame of the box centre like a VO query's; windows with too few points are skipped."""
+    renderer = Renderer(world, threads=1)
+    P0, size = kitti_camera(camera_sequence)
+    cams = traj.map_from_velo @ np.linalg.inv(traj.cam_from_velo)
+    positions = cams[:, :3, 3]
+    config = QPCConfig(step_m=step)
+    half = np.asarray(config.box_m) / 2.0
+    up = np.array([0.0, 0.0, config.box_centre_above_camera_m])
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    start = 0.0
+    while start + config.window_m <= dist[-1] + 1e-9:
+        frames = np.flatnonzero((dist >= start) & (dist <= start + config.window_m))
+        centre_frame = int(frames[np.argmin(np.abs(dist[frames] - (start + config.window_m / 2)))])
+        centre = positions[centre_frame] + up
+        pts = cast_window(renderer, cams[frames[::keyframe_every]], P0[:, :3], size, grid_px, rng, max_range,
+                          depth_noise)
+        raw = pts - centre
+        raw = raw[np.all(np.abs(raw) <= half, axis=1)]
+        if len(raw) >= config.min_points:
+            refined, _ = refine(raw, config)
+            refined = refined[np.all(np.abs(refined) <= half, axis=1)]
+            yield {"start_m": start, "frame": centre_frame, "centre": centre, "raw": raw.astype(np.float32),
+                   "refined": refined.astype(np.float32)}
+        start += step
+
+
+def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
+    traj = kitti_twin_trajectory(pose_file, seq)
+    world = build_world(args.seed, traj)
+    rng = np.random.default_rng([args.seed, int(seq) if seq.isdigit() else 0, 0x95E0])
+    options = {k: getattr(args, k) for k in ("step", "keyframe_every", "grid_px", "max_range", "depth_noise")}
+    raw_counts, ground_share = [], []
+    for q in pseudo_queries(traj, world, rng, camera_sequence=seq if seq.isdigit() else "04", **options):
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **q)
+        write_atomic(out / f"q{int(round(q['start_m'] * 100)):07d}.npz", [buf.getvalue()])
+        raw_counts.append(len(q["raw"]))
+        ground_share.append(ground_fraction(q["raw"]))
+    return {"sequence": seq, "windows": len(raw_counts), "raw_points_median": float(np.median(raw_counts or [0])),
+            "ground_share_mean": float(np.mean(ground_share or [0])), "config": {**options, "seed": args.seed}}
+
+
+def ground_fraction(raw: np.ndarray) -> float:
+    """Share of a query's points on or near the road (lower than 1.2 m below the camera; the camera is 1.65 m up)."""
+    return float(np.mean(raw[:, 2] < -QPCConfig().box_centre_above_camera_m - 1.2))
+
+
+def real_stats(folder: Path) -> dict:
+    """The same statistics of the real VO windows in ``folder`` (make_queries.py output)."""
+    counts, ground = [], []
+    for f in sorted(folder.glob("q*.npz")):
+        with np.load(f) as d:
+            raw = d["raw"]
+        counts.append(len(raw))
+        ground.append(ground_fraction(raw))
+    return {"windows": len(counts), "raw_points_median": float(np.median(counts)),
+            "ground_share_mean": float(np.mean(ground))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sequences", nargs="+")
+    ap.add_argument("--poses", type=Path, required=True, help="folder with the KITTI ground-truth poses XX.txt")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--seed", type=int, default=0, help="world seed (the twins' default is 0)")
+    ap.add_argument("--step", type=float, default=5.0, help="m of travel between window starts (default 5)")
+    ap.add_argument("--keyframe-every", type=int, default=3, help="cast from every N-th frame of a window")
+    ap.add_argument("--grid-px", type=int, default=34, help="pixel spacing of the cast rays")
+    ap.add_argument("--max-range", type=float, default=40.0, help="m; farther hits are not triangulated")
+    ap.add_argument("--depth-noise", type=float, default=0.004, help="depth error sigma / distance^2 (1/m)")
+    ap.add_argument("--calibrate", type=Path, default=None, help="print the real VO windows' statistics of "
+                    "this make_queries.py folder beside the pseudo ones")
+    args = ap.parse_args(argv)
+    for seq in args.sequences:
+        out = args.out / seq
+        if (out / "DONE").is_file():
+            print(f"{seq}: done already")
+            continue
+        out.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        stats = make_sequence(args.poses / f"{seq}.txt", seq, out, args)
+        stats["seconds"] = round(time.perf_counter() - t0, 1)
+        (out / "DONE").write_text(json.dumps(stats, indent=2) + "\n")
+        print(json.dumps(stats), flush=True)
+        if args.calibrate:
+            print("real:", json.dumps(real_stats(args.calibrate)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""Recall@1 of aggregator checkpoints on a held-out twin's cached clouds: the figure that may choose a model.
+
+    python tools/export/validate_aggregator.py --cache CACHE RUNS/a/last.pt RUNS/b/last.pt [--seq 03] [--json OUT]
+
+Two measures per checkpoint, on the twin left out of training with ``train_aggregator.py --hold-out``:
+
+- ``lidar_neighbour``: each LiDAR sub-map under a random yaw (cache variant 1) against the yaw-0 sub-maps of the
+  same twin without itself, so a hit is a neighbouring sub-map (centres 20 m apart, true within 25 m); this is
+  what LiDAR pre-training learns, measurable before any camera data exists.
+- ``image``: the twin's refined VO query clouds (``qref``) against its yaw-0 sub-maps, as ``voloc eval-recall``
+  does on the test twins (only where the cache holds ``qref-<seq>.npz``).
+
+Clouds are embedded whole (no point subsampling), as the runtime does. Never point ``--seq`` at 07 or 10 to choose
+a model: they are the test twins.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from aggregator_data import CloudSet  # noqa: E402
+from aggregator_model import Aggregator  # noqa: E402
+from train_aggregator import embed  # noqa: E402
+
+from voloc.aggregate import aggregator_input  # noqa: E402
+from voloc.recall import recall_at_k  # noqa: E402
+
+
+@torch.no_grad()
+def descriptors(model, cs: CloudSet, variant: int) -> np.ndarray:
+    clouds = [aggregator_input(c[:, :3], c[:, 3:]) for c in (cs.cloud(i, min(variant, cs.variants - 1))
+                                                            for i in range(len(cs)))]
+    return embed(model, clouds).numpy()
+
+
+def validate(model, cache: Path, seq: str) -> dict:
+    model.eval()
+    maps = CloudSet(cache / f"map-{seq}.npz")
+    db = descriptors(model, maps, 0)
+    q = descriptors(model, maps, 1)
+    dist = ((q[:, None, :] - db[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(dist, np.inf)  # a sub-map never answers itself
+    ranking = np.argsort(dist, axis=1)[:, :-1]
+    lidar = recall_at_k(maps.centres, db, maps.centres, q, ranking=ranking)
+    out = {"seq": seq, "lidar_neighbour_recall_at_1": round(lidar["recall_at_1"], 2),
+           "lidar_neighbour_recall_at_5": round(lidar["recall_at_5"], 2), "lidar_n": lidar["n_queries"]}
+    qref = cache / f"qref-{seq}.npz"
+    if qref.is_file():
+        qs = CloudSet(qref)
+        image = recall_at_k(maps.centres, db, qs.centres, descriptors(model, qs, 0))
+        out.update(image_recall_at_1=round(image["recall_at_1"], 2), image_recall_at_5=round(image["recall_at_5"], 2),
+                   image_n=image["n_queries"])
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoints", nargs="+", type=Path)
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--seq", default="03", help="the held-out twin (default 03)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if not (args.cache / f"map-{args.seq}.npz").is_file():
+        raise SystemExit(f"{args.cache / f'map-{args.seq}.npz'} not found: run aggregator_data.py for {args.seq}")
+    results = []
+    for path in args.checkpoints:
+        ck = torch.load(path, weights_only=False)
+        model = Aggregator(**ck["config"])
+        model.load_state_dict(ck["model"])
+        rec = {"checkpoint": str(path), "step": ck.get("step"), **validate(model, args.cache, args.seq)}
+        print(json.dumps(rec), flush=True)
+        results.append(rec)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
