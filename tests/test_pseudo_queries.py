@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 
 pytest.importorskip("embreex")
 
-from voloc.qpc import QPCConfig
+from voloc.qpc import QPCConfig, window_starts
 from voloc.sim import world as W
 from voloc.sim.render import Renderer
 from voloc.sim.trajectory import kitti_camera, procedural_loop
@@ -94,7 +95,31 @@ def test_windows_have_the_query_contract(loop, world):
             assert q[key].dtype == np.float32 and q[key].shape[1] == 3
             assert (np.abs(q[key]) <= np.asarray(cfg.box_m) / 2 + 1e-4).all()
         assert len(q["refined"]) > len(q["raw"])  # the refine densifies
-        cam = _camera(loop, q["frame"])
-        np.testing.assert_allclose(q["centre"], cam[:3, 3] + [0, 0, cfg.box_centre_above_camera_m])
+        # The true-centre convention of the benchmark (recallcli.true_centres): inv(Tr) @ pose, raised 4 m.
+        cam = np.linalg.inv(loop.cam_from_velo) @ loop.kitti_poses[q["frame"]]
+        np.testing.assert_allclose(q["centre"], cam[:3, 3] + [0, 0, cfg.box_centre_above_camera_m], atol=1e-9)
+    _, dist = mpq.camera_track(loop)
     starts = [q["start_m"] for q in queries]
-    assert np.allclose(np.diff(starts) % 40.0, 0.0)
+    assert starts[0] == 0.0 and set(starts) <= set(window_starts(float(dist[-1]), QPCConfig(step_m=40.0)))
+    for q in queries:  # the centre frame is the one nearest the middle of its window
+        assert abs(dist[q["frame"]] - (q["start_m"] + 20.0)) <= np.abs(dist - (q["start_m"] + 20.0)).min() + 1e-9
+
+
+def test_cli_writes_what_the_cache_reads(tmp_path, loop):
+    from aggregator_data import _sources
+
+    from voloc.kitti import write_poses
+
+    write_poses(tmp_path / "poses" / "77.txt", loop.kitti_poses)
+    argv = ["77", "--poses", str(tmp_path / "poses"), "--out", str(tmp_path / "pseudo"), "--step", "40"]
+    assert mpq.main(argv) == 0
+    done = json.loads((tmp_path / "pseudo" / "77" / "DONE").read_text())
+    assert done["windows"] >= 5 and done["windows"] + done["empty"] == len(list(mpq.window_starts(
+        float(mpq.camera_track(loop)[1][-1]), QPCConfig(step_m=40.0))))
+    clouds = list(_sources("qref", "77", tmp_path / "submaps", tmp_path / "pseudo"))
+    raws = list(_sources("qraw", "77", tmp_path / "submaps", tmp_path / "pseudo"))
+    assert len(clouds) == len(raws) == done["windows"]
+    key, centre, frame, points = clouds[1]
+    assert key == 4000 and centre.shape == (3,) and points.shape[1] == 3 and len(points) > len(raws[1][3])
+    with pytest.raises(SystemExit, match="88.txt"):
+        mpq.main(["88", "--poses", str(tmp_path / "poses"), "--out", str(tmp_path / "pseudo")])

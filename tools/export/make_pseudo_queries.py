@@ -5,15 +5,22 @@
 A camera twin costs ~0.3 s of rendering per frame and our VO ~30 ms more (an hour for the eight training twins
 on two cores); this costs a few ms per frame. For each window of 40 m of travel (every ``--step`` m, as
 ``make_queries.py`` cuts them) it takes every ``--keyframe-every``-th camera pose of the window, casts rays
-through a jittered grid of pixels into the world, keeps a hit with a probability by material (ORB finds corners
-on textured facades, foliage and cars far more often than on asphalt), and moves it along its ray by a depth
+through a jittered grid of pixels into the world, keeps a hit with a probability by material (``KEEP``: set so
+that the share of road points matches our VO's real windows, see below), and moves it along its ray by a depth
 error that grows with the square of the distance, as a triangulation over a short baseline does. The cloud is
 then cropped, gravity-aligned and refined exactly like a VO query (``voloc.qpc``) and written in the format of
 ``make_queries.py`` (``raw``, ``refined``, ``centre``, ``frame``, ``start_m``), so ``aggregator_data.py
 --queries PSEUDO`` caches it as a query kind.
 
-Statistics to match (``--calibrate QUERIES/<seq>``): the raw point count per window and the share of points near
-the ground of our VO's real windows of the same twin.
+Statistics to match (``--calibrate QUERIES``, the make_queries.py root of the same twins): the raw point count
+per window and the share of points near the road of our VO's real windows (04: 1,864 vs 1,796 points, 0.59 vs
+0.63 with the defaults).
+
+Known differences from real VO queries, kept because the measured model (tools/export/README.md) was trained on
+this output: a window keeps the map's yaw (a VO query has the VO's own; ``aggregator_data.py`` adds random-yaw
+variants, but its variant 0 is then aligned with the sub-maps), and the last, partial grid cell of each image
+row and column is clamped to the image edge, so the bottom image row (the road ~6 m ahead) gets a ray per
+column.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from voloc.atomic import write_atomic
-from voloc.qpc import QPCConfig, refine
+from voloc.qpc import QPCConfig, refine, window_starts
 from voloc.sim import world as W
 from voloc.sim.render import Renderer
 from voloc.sim.trajectory import kitti_camera, kitti_twin_trajectory
@@ -64,20 +71,26 @@ def cast_window(renderer: Renderer, cams: np.ndarray, K: np.ndarray, size, grid_
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
+def camera_track(traj) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-0 poses in the map frame (n, 4, 4) and the distance travelled by the camera up to each frame (n,)."""
+    cams = traj.map_from_velo @ np.linalg.inv(traj.cam_from_velo)
+    steps = np.linalg.norm(np.diff(cams[:, :3, 3], axis=0), axis=1)
+    return cams, np.concatenate([[0.0], np.cumsum(steps)])
+
+
 def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float = 5.0, keyframe_every: int = 3,
                    grid_px: int = 34, max_range: float = 40.0, depth_noise: float = 0.004):
     """Yield one dict per window of travel (``start_m``, ``frame``, ``centre``, ``raw``, ``refined``), clouds in
-    the gravity-aligned frame of the box centre like a VO query's; windows with too few points are skipped."""
+    the gravity-aligned frame of the box centre like a VO query's; windows with too few points are skipped. The
+    windows are those of ``voloc.qpc.window_starts`` over the ground-truth travelled distance."""
     renderer = Renderer(world, threads=1)
     P0, size = kitti_camera(camera_sequence)
-    cams = traj.map_from_velo @ np.linalg.inv(traj.cam_from_velo)
+    cams, dist = camera_track(traj)
     positions = cams[:, :3, 3]
     config = QPCConfig(step_m=step)
     half = np.asarray(config.box_m) / 2.0
     up = np.array([0.0, 0.0, config.box_centre_above_camera_m])
-    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
-    start = 0.0
-    while start + config.window_m <= dist[-1] + 1e-9:
+    for start in window_starts(float(dist[-1]), config):
         frames = np.flatnonzero((dist >= start) & (dist <= start + config.window_m))
         centre_frame = int(frames[np.argmin(np.abs(dist[frames] - (start + config.window_m / 2)))])
         centre = positions[centre_frame] + up
@@ -90,7 +103,6 @@ def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float
             refined = refined[np.all(np.abs(refined) <= half, axis=1)]
             yield {"start_m": start, "frame": centre_frame, "centre": centre, "raw": raw.astype(np.float32),
                    "refined": refined.astype(np.float32)}
-        start += step
 
 
 def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
@@ -99,13 +111,15 @@ def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
     rng = np.random.default_rng([args.seed, int(seq) if seq.isdigit() else 0, 0x95E0])
     options = {k: getattr(args, k) for k in ("step", "keyframe_every", "grid_px", "max_range", "depth_noise")}
     raw_counts, ground_share = [], []
+    n_windows = len(window_starts(float(camera_track(traj)[1][-1]), QPCConfig(step_m=args.step)))
     for q in pseudo_queries(traj, world, rng, camera_sequence=seq if seq.isdigit() else "04", **options):
         buf = io.BytesIO()
         np.savez_compressed(buf, **q)
         write_atomic(out / f"q{int(round(q['start_m'] * 100)):07d}.npz", [buf.getvalue()])
         raw_counts.append(len(q["raw"]))
         ground_share.append(ground_fraction(q["raw"]))
-    return {"sequence": seq, "windows": len(raw_counts), "raw_points_median": float(np.median(raw_counts or [0])),
+    return {"sequence": seq, "windows": len(raw_counts), "empty": n_windows - len(raw_counts),
+            "raw_points_median": float(np.median(raw_counts or [0])),
             "ground_share_mean": float(np.mean(ground_share or [0])), "config": {**options, "seed": args.seed}}
 
 
@@ -117,7 +131,10 @@ def ground_fraction(raw: np.ndarray) -> float:
 def real_stats(folder: Path) -> dict:
     """The same statistics of the real VO windows in ``folder`` (make_queries.py output)."""
     counts, ground = [], []
-    for f in sorted(folder.glob("q*.npz")):
+    files = sorted(folder.glob("q*.npz"))
+    if not files:
+        raise SystemExit(f"--calibrate: no q*.npz in {folder} (make_queries.py writes QUERIES/<seq>/q*.npz)")
+    for f in files:
         with np.load(f) as d:
             raw = d["raw"]
         counts.append(len(raw))
@@ -137,9 +154,13 @@ def main(argv=None) -> int:
     ap.add_argument("--grid-px", type=int, default=34, help="pixel spacing of the cast rays")
     ap.add_argument("--max-range", type=float, default=40.0, help="m; farther hits are not triangulated")
     ap.add_argument("--depth-noise", type=float, default=0.004, help="depth error sigma / distance^2 (1/m)")
-    ap.add_argument("--calibrate", type=Path, default=None, help="print the real VO windows' statistics of "
-                    "this make_queries.py folder beside the pseudo ones")
+    ap.add_argument("--calibrate", type=Path, default=None, help="make_queries.py output root: print each "
+                    "sequence's real VO window statistics beside the pseudo ones")
     args = ap.parse_args(argv)
+    args.sequences = [f"{int(s):02d}" if s.isdigit() else s for s in args.sequences]  # as voloc sim twin
+    missing = [str(args.poses / f"{s}.txt") for s in args.sequences if not (args.poses / f"{s}.txt").is_file()]
+    if missing:
+        raise SystemExit(f"pose file(s) not found: {', '.join(missing)} (--poses must hold XX.txt)")
     for seq in args.sequences:
         out = args.out / seq
         if (out / "DONE").is_file():
@@ -152,7 +173,7 @@ def main(argv=None) -> int:
         (out / "DONE").write_text(json.dumps(stats, indent=2) + "\n")
         print(json.dumps(stats), flush=True)
         if args.calibrate:
-            print("real:", json.dumps(real_stats(args.calibrate)), flush=True)
+            print("real:", json.dumps(real_stats(args.calibrate / seq)), flush=True)
     return 0
 
 

@@ -5,7 +5,8 @@
 Two measures per checkpoint, on the twin left out of training with ``train_aggregator.py --hold-out``:
 
 - ``lidar_neighbour``: each LiDAR sub-map under a random yaw (cache variant 1) against the yaw-0 sub-maps of the
-  same twin without itself, so a hit is a neighbouring sub-map (centres 20 m apart, true within 25 m); this is
+  same twin without itself, so a hit is a neighbouring sub-map (centres 20 m apart, true within 25 m; a sub-map
+  with no other within 25 m is skipped); this is
   what LiDAR pre-training learns, measurable before any camera data exists.
 - ``image``: the twin's refined VO query clouds (``qref``) against its yaw-0 sub-maps, as ``voloc eval-recall``
   does on the test twins (only where the cache holds ``qref-<seq>.npz``).
@@ -31,7 +32,7 @@ from aggregator_model import Aggregator  # noqa: E402
 from train_aggregator import embed  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
-from voloc.recall import recall_at_k  # noqa: E402
+from voloc.recall import TRUE_POSITIVE_RADIUS_M, recall_at_k  # noqa: E402
 
 
 @torch.no_grad()
@@ -44,14 +45,22 @@ def descriptors(model, cs: CloudSet, variant: int) -> np.ndarray:
 def validate(model, cache: Path, seq: str) -> dict:
     model.eval()
     maps = CloudSet(cache / f"map-{seq}.npz")
+    if maps.variants < 2:
+        raise SystemExit(f"map-{seq}.npz has {maps.variants} yaw variant: the LiDAR queries need a second one "
+                         "(aggregator_data.py --variants 3)")
     db = descriptors(model, maps, 0)
     q = descriptors(model, maps, 1)
-    dist = ((q[:, None, :] - db[None, :, :]) ** 2).sum(-1)
-    np.fill_diagonal(dist, np.inf)  # a sub-map never answers itself
-    ranking = np.argsort(dist, axis=1)[:, :-1]
-    lidar = recall_at_k(maps.centres, db, maps.centres, q, ranking=ranking)
+    order = np.argsort(((q[:, None, :] - db[None, :, :]) ** 2).sum(-1), axis=1)
+    n = len(order)
+    ranking = order[order != np.arange(n)[:, None]].reshape(n, n - 1)  # a sub-map never answers itself
+    gap = np.linalg.norm(maps.centres[:, None] - maps.centres[None], axis=2)
+    np.fill_diagonal(gap, np.inf)
+    has_neighbour = (gap <= TRUE_POSITIVE_RADIUS_M).any(axis=1)  # the others have no true answer: skipped
+    lidar = recall_at_k(maps.centres, db, maps.centres[has_neighbour], q[has_neighbour],
+                        ranking=ranking[has_neighbour])
     out = {"seq": seq, "lidar_neighbour_recall_at_1": round(lidar["recall_at_1"], 2),
-           "lidar_neighbour_recall_at_5": round(lidar["recall_at_5"], 2), "lidar_n": lidar["n_queries"]}
+           "lidar_neighbour_recall_at_5": round(lidar["recall_at_5"], 2), "lidar_n": lidar["n_queries"],
+           "lidar_skipped": int(n - has_neighbour.sum())}
     qref = cache / f"qref-{seq}.npz"
     if qref.is_file():
         qs = CloudSet(qref)
@@ -70,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.seq in ("07", "10"):
+        raise SystemExit(f"--seq {args.seq} is a test twin: validate on the twin held out of training (03)")
     if not (args.cache / f"map-{args.seq}.npz").is_file():
         raise SystemExit(f"{args.cache / f'map-{args.seq}.npz'} not found: run aggregator_data.py for {args.seq}")
     results = []
