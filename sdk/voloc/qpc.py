@@ -576,19 +576,27 @@ def window_starts(total_m: float, config: QPCConfig) -> list[float]:
     return starts
 
 
+def window_frames(dist: np.ndarray, start_m: float, config: QPCConfig,
+                  valid: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """The frames of the window [start_m, start_m + window_m] of travel (among the ``valid`` ones) and its centre
+    frame, the one nearest the middle of the window (-1 when the window holds no frame)."""
+    inside = (dist >= start_m) & (dist <= start_m + config.window_m)
+    frames = np.flatnonzero(inside if valid is None else valid & inside)
+    if len(frames) == 0:
+        return frames, -1
+    mid = start_m + 0.5 * config.window_m
+    return frames, int(frames[np.argmin(np.abs(dist[frames] - mid))])
+
+
 def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
               distance: np.ndarray | None = None, refined: bool = True) -> QPC | None:
     """The QPC of the window [start_m, start_m + window_m] of travel; None when it has too few points.
     ``refined=False`` stops after the crop (the ablation's "no refine" queries)."""
     cfg = config or QPCConfig()
     dist = travelled_distance(result) if distance is None else distance
-    ok = result.valid
-    in_window = ok & (dist >= start_m) & (dist <= start_m + cfg.window_m)
-    frames = np.flatnonzero(in_window)
+    frames, centre_frame = window_frames(dist, start_m, cfg, result.valid)
     if len(frames) == 0:
         return None
-    mid = start_m + 0.5 * cfg.window_m
-    centre_frame = int(frames[np.argmin(np.abs(dist[frames] - mid))])
     R = result.gravity_from_world
     centre_world = result.positions[centre_frame] + R.T @ np.array([0.0, 0.0, cfg.box_centre_above_camera_m])
 

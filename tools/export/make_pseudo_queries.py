@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from voloc.atomic import write_atomic
-from voloc.qpc import QPCConfig, refine, window_starts
+from voloc.qpc import QPCConfig, refine, window_frames, window_starts
 from voloc.sim import world as W
 from voloc.sim.render import Renderer
 from voloc.sim.trajectory import kitti_camera, kitti_twin_trajectory
@@ -82,7 +82,8 @@ def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float
                    grid_px: int = 34, max_range: float = 40.0, depth_noise: float = 0.004):
     """Yield one dict per window of travel (``start_m``, ``frame``, ``centre``, ``raw``, ``refined``), clouds in
     the gravity-aligned frame of the box centre like a VO query's; windows with too few points are skipped. The
-    windows are those of ``voloc.qpc.window_starts`` over the ground-truth travelled distance."""
+    windows and their centre frames are those of ``voloc.qpc`` (``window_starts``, ``window_frames``) over the
+    ground-truth travelled distance."""
     renderer = Renderer(world, threads=1)
     P0, size = kitti_camera(camera_sequence)
     cams, dist = camera_track(traj)
@@ -91,8 +92,7 @@ def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float
     half = np.asarray(config.box_m) / 2.0
     up = np.array([0.0, 0.0, config.box_centre_above_camera_m])
     for start in window_starts(float(dist[-1]), config):
-        frames = np.flatnonzero((dist >= start) & (dist <= start + config.window_m))
-        centre_frame = int(frames[np.argmin(np.abs(dist[frames] - (start + config.window_m / 2)))])
+        frames, centre_frame = window_frames(dist, start, config)
         centre = positions[centre_frame] + up
         pts = cast_window(renderer, cams[frames[::keyframe_every]], P0[:, :3], size, grid_px, rng, max_range,
                           depth_noise)
