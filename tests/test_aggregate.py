@@ -74,6 +74,32 @@ def test_tuple_rules_respect_20_and_50_m():
     assert between and not set(between) & (set(pos) | set(neg))
 
 
+def _cache_file(path, seq_centres, variants=2, seed=0):
+    rng = np.random.default_rng(seed)
+    n = len(seq_centres)
+    sizes = rng.integers(5, 20, n * variants)
+    np.savez(path, points=rng.normal(size=(sizes.sum(), 6)).astype(np.float32),
+             offsets=np.r_[0, np.cumsum(sizes)], centres=np.asarray(seq_centres, float),
+             keys=np.arange(n) * 500, frames=np.arange(n), variants=variants)
+
+
+def test_training_pool_joins_several_query_kinds_by_world(tmp_path):
+    pytest.importorskip("torch")
+    from train_aggregator import Pool
+
+    _cache_file(tmp_path / "qref-00.npz", [[0, 0, 0], [5, 0, 0]])
+    _cache_file(tmp_path / "qref-05.npz", [[0, 0, 0]], seed=1)
+    _cache_file(tmp_path / "pqref-00.npz", [[1, 0, 0], [60, 0, 0], [90, 0, 0]], seed=2)
+    pool = Pool(tmp_path, "qref,pqref", ["00", "05"])
+    assert len(pool) == 6 and pool.kind == "qref,pqref"
+    assert list(pool.world) == ["00", "00", "05", "00", "00", "00"]     # a pseudo cloud lives in its twin's world
+    np.testing.assert_array_equal(pool.centres[:, 0], [0, 5, 0, 1, 60, 90])
+    x = pool.cloud(3, np.random.default_rng(0), max_points=640)
+    assert x.shape[1] == 6 and np.isfinite(x).all()
+    with pytest.raises(SystemExit, match="nope"):
+        Pool(tmp_path, "nope", ["00"])
+
+
 # --------------------------------------------------------------------------------------------- the recall
 
 

@@ -61,10 +61,12 @@ N_POS, N_NEG, N_HARD, N_FRESH = 2, 18, 12, 4
 
 
 class Pool:
-    """All clouds of one kind over several worlds, with global indices."""
+    """All clouds of one kind over several worlds, with global indices. ``kind`` may name several comma-separated
+    kinds (``qref,pqref``: two sources of query clouds pooled; a cloud's world is its file's sequence)."""
 
     def __init__(self, cache: Path, kind: str, seqs):
-        self.sets = [CloudSet(p) for s in seqs if (p := cache / f"{kind}-{s}.npz").is_file()]
+        kinds = kind.split(",")
+        self.sets = [CloudSet(p) for k in kinds for s in seqs if (p := cache / f"{k}-{s}.npz").is_file()]
         if not self.sets:
             raise SystemExit(f"no {kind} clouds in {cache} for {list(seqs)}")
         self.kind = kind
@@ -320,7 +322,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stage", choices=("pretrain", "finetune"), required=True)
     ap.add_argument("--init", default=None, help="checkpoint to start from (fine-tuning); none: from scratch")
     ap.add_argument("--loss", choices=("vtol", "combined"), default="combined", help="fine-tuning loss")
-    ap.add_argument("--queries", choices=("qref", "qraw"), default="qref", help="fine-tuning query clouds")
+    ap.add_argument("--queries", default="qref", help="fine-tuning query clouds: qref (refined) or qraw, or "
+                    "several comma-separated cache kinds pooled (e.g. qref,pqref with pseudo clouds linked in as "
+                    "pqref-XX.npz)")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--mining", choices=("batch", "bank"), default="batch", help="batch: tuples from the other "
                     "places of each step's batch, negatives mined by the current embedding (default); bank: "
@@ -413,7 +417,8 @@ def main(argv=None) -> int:
             rec = {"step": step, "loss": float(np.mean(running)), "seconds": round(time.perf_counter() - t0, 1)}
             running = []
             if args.monitor_every and step % args.monitor_every == 0:
-                rec["monitor_recall_at_1"] = monitor_recall(model, cache, args.queries, rng, args.max_points)
+                kind = args.queries.split(",")[0]
+                rec["monitor_recall_at_1"] = monitor_recall(model, cache, kind, rng, args.max_points)
             history.append(rec)
             print(json.dumps(rec), flush=True)
         if step % 50 == 0 or step == args.steps:
