@@ -255,3 +255,28 @@ def test_int8_and_fp32_models_agree_on_real_like_clouds():
         int8.describe(np.zeros((0, 3)), np.zeros((0, 3)))
     with pytest.raises(ValueError, match="NaN"):
         int8.describe(np.full((5, 3), np.nan), np.zeros((5, 3)))
+
+
+def _street(rng, width, n=900):
+    """A street along x: a road plane 5.6 m below the box centre and two facades ``width`` m to either side."""
+    road = np.c_[rng.uniform(-18, 18, n // 2), rng.uniform(-width, width, n // 2), np.full(n // 2, -5.6)]
+    walls = np.c_[rng.uniform(-18, 18, n // 2), rng.choice([-1, 1], n // 2) * width, rng.uniform(-5.6, 3, n // 2)]
+    pts = np.r_[road, walls]
+    return pts[np.hypot(pts[:, 0], pts[:, 1]) < 19.5]                  # stays inside the box under any yaw
+
+
+@pytest.mark.parametrize("int8", [False, True])
+def test_shipped_model_is_blind_to_the_query_yaw(int8):
+    # A VO query comes in the VO's own yaw; the model turns every cloud to its principal axis first, so a street
+    # turned about the box centre gives the same descriptor, and a narrower street a different one.
+    rng = np.random.default_rng(3)
+    xyz = _street(rng, 8.0)
+    feat = rng.uniform(-1, 1, (len(xyz), 3)).astype(np.float32)
+    agg = Aggregator(default_aggregator_path(int8=int8))
+    d0 = agg.describe(xyz, feat)
+    for yaw in (0.4, np.pi / 2, 2.5, np.pi, -2.0):
+        c, s = np.cos(yaw), np.sin(yaw)
+        turned = np.c_[c * xyz[:, 0] - s * xyz[:, 1], s * xyz[:, 0] + c * xyz[:, 1], xyz[:, 2]]
+        assert float(d0 @ agg.describe(turned, feat)) > 0.9999
+    narrow = _street(rng, 3.0)
+    assert float(d0 @ agg.describe(narrow, rng.uniform(-1, 1, (len(narrow), 3)).astype(np.float32))) < 0.99

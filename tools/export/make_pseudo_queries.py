@@ -16,11 +16,13 @@ Statistics to match (``--calibrate QUERIES``, the make_queries.py root of the sa
 per window and the share of points near the road of our VO's real windows (04: 1,864 vs 1,796 points, 0.59 vs
 0.63 with the defaults).
 
-Known differences from real VO queries, kept because the measured model (tools/export/README.md) was trained on
-this output: a window keeps the map's yaw (a VO query has the VO's own; ``aggregator_data.py`` adds random-yaw
+Known differences from real VO queries, kept because the measured models (tools/export/README.md) were trained
+on this output: a window keeps the map's yaw (a VO query has the VO's own; ``aggregator_data.py`` adds random-yaw
 variants, but its variant 0 is then aligned with the sub-maps), and the last, partial grid cell of each image
 row and column is clamped to the image edge, so the bottom image row (the road ~6 m ahead) gets a ray per
-column.
+column. The first matters little: the aggregator turns every cloud to its principal axis before anything else,
+and a model's R@1 on the test twins is the same with the query clouds turned by 0, 45, 90 or 180 degrees
+(measured 2026-12-16); it reaches the model only through the GPC's axis-aligned grid.
 """
 
 from __future__ import annotations
