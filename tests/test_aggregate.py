@@ -18,6 +18,7 @@ from voloc.scancontext import distances, rank, scan_context
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools" / "export"))
 
+from aggregator_data import rotate_crop  # noqa: E402
 from aggregator_tuples import negative_mask, partners, pick_places, quadruplet_loss, second_negative  # noqa: E402
 
 MODELS = ROOT / "models"
@@ -98,6 +99,8 @@ def test_training_pool_joins_several_query_kinds_by_world(tmp_path):
     assert x.shape[1] == 6 and np.isfinite(x).all()
     with pytest.raises(SystemExit, match="nope"):
         Pool(tmp_path, "nope", ["00"])
+    with pytest.raises(SystemExit, match="pqreff"):                       # one kind of a pool missing
+        Pool(tmp_path, "qref,pqreff", ["00", "05"])
 
 
 # --------------------------------------------------------------------------------------------- the recall
@@ -275,8 +278,8 @@ def test_shipped_model_is_blind_to_the_query_yaw(int8):
     agg = Aggregator(default_aggregator_path(int8=int8))
     d0 = agg.describe(xyz, feat)
     for yaw in (0.4, np.pi / 2, 2.5, np.pi, -2.0):
-        c, s = np.cos(yaw), np.sin(yaw)
-        turned = np.c_[c * xyz[:, 0] - s * xyz[:, 1], s * xyz[:, 0] + c * xyz[:, 1], xyz[:, 2]]
+        turned = rotate_crop(xyz, yaw)                                   # the cache's yaw variants, same turn
+        assert len(turned) == len(xyz)
         assert float(d0 @ agg.describe(turned, feat)) > 0.9999
     narrow = _street(rng, 3.0)
     assert float(d0 @ agg.describe(narrow, rng.uniform(-1, 1, (len(narrow), 3)).astype(np.float32))) < 0.99

@@ -65,10 +65,13 @@ class Pool:
     kinds (``qref,pqref``: two sources of query clouds pooled; a cloud's world is its file's sequence)."""
 
     def __init__(self, cache: Path, kind: str, seqs):
-        kinds = kind.split(",")
-        self.sets = [CloudSet(p) for k in kinds for s in seqs if (p := cache / f"{k}-{s}.npz").is_file()]
-        if not self.sets:
-            raise SystemExit(f"no {kind} clouds in {cache} for {list(seqs)}")
+        self.kinds = kind.split(",")
+        self.sets = []
+        for k in self.kinds:  # every kind named must be there: a misspelt one would shrink the pool silently
+            found = [CloudSet(p) for s in seqs if (p := cache / f"{k}-{s}.npz").is_file()]
+            if not found:
+                raise SystemExit(f"no {k} clouds in {cache} for {list(seqs)}")
+            self.sets += found
         self.kind = kind
         self.index = [(k, i) for k, cs in enumerate(self.sets) for i in range(len(cs))]
         self.world = np.array([self.sets[k].seq for k, _ in self.index])  # the twin each cloud belongs to
@@ -417,8 +420,7 @@ def main(argv=None) -> int:
             rec = {"step": step, "loss": float(np.mean(running)), "seconds": round(time.perf_counter() - t0, 1)}
             running = []
             if args.monitor_every and step % args.monitor_every == 0:
-                kind = args.queries.split(",")[0]
-                rec["monitor_recall_at_1"] = monitor_recall(model, cache, kind, rng, args.max_points)
+                rec["monitor_recall_at_1"] = monitor_recall(model, cache, anchors.kinds[0], rng, args.max_points)
             history.append(rec)
             print(json.dumps(rec), flush=True)
         if step % 50 == 0 or step == args.steps:
