@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from voloc.client import LocalizationStatus, VOLocClient
+from voloc.client import ClientConfig, LocalizationStatus, VOLocClient
 from voloc.errors import CalibrationError, FrameError, MapNotFoundError
 
 
@@ -33,7 +33,7 @@ def served(real04_map):
 
 def test_online_and_offline_give_the_same_top_k(kitti_root, real04_map, served):
     seq = kitti_root / "sequences" / "04"
-    offline = VOLocClient(real04_map, mode="offline").localize_all(seq)
+    offline = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0)).localize_all(seq)
     online = VOLocClient(f"{served}/v1/maps/04", mode="descriptor").localize_all(seq)
     qpc = VOLocClient(f"{served}/v1/maps/04", mode="qpc").localize_all(seq)
     assert len(offline) >= 1 and len(offline) == len(online) == len(qpc)
@@ -42,11 +42,30 @@ def test_online_and_offline_give_the_same_top_k(kitti_root, real04_map, served):
         assert [m.segment_id for m in a.top_k] == [m.segment_id for m in b.top_k]
         np.testing.assert_allclose([m.score for m in a.top_k], [m.score for m in b.top_k], atol=1e-5)
         assert a.map_id == b.map_id == "04" and a.map_version == b.map_version
-        assert c.top_k[0].segment_id == a.top_k[0].segment_id
+        assert c.verified and c.top_k[0].verify_score is not None   # the server verified the cloud it got
         assert a.bytes_sent == 0 and 0 < b.bytes_sent <= 300 and b.bytes_received > 0
         assert b.bytes_sent < c.bytes_sent <= 30_000
         assert {"vo", "refine", "gpc", "aggregate", "request"} <= set(b.timings)
         assert a.position == a.top_k[0].position and a.frames[0] < a.frames[1]
+        assert not a.verified and a.top_k[0].verify_score is None
+
+
+def test_offline_verification_reorders_the_descriptor_shortlist(kitti_root, real04_map):
+    seq = kitti_root / "sequences" / "04"
+    plain = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0, top_k=10)).localize_all(seq)
+    with VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=10, top_k=10)) as client:
+        verified = client.localize_all(seq)
+    assert len(plain) == len(verified) >= 1
+    for a, b in zip(plain, verified):
+        assert b.verified and "verify" in b.timings
+        assert sorted(m.segment_id for m in b.top_k) == sorted(m.segment_id for m in a.top_k)
+        scores = [m.verify_score for m in b.top_k]
+        assert scores == sorted(scores, reverse=True) and all(0.0 <= v <= 1.0 for v in scores)
+        best = b.top_k[0]
+        assert b.position == best.aligned_position and b.segment_id == best.segment_id
+        # the aligned position is the box centre moved by at most the largest shift tried (22 m)
+        assert np.hypot(*np.subtract(best.aligned_position, best.position)[:2]) <= 22.0 * np.sqrt(2) + 1e-6
+        assert best.aligned_position[2] == pytest.approx(best.position[2])
 
 
 def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):
@@ -77,5 +96,7 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
         VOLocClient(real04_map, mode="offline", camera=np.eye(2))
     with pytest.raises(ValueError, match="mode"):
         VOLocClient(real04_map, mode="telepathy")
+    with pytest.raises(ValueError, match="verify_k"):
+        VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=-1))
     with pytest.raises(MapNotFoundError):
         VOLocClient(tmp_path / "missing.vlmap", mode="offline")

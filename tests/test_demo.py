@@ -76,9 +76,9 @@ def test_demo_renders_maps_serves_and_localizes(demo_run):
     assert loc["descriptor"]["bytes_sent_max"] <= 300
     assert loc["descriptor"]["bytes_sent_max"] < loc["qpc"]["bytes_sent_median"] <= 30_000
     assert loc["offline"]["bytes_sent_max"] == 0
-    assert loc["offline_equals_descriptor_top_k"] == f"{n}/{n}"
+    assert loc["offline_equals_qpc_top_k"] == f"{n}/{n}"   # both verify the same cloud against the same map
     assert {"vo", "refine", "gpc", "aggregate", "request"} <= set(loc["descriptor"]["timings_ms_median"])
-    assert "search" in loc["offline"]["timings_ms_median"]
+    assert {"search", "verify"} <= set(loc["offline"]["timings_ms_median"])
     assert [row[0] for row in report.table] == ["mode", "descriptor", "qpc", "offline"]
     assert all(f.is_file() for f in report.files)
     assert (out / "demo_localization.png").stat().st_size > 10_000
@@ -124,11 +124,12 @@ def test_examples_run_against_the_demo_world(demo_run, short_drive, tmp_path, mo
     with serve_on_loopback(map_path, aggregator=Aggregator()) as url:
         map_url = f"{url}/v1/maps/demo-loop"
         online = _run_example("localize_online.py", [map_url, seq], monkeypatch, capsys).splitlines()
-        # same windows, same segments as offline; 268 B per query
-        assert [line.split(" at ")[0] for line in online] == [line.split(" at ")[0] for line in offline]
+        # same windows as offline; 268 B per query (the descriptor alone: the server cannot verify it)
+        assert [line.split(":")[0] for line in online] == [line.split(":")[0] for line in offline]
         assert all("268 B sent" in line for line in online)
+        # a compressed query cloud is verified on the server as offline on the device: the same segments
         qpc = _run_example("localize_online.py", [map_url, seq, "--qpc"], monkeypatch, capsys).splitlines()
-        assert len(qpc) == len(online)
+        assert [line.split(" at ")[0] for line in qpc] == [line.split(" at ")[0] for line in offline]
         # the offline example downloads a map from a URL into the cache
         out = _run_example("localize_offline.py", [map_url, seq], monkeypatch, capsys)
         assert str(tmp_path / "cache") in out

@@ -174,7 +174,7 @@ def test_qpc_with_an_aggregator_and_several_maps(tmp_path):
     agg = FakeAggregator()
     rng = np.random.default_rng(5)
     pts = np.hstack([rng.uniform(-20, 20, (400, 3)), rng.uniform(-1, 1, (400, 3))])
-    with uvicorn_server(create_app([a, b], aggregator=agg)) as url, Transport(url) as t:
+    with uvicorn_server(create_app([a, b], aggregator=agg, verify_k=0)) as url, Transport(url) as t:
         assert sorted(m["id"] for m in t.maps()) == ["a", "b"]
         answer = t.localize_qpc("b", pts, top_k=3)
         assert answer["map_id"] == "b" and answer["top_k"][0]["segment_id"] == 12 and answer["dtype"] == "qpc"
@@ -247,3 +247,39 @@ def test_concurrent_queries_share_one_batch_and_get_their_own_answers():
     assert answers == [index.search(q, k) for q, k in zip(queries, range(1, 11))]
     capped = _Batcher(index, window=0.01, max_batch=4)  # 4 and 4 go at once, the last 2 after the window
     assert asyncio.run(run(capped)) == answers and capped.batches == 3
+
+
+def test_qpc_answers_are_reranked_by_geometric_verification(tmp_path):
+    """A map of town crops whose descriptors put the true place third: the QPC endpoint verifies the top 5 and
+    answers the true place first, aligned; a descriptor query (no geometry) keeps the descriptor's order."""
+    from towns import crop, town
+
+    from voloc.mapfile import Segment, write_map
+
+    world = town(seed=7)
+    centres = [(40.0 * i - 100.0, 10.0) for i in range(6)]
+    segments = [Segment(id=100 + i, sequence="t", frame=i, center=(*c, 4.0)) for i, c in enumerate(centres)]
+    points = [np.column_stack([p := crop(world, c), np.zeros((len(p), 3), np.float32)]) for c in centres]
+    q = np.eye(8, dtype=np.float32)[0]
+    desc = np.stack([np.eye(8)[k] * 0.2 + q * w for k, w in zip(range(1, 7), (0.9, 0.8, 0.7, 0.3, 0.2, 0.1))])
+    write_map(tmp_path / "t.vlmap", segments, points, (desc / np.linalg.norm(desc, axis=1)[:, None]).astype(
+        np.float32), map_id="t")
+
+    class Fixed:
+        def describe(self, xyz, features):
+            return q
+
+    truth = (centres[2][0] - 3.0, 14.0)
+    cloud = crop(world, truth, np.deg2rad(40.0))
+    cloud = np.column_stack([cloud, np.zeros((len(cloud), 3), np.float32)])
+    with uvicorn_server(create_app([tmp_path / "t.vlmap"], aggregator=Fixed(), verify_k=5)) as url, \
+            Transport(url) as t:
+        answer = t.localize_qpc("t", cloud, top_k=3)
+        best = answer["top_k"][0]
+        assert [m["segment_id"] for m in answer["top_k"]][0] == 102 and len(answer["top_k"]) == 3
+        assert best["verify_score"] >= max(m["verify_score"] for m in answer["top_k"])
+        assert np.hypot(best["aligned_position"][0] - truth[0], best["aligned_position"][1] - truth[1]) <= 1.5
+        plain = t.localize_descriptor("t", q, top_k=3)["top_k"]
+        assert [m["segment_id"] for m in plain] == [100, 101, 102] and "verify_score" not in plain[0]
+    with pytest.raises(ValueError, match="verify_k"):
+        create_app([tmp_path / "t.vlmap"], verify_k=-2)

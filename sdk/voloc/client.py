@@ -11,7 +11,11 @@ encoder -> the aggregator -> a 256-d descriptor. What leaves the device depends 
 - ``"qpc"``: the compressed query cloud (the server aggregates it);
 - ``"offline"``: nothing; ``map_url`` is a local ``.vlmap`` or a map URL whose file is downloaded once into the
   cache (``voloc.mapcache``) and searched on the device. The descriptor is rounded exactly as it would be sent, so
-  offline and online answers agree.
+  offline and online answers agree. Offline, the client also holds the map's compressed points, so by default it
+  re-ranks the descriptor's top ``verify_k`` (25) by geometric verification (``voloc.verify``): ``top_k`` is then
+  in verification order, each match carries its ``verify_score`` and ``aligned_position``, ``result.position`` is
+  the aligned position of the query box centre and ``result.verified`` is True. ``verify_k=0`` gives the
+  descriptor's answer, the same as online.
 
 A streaming session (``client.session()``; ``session.add(frame)``) gives a result each time a window completes.
 """
@@ -27,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CalibrationError, FrameError
+from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K
 
 log = logging.getLogger("voloc.client")
 
@@ -43,10 +48,15 @@ class Match:
     segment_id: int
     position: tuple[float, float, float]   # the sub-map's box centre, map frame
     score: float                           # cosine similarity of the descriptors
+    verify_score: float | None = None      # geometric verification (voloc.verify), where it ran: 0..1
+    aligned_position: tuple[float, float, float] | None = None   # the query box centre so aligned, map frame
 
     @classmethod
     def from_dict(cls, d: dict) -> "Match":
-        return cls(int(d["segment_id"]), tuple(float(v) for v in d["position"]), float(d["score"]))
+        aligned = d.get("aligned_position")
+        return cls(int(d["segment_id"]), tuple(float(v) for v in d["position"]), float(d["score"]),
+                   None if d.get("verify_score") is None else float(d["verify_score"]),
+                   None if aligned is None else tuple(float(v) for v in aligned))
 
 
 @dataclass
@@ -54,8 +64,9 @@ class LocalizationResult:
     status: LocalizationStatus
     reason: str = ""
     segment_id: int | None = None
-    position: tuple[float, float, float] | None = None
-    score: float | None = None
+    position: tuple[float, float, float] | None = None     # aligned position when verified, else the box centre
+    score: float | None = None                               # the best match's descriptor cosine
+    verified: bool = False                                   # top_k re-ranked by geometric verification
     top_k: list[Match] = field(default_factory=list)
     map_id: str | None = None
     map_version: str | None = None
@@ -73,6 +84,7 @@ class LocalizationResult:
 @dataclass
 class ClientConfig:
     top_k: int = 5
+    verify_k: int = DEFAULT_VERIFY_K      # offline: re-rank this many candidates by geometry (0 = descriptor only)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
     vo_preset: str = "kitti"
@@ -110,7 +122,9 @@ class VOLocClient:
         self.camera = _camera_matrix(camera)
         self.map_url = str(map_url)
         self._encoder = None
-        self._index = self._transport = None
+        self._index = self._transport = self._map = self._verifier = None
+        if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
+            raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
         self.map_id, self.map_version = map_id, None
         if mode == "offline":
             self._open_offline(api_key)
@@ -130,13 +144,15 @@ class VOLocClient:
         cache = MapCache(self.config.cache_dir, api_key=api_key, timeout=self.config.timeout,
                          retries=self.config.retries)
         self.map_path = cache.fetch(self.map_url, map_id=self.map_id)
-        with MapFile.open(self.map_path) as m:
-            if m.descriptors.shape[1] == 0:
-                from .errors import MapFormatError
+        m = MapFile.open(self.map_path)   # kept open: verification reads candidates' points on demand
+        if m.descriptors.shape[1] == 0:
+            from .errors import MapFormatError
 
-                raise MapFormatError(f"{self.map_path}: the map has no descriptors (build it with the aggregator)")
-            self._index = DescriptorIndex.from_map(m)
-            self.map_id = m.map_id
+            m.close()
+            raise MapFormatError(f"{self.map_path}: the map has no descriptors (build it with the aggregator)")
+        self._map = m
+        self._index = DescriptorIndex.from_map(m)
+        self.map_id = m.map_id
         from .gpc import file_sha256
 
         self.map_version = file_sha256(self.map_path)[:16]  # the server's version string of the same file
@@ -153,6 +169,8 @@ class VOLocClient:
     def close(self) -> None:
         if self._transport is not None:
             self._transport.close()
+        if self._map is not None:
+            self._map.close()
 
     def __enter__(self) -> "VOLocClient":
         return self
@@ -210,17 +228,36 @@ class VOLocClient:
             return self._result(answer, qpc, compressed, timings)
         from .wire import as_sent
 
-        hits = self._index.search(as_sent(descriptor, self.config.descriptor_dtype), self.config.top_k)
-        timings["search"] = 1e3 * (time.perf_counter() - t2)
-        answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": [h.to_dict() for h in hits]}
+        k = self.config.verify_k
+        hits = self._index.search(as_sent(descriptor, self.config.descriptor_dtype), max(self.config.top_k, k))
+        t3 = time.perf_counter()
+        timings["search"] = 1e3 * (t3 - t2)
+        top = [h.to_dict() for h in hits]
+        if k:
+            ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points)
+            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position)) for c, a in ranked]
+            top += [h.to_dict() for h in hits[k:]]
+            timings["verify"] = 1e3 * (time.perf_counter() - t3)
+        answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:self.config.top_k]}
         return self._result(answer, qpc, compressed, timings)
+
+    @property
+    def verifier(self):
+        """The geometric verifier of offline mode (``voloc.verify``), made on first use."""
+        if self._verifier is None:
+            from .verify import BevVerifier, VerifyConfig
+
+            self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k))
+        return self._verifier
 
     def _result(self, answer: dict, qpc, compressed, timings) -> LocalizationResult:
         top = [Match.from_dict(d) for d in answer.get("top_k", [])]
         best = top[0] if top else None
+        verified = best is not None and best.aligned_position is not None
         return LocalizationResult(
             LocalizationStatus.OK, segment_id=best.segment_id if best else None,
-            position=best.position if best else None, score=best.score if best else None, top_k=top,
+            position=(best.aligned_position if verified else best.position) if best else None,
+            score=best.score if best else None, verified=verified, top_k=top,
             map_id=answer.get("map_id", self.map_id), map_version=answer.get("map_version", self.map_version),
             bytes_sent=int(answer.get("bytes_sent", 0)), bytes_received=int(answer.get("bytes_received", 0)),
             timings=timings, frames=tuple(qpc.frames), query_points=len(compressed))

@@ -209,11 +209,12 @@ def score_queries(queries: list[Query], map_path: Path, truth: np.ndarray) -> di
                                   for s in stages},
             "top1": [r.segment_id for r in results],
         }
-    if "offline" in out and "descriptor" in out:
-        ids = {mode: [[c.segment_id for c in q.results[mode].top_k] for q in queries]
-               for mode in ("offline", "descriptor")}
-        same = [a == b for a, b in zip(ids["offline"], ids["descriptor"])]
-        out["offline_equals_descriptor_top_k"] = f"{sum(same)}/{len(same)}"
+    if "offline" in out and "qpc" in out:
+        # both verify the descriptor's shortlist against the map's points (voloc.verify): on the device offline,
+        # on the server for a compressed query cloud; the same cloud must give the same answer
+        ids = {mode: [[c.segment_id for c in q.results[mode].top_k] for q in queries] for mode in ("offline", "qpc")}
+        same = [a == b for a, b in zip(ids["offline"], ids["qpc"])]
+        out["offline_equals_qpc_top_k"] = f"{sum(same)}/{len(same)}"
     if "qpc" in out and "descriptor" in out:
         same = [q.results["qpc"].segment_id == q.results["descriptor"].segment_id for q in queries]
         out["qpc_equals_descriptor_top_1"] = f"{sum(same)}/{len(same)}"
@@ -357,9 +358,10 @@ def run_demo(out_dir: Path, *, seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_
         ("per query", ", ".join(f"{'VO (its 20 m of frames)' if stage == 'vo' else stage} {ms:.1f} ms"
                                 for stage, ms in per_query.items()) + f" ({main_mode} mode, median)"),
     ]
-    if "offline_equals_descriptor_top_k" in scores:
-        rows.append(("offline = online", f"top-k identical for {scores['offline_equals_descriptor_top_k']} windows; "
-                                         f"qpc top-1 = descriptor top-1 for {scores['qpc_equals_descriptor_top_1']}"))
+    if "offline_equals_qpc_top_k" in scores:
+        rows.append(("offline = online", f"verified top-k identical offline and in qpc mode for "
+                                         f"{scores['offline_equals_qpc_top_k']} windows; verified top-1 = the "
+                                         f"descriptor's (descriptor mode) for {scores['qpc_equals_descriptor_top_1']}"))
     table = [("mode", "queries", "recall@1", "recall@5", "bytes sent / query", "bytes received / query")]
     for mode in MODES:
         if mode in scores:

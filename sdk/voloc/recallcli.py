@@ -34,11 +34,15 @@ def register(subparsers) -> None:
     p.add_argument("--unrefined", action="store_true", help="skip the QPC refinement (ablation)")
     p.add_argument("--aggregator", help="int8 aggregator (default: models/aggregator.int8.onnx)")
     p.add_argument("--aggregator-fp32", help="fp32 aggregator (default: models/aggregator.onnx)")
+    p.add_argument("--verify-k", type=int, default=None, metavar="K",
+                   help="also re-rank the descriptor's top K by geometric verification against the map's compressed "
+                   "points (voloc.verify; default: VerifyConfig.top_k = 10; 0: off)")
     p.set_defaults(func=_eval_recall)
 
     from .benchcli import bench_subparsers
 
-    q = bench_subparsers(subparsers).add_parser("query", help="refine + GPC + aggregate time per query cloud")
+    q = bench_subparsers(subparsers).add_parser("query", help="refine + GPC + aggregate time per query cloud "
+                                                "(and the geometric verification of the top 25 after it)")
     q.add_argument("--json", required=True, metavar="OUT")
     q.add_argument("--png", metavar="PNG", help="plot (default: OUT with .png)")
     q.add_argument("--seq", metavar="SEQ_DIR", help="camera sequence whose QPCs are timed (default: a synthetic "
@@ -128,6 +132,7 @@ def _eval_recall(args) -> int:
     from .errors import MapFormatError
     from .mapfile import MapFile
     from .recall import plot_recall_curves, recall_at_k
+    from .verify import VerifyConfig
 
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
@@ -143,12 +148,13 @@ def _eval_recall(args) -> int:
     if not qpcs:
         print(f"voloc: error: the VO made no query clouds from {args.queries}", file=sys.stderr)
         return 1
-    q_int8, q_fp32, times = [], [], []
+    q_int8, q_fp32, times, compressed_queries = [], [], [], []
     for q in qpcs:
         t = time.perf_counter()
         compressed, d = encoder.encode(q.points)
         times.append(1e3 * (time.perf_counter() - t) + q.refine_ms)
         q_int8.append(d)
+        compressed_queries.append(compressed)
         q_fp32.append(fp32.describe(compressed[:, :3], compressed[:, 3:]))
     main = recall_at_k(db_pos, db_desc, truth, np.array(q_int8))
     fp = recall_at_k(db_pos, db_desc, truth, np.array(q_fp32))
@@ -182,6 +188,25 @@ def _eval_recall(args) -> int:
         details["scan_context_recall_at_1_ci95"] = sc["recall_at_1_ci95"]
         curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
         details["scan_context_database"] = sc["n_database"]
+    verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
+    if verify_k < 0:
+        raise ValueError(f"--verify-k must be >= 0, got {verify_k}")
+    if verify_k:
+        ranking, aligned, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
+        vr = recall_at_k(db_pos, None, truth, None, ranking=ranking)
+        curves[f"ours + verification of the top {verify_k}"] = vr["curve"]
+        hit = np.array(vr["hit_at_1"])
+        err = np.linalg.norm(aligned[:, :2] - truth[:, :2], axis=1)
+        centre_err = np.linalg.norm(db_pos[ranking[:, 0], :2] - truth[:, :2], axis=1)
+        out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
+                    "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
+                    "verify_ms": float(np.median(ms))})
+        details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
+                        "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
+                        "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
+                        "verified_centre_error_m_median": float(np.median(centre_err[hit])) if hit.any() else None,
+                        "verify_ms_note": "median per query, one thread: query grids + candidate grids from the "
+                        "map's compressed points + alignment of each of the top K"})
     out["details"] = details
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
@@ -191,13 +216,37 @@ def _eval_recall(args) -> int:
     def pct(v):
         return "-" if v is None else f"{v:.2f}"
 
+    verified = (f"  verified (top {out['verify_k']}) R@1 {out['verified_recall_at_1']:.2f} R@5 "
+                f"{out['verified_recall_at_5']:.2f} in {out['verify_ms']:.0f} ms" if "verify_k" in out else "")
     lo, hi = main["recall_at_1_ci95"]
     print(f"{main['n_queries']} queries ({main['n_skipped']} skipped) against {main['n_database']} sub-maps: "
           f"R@1 {out['recall_at_1']:.2f} (95% {lo:.1f}-{hi:.1f}, chance {main['chance_recall_at_1']:.1f})  "
           f"R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
           f"LiDAR R@1 {pct(out['lidar_query_recall_at_1'])}  Scan Context R@1 {pct(out['scan_context_recall_at_1'])}  "
-          f"query {out['query_ms']:.1f} ms")
+          f"query {out['query_ms']:.1f} ms{verified}")
     return 0
+
+
+def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
+    """The descriptor ranking (Q, <= max_k) with its first ``k`` entries re-ordered by ``voloc.verify``, the
+    aligned map position of each query's new first entry (Q, 3) and the verification time per query (ms)."""
+    from .index import DescriptorIndex
+    from .mapfile import MapFile
+    from .verify import BevVerifier, VerifyConfig
+
+    verifier = BevVerifier(VerifyConfig(top_k=k))
+    with MapFile.open(map_path) as m:
+        index = DescriptorIndex.from_map(m, backend="numpy")
+        depth = min(max(max_k, k), len(index))
+        ranking, aligned, ms = [], [], []
+        for q, d in zip(queries, descriptors):
+            hits = index.search(d, depth)
+            t = time.perf_counter()
+            ranked = verifier.rerank(q, hits[:k], m.segment_points)
+            ms.append(1e3 * (time.perf_counter() - t))
+            ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
+            aligned.append(ranked[0][1].position)
+    return np.array(ranking), np.array(aligned), np.array(ms)
 
 
 def _uncompressed_submaps(folder, lidar_dir):
@@ -221,8 +270,11 @@ def _bench_query(args) -> int:
 
     from .aggregate import PlaceEncoder
     from .qpc import QPCConfig, refine
+    from .verify import BevVerifier
 
     cv2.setNumThreads(1)
+    verifier = BevVerifier()
+    k = verifier.config.top_k
     one_core = QPCConfig(threads=1)  # the whole query on one core, the refine's kNN search too
     encoder = PlaceEncoder(threads=1)
     if args.seq:
@@ -232,7 +284,7 @@ def _bench_query(args) -> int:
         from .vo.cli import synthetic_street_cloud
 
         clouds = [synthetic_street_cloud(args.points, np.random.default_rng(0))]
-    stages = {"refine": [], "gpc": [], "aggregate": [], "total": []}
+    stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": []}
     sizes = []
     for _ in range(args.repeat):
         for c in clouds:
@@ -244,8 +296,14 @@ def _bench_query(args) -> int:
             t2 = time.perf_counter()
             encoder.aggregator.describe(compressed[:, :3], compressed[:, 3:])
             t3 = time.perf_counter()
-            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
-                stages[k].append(1e3 * v)
+            # verification of the top k: the query's grids, then each candidate's grid (read from the map's
+            # compressed points, here the query's own, which costs the same) and its alignment
+            query = verifier.query(compressed)
+            for _ in range(k):
+                verifier.align(query, verifier.candidate(compressed))
+            t4 = time.perf_counter()
+            for name, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3)):
+                stages[name].append(1e3 * v)
             sizes.append((len(c), len(refined), len(compressed)))
     sizes = np.array(sizes)
     out = {"clouds": len(clouds), "repeat": args.repeat,
@@ -253,7 +311,8 @@ def _bench_query(args) -> int:
            "compressed_points_median": int(np.median(sizes[:, 2])),
            **{f"{k}_ms_median": float(np.median(v)) for k, v in stages.items()},
            **{f"{k}_ms_p90": float(np.percentile(v, 90)) for k, v in stages.items()},
-           "targets": {"aggregate_ms": 25, "total_ms": 80},
+           "targets": {"aggregate_ms": 25, "total_ms": 80}, "verify_k": k,
+           "verify_note": "geometric verification of the top verify_k (voloc.verify), after the total; not in it",
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
            "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -261,7 +320,7 @@ def _bench_query(args) -> int:
     _plot_stages(stages, args.png or str(Path(args.json).with_suffix(".png")))
     print(f"per query: refine {out['refine_ms_median']:.1f} ms, GPC {out['gpc_ms_median']:.1f} ms, aggregate "
           f"{out['aggregate_ms_median']:.1f} ms, total {out['total_ms_median']:.1f} ms (median of "
-          f"{len(stages['total'])}; targets 25 / 80 ms)")
+          f"{len(stages['total'])}; targets 25 / 80 ms); verification of the top {k} {out['verify_ms_median']:.1f} ms")
     return 0
 
 

@@ -11,7 +11,10 @@ Endpoints (JSON answers; errors are ``{"detail": message, "error": code}``):
   "score"}], "searched", "dtype"}``; ``position`` is the segment's box centre in the map frame and ``score`` the
   cosine similarity; ``searched`` counts the segments inside the prior (all without one).
 - ``POST /v1/localize/qpc?map_id=ID``: body a compressed query cloud (``voloc.wire``); the server runs its
-  aggregator (``describe(xyz, features) -> (D,)``) and searches as above. 503 when no aggregator is loaded.
+  aggregator (``describe(xyz, features) -> (D,)``) and searches as above, then re-ranks the top ``verify_k``
+  (25) by geometric verification against the map's points (``voloc.verify``): those entries come in that order
+  and also carry ``verify_score`` (0..1) and ``aligned_position`` (the query box centre so aligned, map frame).
+  503 when no aggregator is loaded.
 - ``GET /v1/maps``: ``{"maps": [manifest, ...]}``; ``GET /v1/maps/{id}``: the manifest ``{"id", "version",
   "size", "sha256", "segments", "descriptor_dim", "created", "format_version", "models", "file"}``.
 - ``GET|HEAD /v1/maps/{id}/file``: the map file; ``ETag`` is its quoted SHA-256, a single ``Range: bytes=``
@@ -53,6 +56,7 @@ from .errors import MapFormatError, VolocError, WireFormatError, require
 from .index import DescriptorIndex
 from . import wire
 from .mapfile import MapFile
+from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K
 
 log = logging.getLogger("voloc.server")
 
@@ -138,7 +142,7 @@ def read_api_keys(path: str | os.PathLike) -> list[str]:
 def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_keys: Iterable[str] | None = None,
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, aggregator=None, *, index_backend: str = "auto",
                blas_threads: int | None = 1, fast_path: bool = True,
-               batch_window: float = DEFAULT_BATCH_WINDOW_S):
+               batch_window: float = DEFAULT_BATCH_WINDOW_S, verify_k: int = DEFAULT_VERIFY_K):
     """The ASGI application serving ``map_paths``.
 
     ``api_keys``: accepted keys (None or empty: no authentication). ``max_body_bytes``: largest request body.
@@ -148,8 +152,10 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
     None leaves it): the server runs many small products concurrently, and a multi-threaded BLAS would spin
     its threads on every one of them. ``fast_path``: answer ``POST /v1/localize`` in the ASGI wrapper, before
     FastAPI's routing (same code, a third less CPU per query). ``batch_window``: seconds a descriptor query may
-    wait for others to share its matrix product (see ``_Batcher``). The returned app has ``.state.maps``
-    ({id: ServedMap}).
+    wait for others to share its matrix product (see ``_Batcher``). ``verify_k``: a compressed query cloud's
+    top ``verify_k`` candidates are re-ranked by geometric verification against the map's points
+    (``voloc.verify``; 0 = descriptor order only); descriptor queries carry no geometry and are never
+    verified. The returned app has ``.state.maps`` ({id: ServedMap}).
     """
     fastapi = require("fastapi", "server")
     from starlette.responses import Response, StreamingResponse
@@ -168,7 +174,9 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
         raise ValueError("create_app needs at least one map file")
     keys = [k for k in (api_keys or []) if k]
     blas_limit = _limit_blas_threads(blas_threads)
-    localizer = _Localizer(maps, aggregator, batch_window)
+    if int(verify_k) != verify_k or verify_k < 0:
+        raise ValueError(f"verify_k must be an integer >= 0, got {verify_k!r}")
+    localizer = _Localizer(maps, aggregator, batch_window, int(verify_k))
 
     models = _schema_models()
     app = fastapi.FastAPI(title="voloc map server", version=__version__,
@@ -290,9 +298,15 @@ class _Localizer:
     """The localize logic, free of any web framework: pick the map, parse the body (``voloc.wire``), search
     (batched, see ``_Batcher``), and answer JSON bytes; errors are ``_HTTPError``."""
 
-    def __init__(self, maps: dict[str, ServedMap], aggregator, batch_window: float = 0.0):
+    def __init__(self, maps: dict[str, ServedMap], aggregator, batch_window: float = 0.0, verify_k: int = 0):
         self.maps = maps
         self.aggregator = aggregator
+        self.verify_k = verify_k
+        self.verifier = None
+        if verify_k:
+            from .verify import BevVerifier, VerifyConfig
+
+            self.verifier = BevVerifier(VerifyConfig(top_k=verify_k))
         self.batchers = {map_id: _Batcher(served.index, batch_window) for map_id, served in maps.items()}
 
     def pick(self, map_id: str | None) -> ServedMap:
@@ -345,25 +359,38 @@ class _Localizer:
         except (VolocError, ValueError) as exc:
             raise _HTTPError(422, "invalid_request", f"the aggregator rejected the query cloud: {exc}") from None
         descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
-        return await self.search(served, descriptor, req.top_k, req.prior, "qpc")
+        points = np.column_stack([req.xyz, req.features]) if self.verifier is not None else None
+        return await self.search(served, descriptor, req.top_k, req.prior, "qpc", points)
 
-    async def search(self, served: ServedMap, descriptor: np.ndarray, top_k: int, prior, dtype: str) -> bytes:
+    async def search(self, served: ServedMap, descriptor: np.ndarray, top_k: int, prior, dtype: str,
+                     points: np.ndarray | None = None) -> bytes:
+        """Search (batched where there is no prior); with the query's compressed ``points``, re-rank the top
+        ``verify_k`` by geometric verification in a worker thread and answer them in that order."""
         index = served.index
         if index.dim == 0:
             raise _HTTPError(409, "no_descriptors", f"map {served.map_id!r} has no descriptors (built before the "
                                                     "aggregator stage); it can be downloaded but not searched")
+        depth = top_k if points is None else max(top_k, self.verify_k)
         try:
             index.check_query(descriptor)
             if prior is None:
-                hits = await self.batchers[served.map_id].search(descriptor, top_k)
+                hits = await self.batchers[served.map_id].search(descriptor, depth)
                 searched = len(index)
             else:
-                hits = index.search(descriptor, top_k, prior=prior)
+                hits = index.search(descriptor, depth, prior=prior)
                 searched = len(index.rows_within(prior))
         except ValueError as exc:
             raise _HTTPError(422, "invalid_descriptor", str(exc)) from None
+        top = [h.to_dict() for h in hits]
+        if points is not None and hits:
+            from starlette.concurrency import run_in_threadpool
+
+            k = self.verify_k
+            ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k], served.mapfile.segment_points)
+            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position)) for c, a in ranked]
+            top += [h.to_dict() for h in hits[k:]]
         return json.dumps({"map_id": served.map_id, "map_version": served.version,
-                           "top_k": [h.to_dict() for h in hits], "searched": searched, "dtype": dtype},
+                           "top_k": top[:top_k], "searched": searched, "dtype": dtype},
                           separators=(",", ":")).encode()
 
 
@@ -638,13 +665,14 @@ def default_aggregator():
 def app_from_env():
     """App factory for ``uvicorn voloc.server:app_from_env --factory`` and multi-worker ``voloc serve``: the
     configuration is the JSON in ``$VOLOC_SERVE_CONFIG`` (``maps``, ``api_key_file``, ``max_body_bytes``,
-    ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds)."""
+    ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds, ``verify_k``)."""
     config = json.loads(os.environ["VOLOC_SERVE_CONFIG"])
     aggregator = aggregator_from_arg(config.get("aggregator"))
     keys = read_api_keys(config["api_key_file"]) if config.get("api_key_file") else None
     return create_app(config["maps"], api_keys=keys,
                       max_body_bytes=config.get("max_body_bytes", DEFAULT_MAX_BODY_BYTES), aggregator=aggregator,
-                      batch_window=config.get("batch_window", DEFAULT_BATCH_WINDOW_S))
+                      batch_window=config.get("batch_window", DEFAULT_BATCH_WINDOW_S),
+                      verify_k=config.get("verify_k", DEFAULT_VERIFY_K))
 
 
 def aggregator_from_arg(arg: str | None):

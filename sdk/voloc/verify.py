@@ -1,0 +1,170 @@
+"""Geometric verification: re-rank the descriptor's shortlist by aligning the query cloud with each candidate.
+
+The aggregator ranks places by one 256-d vector; its first answer is often wrong while the right sub-map is
+among its first 25 (R@1 ~25 %, R@10 ~90 % on the twins of 07 and 10, 35 and 45 sub-maps, session 8). The map file holds every
+segment's compressed points, so whoever has the map (an offline client, or a server that received the compressed
+query cloud) can check each of the top ``k`` candidates against the geometry itself and keep the one that fits.
+Re-ranking a descriptor shortlist by a registration score is common practice in LiDAR place recognition (e.g.
+Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is deliberately simple:
+
+1. Both clouds keep the points above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor, so
+   the default -3.5 m is ~2 m above a KITTI road): walls, poles and trees; the road (and the cars on it) would
+   match everywhere.
+2. Each becomes a bird's-eye occupancy grid of ``cell_m`` cells; the map's is dilated by ``dilate_cells`` to
+   absorb VO noise and the compressor's 1 m grid.
+3. The query grid is turned through ``360 / yaw_step_deg`` yaws (the yaw between a VO cloud and the map is
+   unknown). For each yaw one FFT cross-correlation gives the overlap at every shift up to ``max_shift_m``.
+4. Score = the largest, over yaws, of (the best overlap at that yaw - the mean overlap over that yaw's shifts),
+   divided by the query's occupied cells: how far the best fit stands above an arbitrary placement of the query
+   on this candidate. The plain best overlap saturates on dense candidates (any placement lands walls on walls
+   there); subtracting the mean removes that.
+   Query structure outside the candidate's box does not match, so candidates whose box holds the whole query
+   (the nearer ones) are preferred. The best yaw and shift place the query box centre in the map frame
+   (``Alignment.position``), to about one cell when the candidate is right.
+
+Chosen on validation twins (03, 05, 08; never the test twins 07 and 10) in session 8, R@1 after re-ranking the
+top 25, summed over the three (at min_z -4 m): the best overlap alone 122, peak-to-sidelobe ratio 127, peak
+minus the mean over all yaws 153, this score 148; at -3.5 m 119 / - / 156 / 169 (the pick); at -4.5, -3 and
+-2.5 m this score 141, 155 and 123. Dividing by the query cells inside the candidate's box lost too (see
+``tools/export/README.md``).
+
+Grids are small (N ~ 72 cells a side at 1 m), so a candidate costs ~72 small FFTs (~2 ms here, one thread) and
+the query's own grids are made once per query. Pure numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+DEFAULT_TOP_K = 25   # candidates verified per query: R@1 after re-ranking 25 beat 10 on every validation twin
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    top_k: int = DEFAULT_TOP_K   # candidates of the descriptor search that are verified (0 = no verification)
+    cell_m: float = 1.0          # bird's-eye grid cell
+    min_z_m: float = -3.5        # keep points above this height in the box frame (centre = sensor + 4 m)
+    yaw_step_deg: float = 5.0
+    max_shift_m: float = 22.0    # the farthest offset between query and candidate box centres that is tried
+    dilate_cells: int = 1        # the candidate's grid is grown by this many cells
+    box_half_m: float = 20.0     # half the box's horizontal size (40 x 40 m sub-maps)
+
+    def __post_init__(self):
+        for name in ("cell_m", "yaw_step_deg", "box_half_m"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ValueError(f"VerifyConfig.{name} must be a positive number, got {getattr(self, name)!r}")
+        if not np.isfinite(self.max_shift_m) or self.max_shift_m < 0:
+            raise ValueError(f"VerifyConfig.max_shift_m must be >= 0, got {self.max_shift_m!r}")
+        if int(self.top_k) != self.top_k or self.top_k < 0:
+            raise ValueError(f"VerifyConfig.top_k must be an integer >= 0, got {self.top_k!r}")
+        if int(self.dilate_cells) != self.dilate_cells or self.dilate_cells < 0:
+            raise ValueError(f"VerifyConfig.dilate_cells must be an integer >= 0, got {self.dilate_cells!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """The best fit of a query on one candidate: score in [0, 1], the query's yaw in the map frame, the shift of
+    the query box centre from the candidate's (metres, map axes) and so the query box centre in the map frame."""
+
+    score: float
+    yaw_rad: float
+    shift: tuple[float, float]
+    position: tuple[float, float, float]
+
+
+class QueryGrids:
+    """A query cloud made ready for alignment (once per query): the conjugate FFTs of its grid at every yaw and
+    its count of occupied cells."""
+
+    def __init__(self, spectra: np.ndarray, cells: int, yaws: np.ndarray):
+        self.spectra, self.cells, self.yaws = spectra, cells, yaws
+
+
+class BevVerifier:
+    def __init__(self, config: VerifyConfig | None = None):
+        self.config = c = config or VerifyConfig()
+        self.radius = int(round(c.max_shift_m / c.cell_m))
+        # no wrap-around: a rotated query reaches box_half * sqrt(2), a candidate box_half, plus the shift
+        self.n = _fft_size(int(np.ceil((c.box_half_m * (1 + np.sqrt(2)) + c.max_shift_m) / c.cell_m)) + 2)
+        self.yaws = np.deg2rad(np.arange(0.0, 360.0, c.yaw_step_deg))
+        self._shifts = np.arange(-self.radius, self.radius + 1) % self.n   # grid rows of the shifts -r..r
+
+    def query(self, points) -> QueryGrids:
+        xy = self._structure(points, "query")
+        spectra = []
+        for a in self.yaws:
+            c, s = np.cos(a), np.sin(a)
+            spectra.append(np.fft.rfft2(self._grid(xy @ np.array([[c, s], [-s, c]], np.float32))))
+        cells = len(np.unique(np.floor(xy / self.config.cell_m).astype(np.int64), axis=0)) if len(xy) else 0
+        return QueryGrids(np.conj(np.array(spectra)), cells, self.yaws)
+
+    def candidate(self, points) -> np.ndarray:
+        """The FFT of a candidate's dilated grid (cache it per segment when one map serves many queries)."""
+        g = self._grid(self._structure(points, "candidate"))
+        for _ in range(self.config.dilate_cells):
+            g = np.maximum.reduce([g, np.roll(g, 1, 0), np.roll(g, -1, 0), np.roll(g, 1, 1), np.roll(g, -1, 1),
+                                   np.roll(np.roll(g, 1, 0), 1, 1), np.roll(np.roll(g, 1, 0), -1, 1),
+                                   np.roll(np.roll(g, -1, 0), 1, 1), np.roll(np.roll(g, -1, 0), -1, 1)])
+        return np.fft.rfft2(g)
+
+    def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0)) -> Alignment:
+        """Best yaw and shift of ``query`` on a candidate whose box centre (map frame) is ``centre``."""
+        n, r = self.n, self.radius
+        match = self._crop(np.fft.irfft2(query.spectra * candidate[None], s=(n, n)))
+        flat = match.reshape(len(match), -1)
+        peaks = flat.argmax(axis=1)
+        excess = flat[np.arange(len(flat)), peaks] - flat.mean(axis=1)      # per yaw: best shift - mean shift
+        y = int(np.argmax(excess))
+        i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
+        shift = ((i - r) * self.config.cell_m, (j - r) * self.config.cell_m)
+        score = float(excess[y]) / query.cells if query.cells else 0.0
+        c = np.asarray(centre, dtype=np.float64)
+        return Alignment(round(min(max(score, 0.0), 1.0), 6), float(query.yaws[y]), shift,
+                         (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2])))
+
+    def rerank(self, points, candidates, candidate_points) -> list[tuple[object, Alignment]]:
+        """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
+        descriptor, re-ordered by alignment score (ties keep the descriptor's order). ``candidate_points(row)``
+        returns a candidate's compressed points (N, 3+F) in its box frame."""
+        q = self.query(points)
+        scored = [(c, self.align(q, self.candidate(candidate_points(c.row)), c.position)) for c in candidates]
+        order = sorted(range(len(scored)), key=lambda k: (-scored[k][1].score, k))
+        return [scored[k] for k in order]
+
+    # ---- helpers
+
+    def _structure(self, points, what: str) -> np.ndarray:
+        p = np.asarray(points)
+        if p.ndim != 2 or p.shape[1] < 3:
+            raise ValueError(f"the {what} cloud must be (N, 3+) points in its box frame, got shape {p.shape}")
+        p = p[np.isfinite(p[:, :3]).all(axis=1)]
+        return np.ascontiguousarray(p[p[:, 2] > self.config.min_z_m, :2], dtype=np.float32)
+
+    def _crop(self, corr: np.ndarray) -> np.ndarray:
+        """(yaws, n, n) circular correlation -> (yaws, 2r+1, 2r+1) over the shifts -r..r cells."""
+        return corr[:, self._shifts[:, None], self._shifts[None, :]]
+
+    def _grid(self, xy: np.ndarray) -> np.ndarray:
+        g = np.zeros((self.n, self.n), np.float32)
+        ij = np.floor(xy / self.config.cell_m).astype(np.int64) + self.n // 2
+        ok = ((ij >= 0) & (ij < self.n)).all(axis=1)
+        g[ij[ok, 0], ij[ok, 1]] = 1.0
+        return g
+
+
+def _fft_size(n: int) -> int:
+    """The smallest even 2^a 3^b 5^c >= n (fast for numpy's pocketfft)."""
+    while True:
+        m = n
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        if m == 1 and n % 2 == 0:
+            return n
+        n += 1

@@ -1,0 +1,99 @@
+"""Geometric verification: a query cut from a hand-built town, turned and shifted, is found again."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voloc.index import Candidate
+from voloc.verify import BevVerifier, VerifyConfig
+
+from towns import GROUND, crop, town  # noqa: E402  (tests/ is on sys.path, as for loopback)
+
+
+def test_align_recovers_shift_and_yaw_of_a_turned_sparse_query():
+    world = town()
+    rng = np.random.default_rng(1)
+    truth_xy, yaw = np.array([7.0, -4.0]), np.deg2rad(130.0)
+    query = crop(world, truth_xy, yaw)
+    query = query[rng.random(len(query)) < 0.3]                                   # sparse, like a VO cloud
+    query[:, :2] += rng.normal(0, 0.2, (len(query), 2)).astype(np.float32)       # and noisy
+    v = BevVerifier()
+    a = v.align(v.query(query), v.candidate(crop(world, (0.0, 0.0))), centre=(0.0, 0.0, 3.9))
+    assert np.hypot(a.position[0] - truth_xy[0], a.position[1] - truth_xy[1]) <= 1.5
+    assert a.position[2] == pytest.approx(3.9)
+    assert abs((np.rad2deg(a.yaw_rad) - 130.0 + 180) % 360 - 180) <= 5.0
+    assert a.score > 0.4   # ~3/4 of the query box lies inside the candidate's (the rest cannot match), less
+    #                        the mean overlap of all placements
+
+
+def test_rerank_puts_the_true_place_first_among_distractors():
+    world = town(seed=2)
+    rng = np.random.default_rng(3)
+    centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
+    truth = 7  # (0, 0)
+    query = crop(world, np.array(centres[truth]) + [5.0, 3.0], np.deg2rad(-75.0))
+    query = query[rng.random(len(query)) < 0.25]
+    order = rng.permutation(len(centres))                  # the descriptor's (here random) ranking
+    cands = [Candidate(i, i, (*centres[i], 4.0), 1.0 - 0.01 * k) for k, i in enumerate(order)]
+    ranked = BevVerifier().rerank(query, cands, lambda row: crop(world, centres[row]))
+    assert ranked[0][0].row == truth
+    assert ranked[0][1].score > ranked[1][1].score + 0.2
+    best = ranked[0][1].position
+    assert np.hypot(best[0] - 5.0, best[1] - 3.0) <= 1.5
+    scores = [a.score for _, a in ranked]
+    assert scores == sorted(scores, reverse=True)
+
+
+def test_road_alone_is_not_structure():
+    """Points below min_z (the road) are ignored: a flat query scores 0 everywhere instead of matching all."""
+    rng = np.random.default_rng(4)
+    flat = np.column_stack([rng.uniform(-20, 20, (3000, 2)), np.full(3000, GROUND)]).astype(np.float32)
+    v = BevVerifier()
+    a = v.align(v.query(flat), v.candidate(crop(town(), (0.0, 0.0))))
+    assert a.score == 0.0
+
+
+@pytest.mark.parametrize("field,value", [("cell_m", 0.0), ("yaw_step_deg", -5.0), ("max_shift_m", float("nan")),
+                                         ("top_k", 2.5), ("dilate_cells", -1)])
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        VerifyConfig(**{field: value})
+
+
+def test_bad_cloud_shape_is_a_clear_error():
+    with pytest.raises(ValueError, match="query cloud must be"):
+        BevVerifier().query(np.zeros((10, 2)))
+
+
+def test_grid_is_large_enough_that_shifts_never_wrap():
+    v = BevVerifier(VerifyConfig(cell_m=0.5, max_shift_m=30.0))
+    assert v.n >= (20 * (1 + np.sqrt(2)) + 30) / 0.5
+
+
+def test_verified_ranking_through_a_map_file(tmp_path):
+    """eval-recall's path: a .vlmap of town crops whose descriptors rank the true place third; verification of
+    the top 5 brings it first and aligns the query to it; entries beyond the top 5 keep the descriptor's order."""
+    from voloc.mapfile import Segment, write_map
+    from voloc.recall import recall_at_k
+    from voloc.recallcli import verified_ranking
+
+    world = town(seed=5)
+    rng = np.random.default_rng(6)
+    centres = [(40.0 * i - 100.0, 0.0) for i in range(6)]
+    segments = [Segment(id=i, sequence="t", frame=i, center=(*c, 4.0)) for i, c in enumerate(centres)]
+    points = [np.column_stack([crop(world, c), np.zeros((len(crop(world, c)), 3), np.float32)]) for c in centres]
+    q_desc = np.eye(8, dtype=np.float32)[0]
+    desc = np.stack([np.eye(8)[k] * 0.2 + q_desc * w for k, w in zip(range(1, 7), (0.9, 0.8, 0.7, 0.3, 0.2, 0.1))])
+    desc = (desc / np.linalg.norm(desc, axis=1, keepdims=True)).astype(np.float32)   # row 0 best, row 5 worst
+    write_map(tmp_path / "t.vlmap", segments, points, desc, map_id="t")
+    truth = np.array([[centres[2][0] + 4.0, -6.0, 4.0]])
+    query = crop(world, truth[0, :2], np.deg2rad(200.0))
+    query = query[rng.random(len(query)) < 0.3]
+    ranking, aligned, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], k=5)
+    assert ranking.shape == (1, 6) and sorted(ranking[0]) == list(range(6)) and ranking[0, 5] == 5
+    assert ranking[0, 0] == 2 and ms.shape == (1,)
+    assert np.hypot(*(aligned[0, :2] - truth[0, :2])) <= 1.5
+    plain = recall_at_k(np.array([s.center for s in segments]), desc, truth, q_desc[None], radius_m=10.0)
+    ours = recall_at_k(np.array([s.center for s in segments]), None, truth, None, ranking=ranking, radius_m=10.0)
+    assert plain["recall_at_1"] == 0.0 and ours["recall_at_1"] == 100.0

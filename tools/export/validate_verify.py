@@ -1,0 +1,99 @@
+"""Choose the geometric verifier's settings (``voloc.verify.VerifyConfig``) on validation twins, never on 07 / 10.
+
+For each case (a camera twin, its map built with the aggregator under test, and its VO run) the image queries are
+made as ``voloc eval-recall`` makes them, and for each settings variant this reports Recall@1 of the descriptor
+alone, of verification over the whole map, and after re-ranking the descriptor's top K. Session 8 chose the
+shipped defaults with it on 03, 05 and 08 (every second query); the sum over the three of R@1 after re-ranking
+25 picks.
+
+    python tools/export/validate_verify.py --aggregator E/aggregator.int8.onnx --case T/sequences/03 M/03.vlmap V/03/vo.npz \
+        --case T/sequences/05 M/05.vlmap V/05/vo.npz --every 2 \
+        --variants '[{}, {"min_z_m": -4.0}, {"dilate_cells": 0}]' --json verify_validation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from voloc.aggregate import PlaceEncoder
+from voloc.mapfile import MapFile
+from voloc.recall import TRUE_POSITIVE_RADIUS_M
+from voloc.recallcli import query_windows
+from voloc.verify import BevVerifier, VerifyConfig
+
+
+def score_matrix(verifier: BevVerifier, m: MapFile, clouds) -> np.ndarray:
+    """(Q, S) verification scores of every query cloud against every segment of the map."""
+    candidates = [verifier.candidate(m.segment_points(i)) for i in range(len(m.segments))]
+    out = np.zeros((len(clouds), len(candidates)))
+    for r, cloud in enumerate(clouds):
+        q = verifier.query(cloud)
+        out[r] = [verifier.align(q, c).score for c in candidates]
+    return out
+
+
+def evaluate(case, variants, ks, every: int, aggregator=None) -> list[dict]:
+    seq_dir, map_path, vo_cache = case
+    encoder = PlaceEncoder(aggregator_path=aggregator)
+    _, _, qpcs, truth = query_windows(seq_dir, vo_cache=vo_cache)
+    qpcs, truth = qpcs[::every], truth[::every]
+    clouds, descriptors = zip(*(encoder.encode(q.points) for q in qpcs))
+    rows = []
+    with MapFile.open(map_path) as m:
+        centres = m.centers
+        sim = np.array(descriptors) @ m.descriptors.T
+        true = np.linalg.norm(truth[:, None, :2] - centres[None, :, :2], axis=2) < TRUE_POSITIVE_RADIUS_M
+        ar = np.arange(len(truth))
+        for variant in variants:
+            t0 = time.perf_counter()
+            s = score_matrix(BevVerifier(VerifyConfig(**variant)), m, clouds)
+            row = {"case": str(seq_dir), "variant": variant, "queries": len(truth),
+                   "descriptor_r1": 100 * float(true[ar, sim.argmax(1)].mean()),
+                   "verify_all_r1": 100 * float(true[ar, s.argmax(1)].mean()),
+                   "ms_per_pair": 1e3 * (time.perf_counter() - t0) / s.size}
+            for k in ks:
+                top = np.argsort(-sim, axis=1)[:, :k]
+                pick = top[ar, s[ar[:, None], top].argmax(1)]
+                row[f"rerank{k}_r1"] = 100 * float(true[ar, pick].mean())
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--case", nargs=3, action="append", required=True, metavar=("SEQ_DIR", "MAP", "VO_CACHE"))
+    p.add_argument("--variants", default="[{}]", help="JSON list of VerifyConfig keyword sets")
+    p.add_argument("--k", default="10,25", help="re-ranking depths (comma-separated)")
+    p.add_argument("--every", type=int, default=1, help="use every n-th query window")
+    p.add_argument("--aggregator", help="int8 aggregator of the queries (default: the shipped one); the maps "
+                   "must have been built with its fp32 twin")
+    p.add_argument("--json", required=True, metavar="OUT")
+    args = p.parse_args(argv)
+    try:
+        variants = json.loads(args.variants)
+        [VerifyConfig(**v) for v in variants]
+    except (ValueError, TypeError) as exc:
+        sys.exit(f"--variants: {exc}")
+    ks = [int(k) for k in args.k.split(",")]
+    rows = [r for case in args.case for r in evaluate(case, variants, ks, args.every, args.aggregator)]
+    sums = {}
+    for r in rows:
+        key = json.dumps(r["variant"], sort_keys=True)
+        sums.setdefault(key, {k: 0.0 for k in r if k.endswith("_r1")})
+        for k in sums[key]:
+            sums[key][k] += r[k]
+    for key, s in sums.items():
+        print(f"{key}: " + "  ".join(f"{k} {v:.1f}" for k, v in s.items()))
+    Path(args.json).write_text(json.dumps({"rows": rows, "sums": sums}, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
