@@ -169,3 +169,31 @@ def test_jpeg_bytes_grow_with_quality():
 
     image = (np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8)
     assert 0 < jpeg_bytes(image, 50) < jpeg_bytes(image, 90) < jpeg_bytes(image, 100)
+
+
+def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
+    """The benchmark command end to end (VO, queries, the LiDAR and Scan Context baselines, verification) on the
+    demo's world and map: every field of the contract, and verification does not lose to the descriptor alone
+    (the demo loop measured 31.6% -> 78.9% on 2026-12-16)."""
+    from voloc.cli import main
+
+    _, _, report, _ = demo_run
+    seq = Path(report.summary["world_cache"]) / "sequences" / "loop"
+    out = tmp_path / "recall.json"
+    argv = ["eval-recall", "--map", report.summary["map"]["path"], "--queries", str(seq), "--lidar", str(seq),
+            "--json", str(out), "--plot", str(tmp_path / "recall.png"), "--verify-k", "25"]
+    assert main(argv) == 0
+    r = json.loads(out.read_text())
+    assert {"n_database", "n_queries", "n_skipped", "recall_at_1", "recall_at_5", "recall_at_1pct",
+            "lidar_query_recall_at_1", "scan_context_recall_at_1", "fp32_recall_at_1", "query_ms",
+            "verified_recall_at_1", "verified_recall_at_5", "verify_k", "verify_ms",
+            "lidar_query_verified_recall_at_1"} <= set(r)
+    # complete windows only (the demo's client also answers the last, partial one)
+    assert 4 <= r["n_queries"] + r["n_skipped"] <= report.summary["queries"] and r["verify_k"] == 25
+    for k in ("recall_at_1", "verified_recall_at_1", "lidar_query_recall_at_1", "scan_context_recall_at_1"):
+        assert 0.0 <= r[k] <= 100.0
+    assert r["recall_at_1"] <= r["recall_at_5"] and r["verified_recall_at_1"] <= r["verified_recall_at_5"]
+    assert r["verified_recall_at_1"] >= r["recall_at_1"]
+    assert r["details"]["verified_position_error_m_median"] is None or \
+        r["details"]["verified_position_error_m_median"] < r["details"]["verified_centre_error_m_median"] + 1.0
+    assert (tmp_path / "recall.png").stat().st_size > 10_000

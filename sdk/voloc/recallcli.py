@@ -177,7 +177,8 @@ def _eval_recall(args) -> int:
         from .scancontext import rank
 
         clouds = lidar_queries(args.lidar, qpcs, truth)
-        lq = np.array([encoder.encode(c)[1] for c in clouds])
+        lidar_compressed, lq = zip(*(encoder.encode(c) for c in clouds))
+        lq = np.array(lq)
         lr = recall_at_k(db_pos, db_desc, truth, lq)
         out["lidar_query_recall_at_1"] = lr["recall_at_1"]
         details["lidar_query_recall_at_1_ci95"] = lr["recall_at_1_ci95"]
@@ -201,6 +202,11 @@ def _eval_recall(args) -> int:
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
                     "verify_ms": float(np.median(ms))})
+        if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
+            lranking, _, _ = verified_ranking(args.map, lidar_compressed, lq, verify_k)
+            lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
+            out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
+            curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
         details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
                         "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
                         "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
