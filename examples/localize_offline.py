@@ -16,12 +16,12 @@ import sys
 from voloc.client import VOLocClient
 
 map_source, seq_dir = sys.argv[1], sys.argv[2]
-client = VOLocClient(map_source, mode="offline")
-print(f"map {client.map_id} (version {client.map_version}) from {client.map_path}")
-results = client.localize_all(seq_dir)
+with VOLocClient(map_source, mode="offline") as client:   # verifies the descriptor's top 25 on the device
+    print(f"map {client.map_id} (version {client.map_version}) from {client.map_path}")
+    results = client.localize_all(seq_dir)
 for r in results:
-    x, y, z = r.position
+    x, y, z = r.position   # the aligned position of the query (verified), else the sub-map's centre
     print(f"frames {r.frames[0]:4d}-{r.frames[1]:4d}: segment {r.segment_id:3d} at ({x:7.1f}, {y:7.1f}) m, "
-          f"score {r.score:.3f}, top-5 {[m.segment_id for m in r.top_k]}")
+          f"score {r.score:.3f}, verified {r.verified}, top-5 {[m.segment_id for m in r.top_k]}")
 if results:
     print(f"the drive ends near segment {results[-1].segment_id}")

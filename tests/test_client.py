@@ -33,7 +33,8 @@ def served(real04_map):
 
 def test_online_and_offline_give_the_same_top_k(kitti_root, real04_map, served):
     seq = kitti_root / "sequences" / "04"
-    offline = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0)).localize_all(seq)
+    with VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0)) as client:
+        offline = client.localize_all(seq)
     online = VOLocClient(f"{served}/v1/maps/04", mode="descriptor").localize_all(seq)
     qpc = VOLocClient(f"{served}/v1/maps/04", mode="qpc").localize_all(seq)
     assert len(offline) >= 1 and len(offline) == len(online) == len(qpc)
@@ -50,47 +51,54 @@ def test_online_and_offline_give_the_same_top_k(kitti_root, real04_map, served):
         assert not a.verified and a.top_k[0].verify_score is None
 
 
-def test_offline_verification_reorders_the_descriptor_shortlist(kitti_root, real04_map):
-    seq = kitti_root / "sequences" / "04"
-    plain = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0, top_k=10)).localize_all(seq)
-    with VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=10, top_k=10)) as client:
-        verified = client.localize_all(seq)
-    assert len(plain) == len(verified) >= 1
-    for a, b in zip(plain, verified):
-        assert b.verified and "verify" in b.timings
+def test_offline_verification_finds_the_real_drive_on_its_lidar_map(kitti_root, real04_map):
+    """Real KITTI 04: the camera's query clouds verified against the map built from its own LiDAR. Each window's
+    aligned position lies on the window's own stretch of road (measured 0.07-1.06 m off it, 2026-12-16), and its
+    segment is a true place; the descriptor alone answered segment 0 for every window (40 and 55 m off for two)."""
+    from voloc.kitti import load_sequence
+    from voloc.recallcli import map_from_cam
+
+    seq_dir = kitti_root / "sequences" / "04"
+    poses = map_from_cam(load_sequence(seq_dir))[:, :3, 3]
+    plain = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0, top_k=10))
+    with plain, VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=10, top_k=10)) as client:
+        verified, descriptor = client.localize_all(seq_dir), plain.localize_all(seq_dir)
+    assert len(descriptor) == len(verified) >= 2
+    for a, b in zip(descriptor, verified):
+        assert b.verified and "verify" in b.timings and not a.verified
         assert sorted(m.segment_id for m in b.top_k) == sorted(m.segment_id for m in a.top_k)
         scores = [m.verify_score for m in b.top_k]
         assert scores == sorted(scores, reverse=True) and all(0.0 <= v <= 1.0 for v in scores)
-        best = b.top_k[0]
-        assert b.position == best.aligned_position and b.segment_id == best.segment_id
-        # the aligned position is the box centre moved by at most the largest shift tried (22 m)
-        assert np.hypot(*np.subtract(best.aligned_position, best.position)[:2]) <= 22.0 * np.sqrt(2) + 1e-6
-        assert best.aligned_position[2] == pytest.approx(best.position[2])
+        assert b.position == b.top_k[0].aligned_position and b.segment_id == b.top_k[0].segment_id
+        road = poses[b.frames[0]:b.frames[1] + 1, :2]
+        assert np.linalg.norm(road - np.array(b.position[:2]), axis=1).min() < 2.0
+        mid = poses[(b.frames[0] + b.frames[1]) // 2, :2]
+        assert np.linalg.norm(np.array(b.top_k[0].position[:2]) - mid) < 25.0
 
 
 def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):
     from voloc.kitti import load_sequence
 
     seq = load_sequence(kitti_root / "sequences" / "04")
-    client = VOLocClient(real04_map, mode="offline", camera=seq.calib.K)
-    session = client.session()
-    streamed = [r for i in range(len(seq)) if (r := session.add(seq.image(i))) is not None]
-    if (last := session.flush()) is not None:
-        streamed.append(last)
-    batch = client.localize_all([seq.image(i) for i in range(len(seq))], camera=seq.calib.K)
-    assert [r.segment_id for r in streamed] == [r.segment_id for r in batch]
-    assert client.localize(seq.seq_dir).segment_id == batch[-1].segment_id
+    with VOLocClient(real04_map, mode="offline", camera=seq.calib.K) as client:
+        session = client.session()
+        streamed = [r for i in range(len(seq)) if (r := session.add(seq.image(i))) is not None]
+        if (last := session.flush()) is not None:
+            streamed.append(last)
+        batch = client.localize_all([seq.image(i) for i in range(len(seq))], camera=seq.calib.K)
+        assert [r.segment_id for r in streamed] == [r.segment_id for r in batch]
+        assert client.localize(seq.seq_dir).segment_id == batch[-1].segment_id
 
 
 def test_bad_input(kitti_root, real04_map, tmp_path):
-    client = VOLocClient(real04_map, mode="offline")
     frames = [np.zeros((100, 120), np.uint8)] * 3
-    with pytest.raises(CalibrationError, match="intrinsics"):
-        client.localize(frames)
     K = np.array([[100.0, 0, 60], [0, 100.0, 50], [0, 0, 1]])
-    with pytest.raises(FrameError, match="frame 1"):
-        client.localize([np.zeros((100, 120), np.uint8), np.zeros((90, 120), np.uint8)], camera=K)
-    short = client.localize(frames, camera=K)
+    with VOLocClient(real04_map, mode="offline") as client:
+        with pytest.raises(CalibrationError, match="intrinsics"):
+            client.localize(frames)
+        with pytest.raises(FrameError, match="frame 1"):
+            client.localize([np.zeros((100, 120), np.uint8), np.zeros((90, 120), np.uint8)], camera=K)
+        short = client.localize(frames, camera=K)
     assert short.status is LocalizationStatus.NO_QUERY and "window" in short.reason
     with pytest.raises(CalibrationError):
         VOLocClient(real04_map, mode="offline", camera=np.eye(2))

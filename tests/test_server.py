@@ -283,3 +283,15 @@ def test_qpc_answers_are_reranked_by_geometric_verification(tmp_path):
         assert [m["segment_id"] for m in plain] == [100, 101, 102] and "verify_score" not in plain[0]
     with pytest.raises(ValueError, match="verify_k"):
         create_app([tmp_path / "t.vlmap"], verify_k=-2)
+
+
+def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
+    import json
+
+    from voloc.server import app_from_env
+
+    a, _, _ = make_map(tmp_path / "a.vlmap", 5, seed=1, map_id="a")
+    monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None, "verify_k": 3}))
+    assert app_from_env().state.localizer.verify_k == 3
+    monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None}))
+    assert app_from_env().state.localizer.verify_k == 25

@@ -66,9 +66,43 @@ def test_bad_cloud_shape_is_a_clear_error():
         BevVerifier().query(np.zeros((10, 2)))
 
 
-def test_grid_is_large_enough_that_shifts_never_wrap():
-    v = BevVerifier(VerifyConfig(cell_m=0.5, max_shift_m=30.0))
-    assert v.n >= (20 * (1 + np.sqrt(2)) + 30) / 0.5
+@pytest.mark.parametrize("cell,shift,dilate", [(1.0, 22.0, 1), (1.0, 22.0, 0), (1.0, 2.6, 2), (0.5, 10.0, 1),
+                                                 (0.25, 4.0, 2), (2.0, 30.0, 1)])
+def test_fft_overlap_equals_the_direct_count_at_every_shift(cell, shift, dilate):
+    """No wrap-around: the FFT's overlap at every shift, the extreme ones included, equals a direct count of the
+    query's cells that land on the candidate's dilated cells, for clouds that fill the box to its corners and a
+    query turned by 45 degrees (its corners then reach box_half * sqrt(2))."""
+    rng = np.random.default_rng(int(cell * 100 + shift + dilate))
+    v = BevVerifier(VerifyConfig(cell_m=cell, max_shift_m=shift, dilate_cells=dilate))
+
+    def cloud(n):
+        xy = rng.uniform(-20, 20, (n, 2))
+        xy[:4] = [[-20, -20], [-20, 19.99], [19.99, -20], [19.99, 19.99]]   # the corners, where a wrap would land
+        return np.column_stack([xy, np.zeros(n)]).astype(np.float32)
+
+    q, m = cloud(150), cloud(400)
+    r, y = v.radius, int(np.argmin(np.abs(v.yaws - np.pi / 4)))      # at 45 degrees the corners reach 28.3 m
+    fft = v._crop(np.fft.irfft2(v.query(q).spectra[y:y + 1] * v.candidate(m)[None], s=(v.n, v.n)))[0]
+    c, s = np.cos(v.yaws[y]), np.sin(v.yaws[y])
+    turned = q[:, :2] @ np.array([[c, s], [-s, c]], np.float32)
+    qc = np.unique(np.floor(turned / cell).astype(int), axis=0)
+    mc = np.unique(np.floor(m[:, :2] / cell).astype(int), axis=0)
+    grown = {(a + i, b + j) for a, b in mc for i in range(-dilate, dilate + 1) for j in range(-dilate, dilate + 1)}
+    direct = np.array([[sum((a + dx, b + dy) in grown for a, b in qc) for dy in range(-r, r + 1)]
+                       for dx in range(-r, r + 1)])
+    np.testing.assert_allclose(fft, direct, atol=1e-2)
+
+
+def test_query_points_outside_the_box_are_ignored():
+    """A query cloud from the wire may reach beyond the box; those points neither wrap nor dilute the score."""
+    world = town(seed=8)
+    v = BevVerifier()
+    query = crop(world, (3.0, 2.0))
+    far = np.column_stack([np.random.default_rng(9).uniform(25, 60, (500, 2)), np.zeros(500)]).astype(np.float32)
+    candidate = v.candidate(crop(world, (0.0, 0.0)))
+    a = v.align(v.query(query), candidate)
+    b = v.align(v.query(np.vstack([query, far])), candidate)
+    assert a == b
 
 
 def test_verified_ranking_through_a_map_file(tmp_path):

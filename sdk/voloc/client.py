@@ -84,7 +84,8 @@ class LocalizationResult:
 @dataclass
 class ClientConfig:
     top_k: int = 5
-    verify_k: int = DEFAULT_VERIFY_K      # offline: re-rank this many candidates by geometry (0 = descriptor only)
+    verify_k: int = DEFAULT_VERIFY_K      # offline: re-rank this many candidates by geometry (0 = descriptor only);
+    #                                       in "qpc" mode the server's own setting decides (voloc serve --verify-k)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
     vo_preset: str = "kitti"
@@ -144,18 +145,21 @@ class VOLocClient:
         cache = MapCache(self.config.cache_dir, api_key=api_key, timeout=self.config.timeout,
                          retries=self.config.retries)
         self.map_path = cache.fetch(self.map_url, map_id=self.map_id)
-        m = MapFile.open(self.map_path)   # kept open: verification reads candidates' points on demand
-        if m.descriptors.shape[1] == 0:
-            from .errors import MapFormatError
-
-            m.close()
-            raise MapFormatError(f"{self.map_path}: the map has no descriptors (build it with the aggregator)")
-        self._map = m
-        self._index = DescriptorIndex.from_map(m)
-        self.map_id = m.map_id
         from .gpc import file_sha256
 
-        self.map_version = file_sha256(self.map_path)[:16]  # the server's version string of the same file
+        m = MapFile.open(self.map_path)   # kept open: verification reads candidates' points on demand
+        try:
+            if m.descriptors.shape[1] == 0:
+                from .errors import MapFormatError
+
+                raise MapFormatError(f"{self.map_path}: the map has no descriptors (build it with the aggregator)")
+            self._index = DescriptorIndex.from_map(m)
+            self.map_id = m.map_id
+            self.map_version = file_sha256(self.map_path)[:16]  # the server's version string of the same file
+        except BaseException:
+            m.close()
+            raise
+        self._map = m
 
     @property
     def encoder(self):

@@ -302,12 +302,12 @@ def run_demo(out_dir: Path, *, seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_
                 clients[mode] = stack.enter_context(VOLocClient(map_url, mode=mode, camera=seq.calib.K))
             downloads = stack.enter_context(tempfile.TemporaryDirectory(prefix="voloc-demo-cache-"))
             t0 = time.perf_counter()
-            clients["offline"] = VOLocClient(map_url, mode="offline", camera=seq.calib.K,
-                                             config=ClientConfig(cache_dir=downloads))
+            clients["offline"] = stack.enter_context(VOLocClient(map_url, mode="offline", camera=seq.calib.K,
+                                                                 config=ClientConfig(cache_dir=downloads)))
             timings["map_download_s"] = time.perf_counter() - t0
         else:
             log.warning("map server skipped: %s", why_no_server)
-            clients["offline"] = VOLocClient(map_path, mode="offline", camera=seq.calib.K)
+            clients["offline"] = stack.enter_context(VOLocClient(map_path, mode="offline", camera=seq.calib.K))
         queries, vo_result, vo_s = localize_drive(seq, clients, progress)
     timings["vo_s"] = vo_s
 

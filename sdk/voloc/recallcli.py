@@ -36,7 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--aggregator-fp32", help="fp32 aggregator (default: models/aggregator.onnx)")
     p.add_argument("--verify-k", type=int, default=None, metavar="K",
                    help="also re-rank the descriptor's top K by geometric verification against the map's compressed "
-                   "points (voloc.verify; default: VerifyConfig.top_k = 10; 0: off)")
+                   "points (voloc.verify; default: 25; 0: off)")
     p.set_defaults(func=_eval_recall)
 
     from .benchcli import bench_subparsers
@@ -134,6 +134,10 @@ def _eval_recall(args) -> int:
     from .recall import plot_recall_curves, recall_at_k
     from .verify import VerifyConfig
 
+    verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
+    if verify_k < 0:
+        print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
+        return 1
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
         db_pos = np.array([s.center for s in m.segments], np.float64)
@@ -189,9 +193,6 @@ def _eval_recall(args) -> int:
         details["scan_context_recall_at_1_ci95"] = sc["recall_at_1_ci95"]
         curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
         details["scan_context_database"] = sc["n_database"]
-    verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
-    if verify_k < 0:
-        raise ValueError(f"--verify-k must be >= 0, got {verify_k}")
     if verify_k:
         ranking, aligned, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
         vr = recall_at_k(db_pos, None, truth, None, ranking=ranking)
@@ -243,7 +244,7 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     verifier = BevVerifier(VerifyConfig(top_k=k))
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
-        depth = min(max(max_k, k), len(index))
+        depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
         ranking, aligned, ms = [], [], []
         for q, d in zip(queries, descriptors):
             hits = index.search(d, depth)

@@ -386,7 +386,13 @@ class _Localizer:
             from starlette.concurrency import run_in_threadpool
 
             k = self.verify_k
-            ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k], served.mapfile.segment_points)
+            try:
+                ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k],
+                                                 served.mapfile.segment_points)
+            except MapFormatError as exc:   # a candidate's points chunk is damaged on disk
+                raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
+            except ValueError as exc:
+                raise _HTTPError(422, "invalid_request", f"the query cloud cannot be verified: {exc}") from None
             top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position)) for c, a in ranked]
             top += [h.to_dict() for h in hits[k:]]
         return json.dumps({"map_id": served.map_id, "map_version": served.version,

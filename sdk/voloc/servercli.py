@@ -8,6 +8,8 @@ import json
 import os
 import sys
 
+from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K
+
 
 def register(subparsers) -> None:
     serve = subparsers.add_parser(
@@ -27,8 +29,9 @@ def register(subparsers) -> None:
     serve.add_argument("--batch-window-ms", type=float, default=1.0, metavar="MS",
                        help="how long a descriptor query may wait for others to share one matrix product "
                             "(default 1 ms; 0: only queries that arrive together)")
-    serve.add_argument("--verify-k", type=int, default=25, metavar="K",
-                       help="re-rank a query cloud's top K by geometric verification (default 25; 0: off)")
+    serve.add_argument("--verify-k", type=int, default=DEFAULT_VERIFY_K, metavar="K",
+                       help=f"re-rank a query cloud's top K by geometric verification (default {DEFAULT_VERIFY_K}; "
+                            "0: off)")
     serve.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
     serve.set_defaults(func=_serve)
 

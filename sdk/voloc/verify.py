@@ -1,13 +1,14 @@
 """Geometric verification: re-rank the descriptor's shortlist by aligning the query cloud with each candidate.
 
 The aggregator ranks places by one 256-d vector; its first answer is often wrong while the right sub-map is
-among its first 25 (R@1 ~25 %, R@10 ~90 % on the twins of 07 and 10, 35 and 45 sub-maps, session 8). The map file holds every
-segment's compressed points, so whoever has the map (an offline client, or a server that received the compressed
-query cloud) can check each of the top ``k`` candidates against the geometry itself and keep the one that fits.
+among its first 25 (R@1 27 / 20 %, R@10 88 / 87 %, R@25 100 % on the twins of 07 / 10, 35 / 46 sub-maps). The
+map file holds every segment's compressed points, so whoever has the map (an offline client, or a server that
+received the compressed query cloud) can check each of the top ``k`` candidates against the geometry itself
+and keep the one that fits.
 Re-ranking a descriptor shortlist by a registration score is common practice in LiDAR place recognition (e.g.
 Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is deliberately simple:
 
-1. Both clouds keep the points above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor, so
+1. Both clouds keep the points inside the box and above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor, so
    the default -3.5 m is ~2 m above a KITTI road): walls, poles and trees; the road (and the cars on it) would
    match everywhere.
 2. Each becomes a bird's-eye occupancy grid of ``cell_m`` cells; the map's is dilated by ``dilate_cells`` to
@@ -90,8 +91,10 @@ class BevVerifier:
     def __init__(self, config: VerifyConfig | None = None):
         self.config = c = config or VerifyConfig()
         self.radius = int(round(c.max_shift_m / c.cell_m))
-        # no wrap-around: a rotated query reaches box_half * sqrt(2), a candidate box_half, plus the shift
-        self.n = _fft_size(int(np.ceil((c.box_half_m * (1 + np.sqrt(2)) + c.max_shift_m) / c.cell_m)) + 2)
+        # no wrap-around: a rotated query reaches box_half * sqrt(2) cells, a dilated candidate box_half plus
+        # dilate_cells, and the shift adds up to radius cells; one more cell on each side for the floor()
+        reach = int(np.ceil(c.box_half_m * np.sqrt(2) / c.cell_m)) + int(np.ceil(c.box_half_m / c.cell_m))
+        self.n = _fft_size(reach + c.dilate_cells + self.radius + 2)
         self.yaws = np.deg2rad(np.arange(0.0, 360.0, c.yaw_step_deg))
         self._shifts = np.arange(-self.radius, self.radius + 1) % self.n   # grid rows of the shifts -r..r
 
@@ -144,7 +147,8 @@ class BevVerifier:
         if p.ndim != 2 or p.shape[1] < 3:
             raise ValueError(f"the {what} cloud must be (N, 3+) points in its box frame, got shape {p.shape}")
         p = p[np.isfinite(p[:, :3]).all(axis=1)]
-        return np.ascontiguousarray(p[p[:, 2] > self.config.min_z_m, :2], dtype=np.float32)
+        keep = (p[:, 2] > self.config.min_z_m) & (np.abs(p[:, :2]) <= self.config.box_half_m).all(axis=1)
+        return np.ascontiguousarray(p[keep, :2], dtype=np.float32)
 
     def _crop(self, corr: np.ndarray) -> np.ndarray:
         """(yaws, n, n) circular correlation -> (yaws, 2r+1, 2r+1) over the shifts -r..r cells."""

@@ -48,7 +48,8 @@ def evaluate(case, variants, ks, every: int, aggregator=None) -> list[dict]:
     with MapFile.open(map_path) as m:
         centres = m.centers
         sim = np.array(descriptors) @ m.descriptors.T
-        true = np.linalg.norm(truth[:, None, :2] - centres[None, :, :2], axis=2) < TRUE_POSITIVE_RADIUS_M
+        # a true place as voloc.recall counts one: box centres within 25 m (3-D)
+        true = np.linalg.norm(truth[:, None, :] - centres[None, :, :], axis=2) <= TRUE_POSITIVE_RADIUS_M
         ar = np.arange(len(truth))
         for variant in variants:
             t0 = time.perf_counter()
