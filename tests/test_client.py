@@ -54,12 +54,14 @@ def test_online_and_offline_give_the_same_top_k(kitti_root, real04_map, served):
 def test_offline_verification_finds_the_real_drive_on_its_lidar_map(kitti_root, real04_map):
     """Real KITTI 04: the camera's query clouds verified against the map built from its own LiDAR. Each window's
     aligned position lies on the window's own stretch of road (measured 0.07-1.06 m off it, 2026-12-16), and its
-    segment is a true place; the descriptor alone answered segment 0 for every window (40 and 55 m off for two)."""
+    segment is a true place and its heading is the camera's; the descriptor alone answered segment 0 for every
+    window (40 and 55 m off for two)."""
     from voloc.kitti import load_sequence
     from voloc.recallcli import map_from_cam
 
     seq_dir = kitti_root / "sequences" / "04"
-    poses = map_from_cam(load_sequence(seq_dir))[:, :3, 3]
+    cams = map_from_cam(load_sequence(seq_dir))
+    poses = cams[:, :3, 3]
     plain = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0, top_k=10))
     with plain, VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=10, top_k=10)) as client:
         verified, descriptor = client.localize_all(seq_dir), plain.localize_all(seq_dir)
@@ -72,8 +74,11 @@ def test_offline_verification_finds_the_real_drive_on_its_lidar_map(kitti_root, 
         assert b.position == b.top_k[0].aligned_position and b.segment_id == b.top_k[0].segment_id
         road = poses[b.frames[0]:b.frames[1] + 1, :2]
         assert np.linalg.norm(road - np.array(b.position[:2]), axis=1).min() < 2.0
-        mid = poses[(b.frames[0] + b.frames[1]) // 2, :2]
-        assert np.linalg.norm(np.array(b.top_k[0].position[:2]) - mid) < 25.0
+        mid = (b.frames[0] + b.frames[1]) // 2
+        assert np.linalg.norm(np.array(b.top_k[0].position[:2]) - poses[mid, :2]) < 25.0
+        axis = cams[mid, :3, 2]   # the camera's heading in the map (measured within 0.8 degrees)
+        assert abs(np.rad2deg(np.angle(np.exp(1j * (b.heading_rad - np.arctan2(axis[1], axis[0])))))) < 5.0
+        assert a.heading_rad is None
 
 
 def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):

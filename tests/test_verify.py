@@ -93,8 +93,9 @@ def test_fft_overlap_equals_the_direct_count_at_every_shift(cell, shift, dilate)
     np.testing.assert_allclose(fft, direct, atol=1e-2)
 
 
-def test_query_points_outside_the_box_are_ignored():
-    """A query cloud from the wire may reach beyond the box; those points neither wrap nor dilute the score."""
+def test_query_points_beyond_the_grid_are_ignored():
+    """A query cloud from the wire may reach beyond any box (here 35-85 m out); those points neither wrap around
+    the grid nor dilute the score."""
     world = town(seed=8)
     v = BevVerifier()
     query = crop(world, (3.0, 2.0))
@@ -124,10 +125,11 @@ def test_verified_ranking_through_a_map_file(tmp_path):
     truth = np.array([[centres[2][0] + 4.0, -6.0, 4.0]])
     query = crop(world, truth[0, :2], np.deg2rad(200.0))
     query = query[rng.random(len(query)) < 0.3]
-    ranking, aligned, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], k=5)
+    ranking, aligned, ms, yaws = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], k=5)
     assert ranking.shape == (1, 6) and sorted(ranking[0]) == list(range(6)) and ranking[0, 5] == 5
     assert ranking[0, 0] == 2 and ms.shape == (1,)
     assert np.hypot(*(aligned[0, :2] - truth[0, :2])) <= 1.5
+    assert abs((np.rad2deg(yaws[0]) - 200.0 + 180) % 360 - 180) <= 5.0
     plain = recall_at_k(np.array([s.center for s in segments]), desc, truth, q_desc[None], radius_m=10.0)
     ours = recall_at_k(np.array([s.center for s in segments]), None, truth, None, ranking=ranking, radius_m=10.0)
     assert plain["recall_at_1"] == 0.0 and ours["recall_at_1"] == 100.0

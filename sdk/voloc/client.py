@@ -14,7 +14,8 @@ encoder -> the aggregator -> a 256-d descriptor. What leaves the device depends 
   offline and online answers agree. Offline, the client also holds the map's compressed points, so by default it
   re-ranks the descriptor's top ``verify_k`` (25) by geometric verification (``voloc.verify``): ``top_k`` is then
   in verification order, each match carries its ``verify_score`` and ``aligned_position``, ``result.position`` is
-  the aligned position of the query box centre and ``result.verified`` is True. ``verify_k=0`` gives the
+  the aligned position of the query box centre, ``result.heading_rad`` the camera's heading in the map and
+  ``result.verified`` is True. ``verify_k=0`` gives the
   descriptor's answer, the same as online.
 
 A streaming session (``client.session()``; ``session.add(frame)``) gives a result each time a window completes.
@@ -50,13 +51,15 @@ class Match:
     score: float                           # cosine similarity of the descriptors
     verify_score: float | None = None      # geometric verification (voloc.verify), where it ran: 0..1
     aligned_position: tuple[float, float, float] | None = None   # the query box centre so aligned, map frame
+    aligned_yaw: float | None = None       # the query box frame's yaw in the map frame (radians), so aligned
 
     @classmethod
     def from_dict(cls, d: dict) -> "Match":
-        aligned = d.get("aligned_position")
+        aligned, yaw = d.get("aligned_position"), d.get("aligned_yaw")
         return cls(int(d["segment_id"]), tuple(float(v) for v in d["position"]), float(d["score"]),
                    None if d.get("verify_score") is None else float(d["verify_score"]),
-                   None if aligned is None else tuple(float(v) for v in aligned))
+                   None if aligned is None else tuple(float(v) for v in aligned),
+                   None if yaw is None else float(yaw))
 
 
 @dataclass
@@ -67,6 +70,8 @@ class LocalizationResult:
     position: tuple[float, float, float] | None = None     # aligned position when verified, else the box centre
     score: float | None = None                               # the best match's descriptor cosine
     verified: bool = False                                   # top_k re-ranked by geometric verification
+    heading_rad: float | None = None   # verified: the camera's heading in the map at the window's centre frame
+    #                                    (its optical axis, counter-clockwise from the map's +x)
     top_k: list[Match] = field(default_factory=list)
     map_id: str | None = None
     map_version: str | None = None
@@ -239,7 +244,8 @@ class VOLocClient:
         top = [h.to_dict() for h in hits]
         if k:
             ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points)
-            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position)) for c, a in ranked]
+            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad)
+                   for c, a in ranked]
             top += [h.to_dict() for h in hits[k:]]
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
         answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:self.config.top_k]}
@@ -258,10 +264,13 @@ class VOLocClient:
         top = [Match.from_dict(d) for d in answer.get("top_k", [])]
         best = top[0] if top else None
         verified = best is not None and best.aligned_position is not None
+        heading = None
+        if verified and best.aligned_yaw is not None and "heading_box_rad" in qpc.stats:
+            heading = float(np.angle(np.exp(1j * (best.aligned_yaw + qpc.stats["heading_box_rad"]))))
         return LocalizationResult(
             LocalizationStatus.OK, segment_id=best.segment_id if best else None,
             position=(best.aligned_position if verified else best.position) if best else None,
-            score=best.score if best else None, verified=verified, top_k=top,
+            score=best.score if best else None, verified=verified, heading_rad=heading, top_k=top,
             map_id=answer.get("map_id", self.map_id), map_version=answer.get("map_version", self.map_version),
             bytes_sent=int(answer.get("bytes_sent", 0)), bytes_received=int(answer.get("bytes_received", 0)),
             timings=timings, frames=tuple(qpc.frames), query_points=len(compressed))

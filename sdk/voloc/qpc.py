@@ -615,7 +615,9 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
         out = out[np.all(np.abs(out) <= half, axis=1)]
     else:
         out, stats = local, {"refine_ms": 0.0, "refined": False}
-    stats.update(start_m=start_m, centre_frame=centre_frame)
+    forward = R @ result.world_from_cam[centre_frame, :3, 2]   # the camera's optical axis in the box frame
+    stats.update(start_m=start_m, centre_frame=centre_frame,
+                 heading_box_rad=float(np.arctan2(forward[1], forward[0])))
     return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
                stats["refine_ms"], stats)
 

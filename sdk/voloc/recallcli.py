@@ -194,17 +194,20 @@ def _eval_recall(args) -> int:
         curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
         details["scan_context_database"] = sc["n_database"]
     if verify_k:
-        ranking, aligned, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
+        ranking, aligned, ms, yaws = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
         vr = recall_at_k(db_pos, None, truth, None, ranking=ranking)
         curves[f"ours + verification of the top {verify_k}"] = vr["curve"]
         hit = np.array(vr["hit_at_1"])
         err = np.linalg.norm(aligned[:, :2] - truth[:, :2], axis=1)
         centre_err = np.linalg.norm(db_pos[ranking[:, 0], :2] - truth[:, :2], axis=1)
+        axis = np.array([map_from_cam(seq)[q.centre_frame, :3, 2] for q in qpcs])   # the true optical axes
+        heading = yaws + np.array([q.stats["heading_box_rad"] for q in qpcs])
+        heading_err = np.rad2deg(np.abs(np.angle(np.exp(1j * (heading - np.arctan2(axis[:, 1], axis[:, 0]))))))
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
                     "verify_ms": float(np.median(ms))})
         if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
-            lranking, _, _ = verified_ranking(args.map, lidar_compressed, lq, verify_k)
+            lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_k)
             lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
@@ -212,6 +215,9 @@ def _eval_recall(args) -> int:
                         "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
                         "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
                         "verified_centre_error_m_median": float(np.median(centre_err[hit])) if hit.any() else None,
+                        "verified_heading_error_deg_median": float(np.median(heading_err[hit])) if hit.any() else None,
+                        "verified_heading_error_deg_p90": float(np.percentile(heading_err[hit], 90))
+                        if hit.any() else None,
                         "verify_ms_note": "median per query, one thread: query grids + candidate grids from the "
                         "map's compressed points + alignment of each of the top K"})
     out["details"] = details
@@ -236,7 +242,8 @@ def _eval_recall(args) -> int:
 
 def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     """The descriptor ranking (Q, <= max_k) with its first ``k`` entries re-ordered by ``voloc.verify``, the
-    aligned map position of each query's new first entry (Q, 3) and the verification time per query (ms)."""
+    aligned map position of each query's new first entry (Q, 3), the verification time per query (ms) and the
+    aligned yaw of the query box frame in the map (Q,) radians."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
     from .verify import BevVerifier, VerifyConfig
@@ -245,7 +252,7 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
-        ranking, aligned, ms = [], [], []
+        ranking, aligned, ms, yaws = [], [], [], []
         for q, d in zip(queries, descriptors):
             hits = index.search(d, depth)
             t = time.perf_counter()
@@ -253,7 +260,8 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
             ms.append(1e3 * (time.perf_counter() - t))
             ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
             aligned.append(ranked[0][1].position)
-    return np.array(ranking), np.array(aligned), np.array(ms)
+            yaws.append(ranked[0][1].yaw_rad)
+    return np.array(ranking), np.array(aligned), np.array(ms), np.array(yaws)
 
 
 def _uncompressed_submaps(folder, lidar_dir):

@@ -13,7 +13,8 @@ Endpoints (JSON answers; errors are ``{"detail": message, "error": code}``):
 - ``POST /v1/localize/qpc?map_id=ID``: body a compressed query cloud (``voloc.wire``); the server runs its
   aggregator (``describe(xyz, features) -> (D,)``) and searches as above, then re-ranks the top ``verify_k``
   (25) by geometric verification against the map's points (``voloc.verify``): those entries come in that order
-  and also carry ``verify_score`` (0..1) and ``aligned_position`` (the query box centre so aligned, map frame).
+  and also carry ``verify_score`` (0..1), ``aligned_position`` (the query box centre so aligned, map frame) and
+  ``aligned_yaw`` (the query box frame's yaw in the map frame, radians).
   503 when no aggregator is loaded.
 - ``GET /v1/maps``: ``{"maps": [manifest, ...]}``; ``GET /v1/maps/{id}``: the manifest ``{"id", "version",
   "size", "sha256", "segments", "descriptor_dim", "created", "format_version", "models", "file"}``.
@@ -393,7 +394,8 @@ class _Localizer:
                 raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
             except ValueError as exc:
                 raise _HTTPError(422, "invalid_request", f"the query cloud cannot be verified: {exc}") from None
-            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position)) for c, a in ranked]
+            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad)
+                   for c, a in ranked]
             top += [h.to_dict() for h in hits[k:]]
         return json.dumps({"map_id": served.map_id, "map_version": served.version,
                            "top_k": top[:top_k], "searched": searched, "dtype": dtype},

@@ -8,9 +8,10 @@ and keep the one that fits.
 Re-ranking a descriptor shortlist by a registration score is common practice in LiDAR place recognition (e.g.
 Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is deliberately simple:
 
-1. Both clouds keep the points inside the box and above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor, so
-   the default -3.5 m is ~2 m above a KITTI road): walls, poles and trees; the road (and the cars on it) would
-   match everywhere.
+1. Both clouds keep the points above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor,
+   so the default -3.5 m is ~2 m above a KITTI road): walls, poles and trees; the road (and the cars on it)
+   would match everywhere. The candidate keeps what is inside its box, the query what is within
+   ``box_half_m * sqrt(2)`` of its centre (its box may lie at any yaw to its axes); the grid holds that much.
 2. Each becomes a bird's-eye occupancy grid of ``cell_m`` cells; the map's is dilated by ``dilate_cells`` to
    absorb VO noise and the compressor's 1 m grid.
 3. The query grid is turned through ``360 / yaw_step_deg`` yaws (the yaw between a VO cloud and the map is
@@ -70,8 +71,9 @@ class VerifyConfig:
 
 @dataclass(frozen=True)
 class Alignment:
-    """The best fit of a query on one candidate: score in [0, 1], the query's yaw in the map frame, the shift of
-    the query box centre from the candidate's (metres, map axes) and so the query box centre in the map frame."""
+    """The best fit of a query on one candidate: score in [0, 1], the query box frame's yaw in the map frame
+    (map = R(yaw) box + position), the shift of the query box centre from the candidate's (metres, map axes) and
+    so the query box centre in the map frame."""
 
     score: float
     yaw_rad: float
@@ -147,7 +149,12 @@ class BevVerifier:
         if p.ndim != 2 or p.shape[1] < 3:
             raise ValueError(f"the {what} cloud must be (N, 3+) points in its box frame, got shape {p.shape}")
         p = p[np.isfinite(p[:, :3]).all(axis=1)]
-        keep = (p[:, 2] > self.config.min_z_m) & (np.abs(p[:, :2]) <= self.config.box_half_m).all(axis=1)
+        half = self.config.box_half_m
+        if what == "query":   # a box at any yaw to the query's axes (a LiDAR query is cut in map axes)
+            inside = (p[:, 0] ** 2 + p[:, 1] ** 2) <= 2.0 * half * half
+        else:                 # a sub-map: the axis-aligned box
+            inside = (np.abs(p[:, :2]) <= half).all(axis=1)
+        keep = inside & (p[:, 2] > self.config.min_z_m)
         return np.ascontiguousarray(p[keep, :2], dtype=np.float32)
 
     def _crop(self, corr: np.ndarray) -> np.ndarray:
