@@ -63,7 +63,8 @@ def test_offline_verification_finds_the_real_drive_on_its_lidar_map(kitti_root, 
     cams = map_from_cam(load_sequence(seq_dir))
     poses = cams[:, :3, 3]
     plain = VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=0, top_k=10))
-    with plain, VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=10, top_k=10)) as client:
+    alone = ClientConfig(verify_k=10, top_k=10, sequence_filter=False)   # each window on its own
+    with plain, VOLocClient(real04_map, mode="offline", config=alone) as client:
         verified, descriptor = client.localize_all(seq_dir), plain.localize_all(seq_dir)
     assert len(descriptor) == len(verified) >= 2
     for a, b in zip(descriptor, verified):
@@ -92,6 +93,7 @@ def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):
             streamed.append(last)
         batch = client.localize_all([seq.image(i) for i in range(len(seq))], camera=seq.calib.K)
         assert [r.segment_id for r in streamed] == [r.segment_id for r in batch]
+        assert all(r.verified and r.sequence_filtered for r in streamed)   # offline: verified, then filtered
         assert client.localize(seq.seq_dir).segment_id == batch[-1].segment_id
 
 

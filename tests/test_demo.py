@@ -187,7 +187,7 @@ def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
     assert {"n_database", "n_queries", "n_skipped", "recall_at_1", "recall_at_5", "recall_at_1pct",
             "lidar_query_recall_at_1", "scan_context_recall_at_1", "fp32_recall_at_1", "query_ms",
             "verified_recall_at_1", "verified_recall_at_5", "verify_k", "verify_ms",
-            "lidar_query_verified_recall_at_1"} <= set(r)
+            "lidar_query_verified_recall_at_1", "sequence_recall_at_1", "sequence_recall_at_5"} <= set(r)
     # complete windows only (the demo's client also answers the last, partial one)
     assert 4 <= r["n_queries"] + r["n_skipped"] <= report.summary["queries"] and r["verify_k"] == 25
     for k in ("recall_at_1", "verified_recall_at_1", "lidar_query_recall_at_1", "scan_context_recall_at_1"):

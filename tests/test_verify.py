@@ -125,7 +125,9 @@ def test_verified_ranking_through_a_map_file(tmp_path):
     truth = np.array([[centres[2][0] + 4.0, -6.0, 4.0]])
     query = crop(world, truth[0, :2], np.deg2rad(200.0))
     query = query[rng.random(len(query)) < 0.3]
-    ranking, aligned, ms, yaws = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], k=5)
+    ranking, alignments, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], k=5)
+    aligned = np.array([a[0].position for a in alignments])
+    yaws = np.array([a[0].yaw_rad for a in alignments])
     assert ranking.shape == (1, 6) and sorted(ranking[0]) == list(range(6)) and ranking[0, 5] == 5
     assert ranking[0, 0] == 2 and ms.shape == (1,)
     assert np.hypot(*(aligned[0, :2] - truth[0, :2])) <= 1.5
@@ -133,3 +135,23 @@ def test_verified_ranking_through_a_map_file(tmp_path):
     plain = recall_at_k(np.array([s.center for s in segments]), desc, truth, q_desc[None], radius_m=10.0)
     ours = recall_at_k(np.array([s.center for s in segments]), None, truth, None, ranking=ranking, radius_m=10.0)
     assert plain["recall_at_1"] == 0.0 and ours["recall_at_1"] == 100.0
+
+
+def test_sequence_filter_prefers_hypotheses_that_agree_with_the_last_window():
+    from voloc.verify import SequenceFilter
+
+    f = SequenceFilter(gamma=0.5, position_tol_m=5.0, yaw_tol_deg=15.0)
+    yaw = np.pi / 2   # the query box frame is turned 90 degrees to the map: box +x is map +y
+    first = f.update([(0.0, 0.0), (100.0, 0.0)], [yaw, yaw], [0.5, 0.6], motion=None)
+    np.testing.assert_allclose(first, [0.5, 0.6])                      # nothing to agree with yet
+    # the VO moved the box 20 m along its +x, i.e. map +y: (0, 20) continues hypothesis 0; (100, 0) again is
+    # where hypothesis 1 would have been without moving; (3, 21) at the wrong yaw agrees with nothing
+    values = f.update([(0.0, 20.0), (100.0, 0.0), (3.0, 21.0)], [yaw, yaw, 0.0], [0.4, 0.55, 0.5], motion=(20, 0))
+    np.testing.assert_allclose(values, [0.4 + 0.5 * 0.5, 0.55, 0.5])
+    assert int(np.argmax(values)) == 0
+    f.reset()
+    np.testing.assert_allclose(f.update([(0.0, 40.0)], [yaw], [0.3], motion=(20, 0)), [0.3])
+    with pytest.raises(ValueError, match="gamma"):
+        SequenceFilter(gamma=1.0)
+    with pytest.raises(ValueError, match="tolerances"):
+        SequenceFilter(position_tol_m=0.0)

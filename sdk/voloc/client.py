@@ -72,6 +72,7 @@ class LocalizationResult:
     verified: bool = False                                   # top_k re-ranked by geometric verification
     heading_rad: float | None = None   # verified: the camera's heading in the map at the window's centre frame
     #                                    (its optical axis, counter-clockwise from the map's +x)
+    sequence_filtered: bool = False    # a session re-ordered top_k by agreement with the previous windows
     top_k: list[Match] = field(default_factory=list)
     map_id: str | None = None
     map_version: str | None = None
@@ -91,6 +92,7 @@ class ClientConfig:
     top_k: int = 5
     verify_k: int = DEFAULT_VERIFY_K      # offline: re-rank this many candidates by geometry (0 = descriptor only);
     #                                       in "qpc" mode the server's own setting decides (voloc serve --verify-k)
+    sequence_filter: bool = True          # sessions: verified windows agree with the previous ones (verify.py)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
     vo_preset: str = "kitti"
@@ -262,22 +264,33 @@ class VOLocClient:
 
     def _result(self, answer: dict, qpc, compressed, timings) -> LocalizationResult:
         top = [Match.from_dict(d) for d in answer.get("top_k", [])]
-        best = top[0] if top else None
-        verified = best is not None and best.aligned_position is not None
-        heading = None
-        if verified and best.aligned_yaw is not None and "heading_box_rad" in qpc.stats:
-            heading = float(np.angle(np.exp(1j * (best.aligned_yaw + qpc.stats["heading_box_rad"]))))
         return LocalizationResult(
-            LocalizationStatus.OK, segment_id=best.segment_id if best else None,
-            position=(best.aligned_position if verified else best.position) if best else None,
-            score=best.score if best else None, verified=verified, heading_rad=heading, top_k=top,
+            LocalizationStatus.OK, **_answer(top, qpc), top_k=top,
             map_id=answer.get("map_id", self.map_id), map_version=answer.get("map_version", self.map_version),
             bytes_sent=int(answer.get("bytes_sent", 0)), bytes_received=int(answer.get("bytes_received", 0)),
             timings=timings, frames=tuple(qpc.frames), query_points=len(compressed))
 
 
+def _answer(top: list[Match], qpc) -> dict:
+    """The result's answer fields from its first match: aligned position and heading when verified."""
+    best = top[0] if top else None
+    if best is None:
+        return {"segment_id": None, "position": None, "score": None, "verified": False, "heading_rad": None}
+    verified = best.aligned_position is not None
+    heading = None
+    if verified and best.aligned_yaw is not None and "heading_box_rad" in qpc.stats:
+        heading = float(np.angle(np.exp(1j * (best.aligned_yaw + qpc.stats["heading_box_rad"]))))
+    return {"segment_id": best.segment_id, "position": best.aligned_position if verified else best.position,
+            "score": best.score, "verified": verified, "heading_rad": heading}
+
+
 class LocalizationSession:
-    """Frames one at a time; ``add`` returns a result whenever a window of travel completes, else None."""
+    """Frames one at a time; ``add`` returns a result whenever a window of travel completes, else None.
+
+    Verified windows (offline, or QPC mode) pass through a ``voloc.verify.SequenceFilter``: each window's top-k
+    is re-ordered by how well its hypotheses agree with the previous windows' (same yaw to the map, positions
+    moved by the VO's travel); ``result.sequence_filtered`` says so (``ClientConfig(sequence_filter=False)``:
+    off)."""
 
     def __init__(self, client: VOLocClient, K: np.ndarray):
         from .qpc import QPCStream
@@ -287,6 +300,12 @@ class LocalizationSession:
         vo = VisualOdometry(K, config_from_preset(client.config.vo_preset,
                                                   camera_height_m=client.config.camera_height_m))
         self._stream = QPCStream(vo)
+        self._filter = None
+        if client.config.sequence_filter:
+            from .verify import SequenceFilter
+
+            self._filter = SequenceFilter()
+        self._previous = None   # the last verified QPC
         self._vo_ms = 0.0
         self._frames = 0
         self._shape = None
@@ -316,4 +335,23 @@ class LocalizationSession:
         result = self.client.query(qpc)
         result.timings = {"vo": self._vo_ms - qpc.refine_ms, **result.timings}
         self._vo_ms = 0.0
+        if self._filter is not None:
+            self._filter_sequence(result, qpc)
         return result
+
+    def _filter_sequence(self, result: LocalizationResult, qpc) -> None:
+        top = result.top_k
+        if not top or not all(m.aligned_position is not None and m.aligned_yaw is not None for m in top):
+            self._filter.reset()   # an unverified window breaks the chain
+            self._previous = None
+            return
+        motion, last = None, self._previous
+        if last is not None and np.allclose(last.gravity_from_world, qpc.gravity_from_world):
+            motion = (qpc.gravity_from_world @ (qpc.centre_world - last.centre_world))[:2]
+        values = self._filter.update([m.aligned_position for m in top], [m.aligned_yaw for m in top],
+                                     [m.verify_score for m in top], motion)
+        result.top_k = [top[i] for i in np.argsort(-values, kind="stable")]
+        for name, value in _answer(result.top_k, qpc).items():
+            setattr(result, name, value)
+        result.sequence_filtered = True
+        self._previous = qpc

@@ -194,7 +194,11 @@ def _eval_recall(args) -> int:
         curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
         details["scan_context_database"] = sc["n_database"]
     if verify_k:
-        ranking, aligned, ms, yaws = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
+        ranking, alignments, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
+        aligned = np.array([a[0].position for a in alignments])
+        yaws = np.array([a[0].yaw_rad for a in alignments])
+        sr = recall_at_k(db_pos, None, truth, None, ranking=sequence_ranking(ranking, alignments, qpcs))
+        curves["ours + verification + sequence filter"] = sr["curve"]
         vr = recall_at_k(db_pos, None, truth, None, ranking=ranking)
         curves[f"ours + verification of the top {verify_k}"] = vr["curve"]
         hit = np.array(vr["hit_at_1"])
@@ -205,13 +209,17 @@ def _eval_recall(args) -> int:
         heading_err = np.rad2deg(np.abs(np.angle(np.exp(1j * (heading - np.arctan2(axis[:, 1], axis[:, 0]))))))
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
-                    "verify_ms": float(np.median(ms))})
+                    "verify_ms": float(np.median(ms)),
+                    "sequence_recall_at_1": sr["recall_at_1"], "sequence_recall_at_5": sr["recall_at_5"]})
         if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
             lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_k)
             lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
         details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
+                        "sequence_recall_at_1_ci95": sr["recall_at_1_ci95"],
+                        "sequence_note": "the drive's windows in order, each verified answer re-ordered by "
+                        "voloc.verify.SequenceFilter over its 5 best hypotheses (past windows only)",
                         "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
                         "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
                         "verified_centre_error_m_median": float(np.median(centre_err[hit])) if hit.any() else None,
@@ -230,7 +238,8 @@ def _eval_recall(args) -> int:
         return "-" if v is None else f"{v:.2f}"
 
     verified = (f"  verified (top {out['verify_k']}) R@1 {out['verified_recall_at_1']:.2f} R@5 "
-                f"{out['verified_recall_at_5']:.2f} in {out['verify_ms']:.0f} ms" if "verify_k" in out else "")
+                f"{out['verified_recall_at_5']:.2f} in {out['verify_ms']:.0f} ms, with the sequence filter R@1 "
+                f"{out['sequence_recall_at_1']:.2f}" if "verify_k" in out else "")
     lo, hi = main["recall_at_1_ci95"]
     print(f"{main['n_queries']} queries ({main['n_skipped']} skipped) against {main['n_database']} sub-maps: "
           f"R@1 {out['recall_at_1']:.2f} (95% {lo:.1f}-{hi:.1f}, chance {main['chance_recall_at_1']:.1f})  "
@@ -241,9 +250,8 @@ def _eval_recall(args) -> int:
 
 
 def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
-    """The descriptor ranking (Q, <= max_k) with its first ``k`` entries re-ordered by ``voloc.verify``, the
-    aligned map position of each query's new first entry (Q, 3), the verification time per query (ms) and the
-    aligned yaw of the query box frame in the map (Q,) radians."""
+    """The descriptor ranking (Q, <= max_k) with its first ``k`` entries re-ordered by ``voloc.verify``, their
+    alignments (per query, the ``k`` ``Alignment`` in the new order) and the verification time per query (ms)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
     from .verify import BevVerifier, VerifyConfig
@@ -252,16 +260,34 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
-        ranking, aligned, ms, yaws = [], [], [], []
+        ranking, alignments, ms = [], [], []
         for q, d in zip(queries, descriptors):
             hits = index.search(d, depth)
             t = time.perf_counter()
             ranked = verifier.rerank(q, hits[:k], m.segment_points)
             ms.append(1e3 * (time.perf_counter() - t))
             ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
-            aligned.append(ranked[0][1].position)
-            yaws.append(ranked[0][1].yaw_rad)
-    return np.array(ranking), np.array(aligned), np.array(ms), np.array(yaws)
+            alignments.append([a for _, a in ranked])
+    return np.array(ranking), alignments, np.array(ms)
+
+
+def sequence_ranking(ranking, alignments, qpcs, keep: int = 5) -> np.ndarray:
+    """The verified ranking of a drive's windows, in drive order, re-ordered by ``voloc.verify.SequenceFilter``
+    over each window's first ``keep`` hypotheses (what a streaming client receives), as the client's session
+    does."""
+    from .verify import SequenceFilter
+
+    filt, out, previous = SequenceFilter(), [], None
+    for row, aligned, q in zip(ranking, alignments, qpcs):
+        head = aligned[:keep]
+        motion = None
+        if previous is not None and np.allclose(previous.gravity_from_world, q.gravity_from_world):
+            motion = (q.gravity_from_world @ (q.centre_world - previous.centre_world))[:2]
+        values = filt.update([a.position for a in head], [a.yaw_rad for a in head], [a.score for a in head], motion)
+        order = np.argsort(-values, kind="stable")
+        out.append(list(np.asarray(row)[:len(head)][order]) + list(row[len(head):]))
+        previous = q
+    return np.array(out)
 
 
 def _uncompressed_submaps(folder, lidar_dir):

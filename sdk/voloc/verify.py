@@ -179,3 +179,47 @@ def _fft_size(n: int) -> int:
         if m == 1 and n % 2 == 0:
             return n
         n += 1
+
+
+class SequenceFilter:
+    """Consecutive query windows of one drive, verified, agree with each other: the same VO frame gives them the
+    same yaw to the map, and their box centres move by what the VO travelled. ``update`` adds to each verified
+    hypothesis of the current window ``gamma`` times the best value of a previous hypothesis it agrees with
+    (yaw within ``yaw_tol_deg``, position within ``position_tol_m`` of where the VO motion puts it), and returns
+    the values; the best is the filtered answer. Causal: it uses past windows only, so a streaming client can
+    apply it as windows complete.
+
+    Chosen on the validation twins 03, 05 and 08 (session 8; all windows in drive order, the 5 hypotheses a
+    client receives): R@1 88.9 / 55.5 / 22.4 -> 92.6 / 61.8 / 29.8; it helps most where single windows are
+    ambiguous (a grid of streets fits many places, a sequence of them fewer)."""
+
+    def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0):
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"SequenceFilter gamma must be in [0, 1), got {gamma!r}")
+        if position_tol_m <= 0 or yaw_tol_deg <= 0:
+            raise ValueError(f"SequenceFilter tolerances must be > 0, got {position_tol_m!r} m, {yaw_tol_deg!r} deg")
+        self.gamma, self.position_tol_m, self.yaw_tol = gamma, position_tol_m, np.deg2rad(yaw_tol_deg)
+        self._previous = None   # (positions (H, 2), yaws (H,), values (H,))
+
+    def reset(self) -> None:
+        """Forget the past (a new drive, or the VO restarted in a new frame)."""
+        self._previous = None
+
+    def update(self, positions, yaws, scores, motion=None) -> np.ndarray:
+        """``positions`` (H, 2+) aligned positions, ``yaws`` (H,) aligned yaws, ``scores`` (H,) verification
+        scores of the current window's hypotheses; ``motion`` (2,) the VO displacement of the box centre since the
+        previous window, in the box frame (None: no previous window to agree with). Returns (H,) values."""
+        p = np.asarray(positions, dtype=np.float64).reshape(len(scores), -1)[:, :2]
+        y = np.asarray(yaws, dtype=np.float64).reshape(-1)
+        values = np.asarray(scores, dtype=np.float64).reshape(-1).copy()
+        if self._previous is not None and motion is not None and len(values):
+            p0, y0, v0 = self._previous
+            c, s = np.cos(y0), np.sin(y0)
+            m = np.asarray(motion, dtype=np.float64)[:2]
+            expected = p0 + np.stack([c * m[0] - s * m[1], s * m[0] + c * m[1]], axis=1)   # (H0, 2)
+            near = np.linalg.norm(p[:, None, :] - expected[None], axis=2) < self.position_tol_m
+            same_yaw = np.abs(np.angle(np.exp(1j * (y[:, None] - y0[None])))) < self.yaw_tol
+            support = np.where(near & same_yaw, v0[None], 0.0).max(axis=1)
+            values += self.gamma * support
+        self._previous = (p, y, values)
+        return values
