@@ -94,6 +94,8 @@ def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):
         batch = client.localize_all([seq.image(i) for i in range(len(seq))], camera=seq.calib.K)
         assert [r.segment_id for r in streamed] == [r.segment_id for r in batch]
         assert all(r.verified and r.sequence_filtered for r in streamed)   # offline: verified, then filtered
+        # the windows chain: each after the first found its answer where the VO's travel put the last one
+        assert streamed[0].sequence_support == 0.0 and all(r.sequence_support > 0 for r in streamed[1:])
         assert client.localize(seq.seq_dir).segment_id == batch[-1].segment_id
 
 

@@ -197,5 +197,5 @@ def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
     assert r["details"]["verified_position_error_m_median"] is None or \
         r["details"]["verified_position_error_m_median"] < r["details"]["verified_centre_error_m_median"] + 1.0
     heading = r["details"]["verified_heading_error_deg_median"]   # 0.3 degrees on the twins of 07 / 10
-    assert heading is None or heading < 5.0
+    assert heading is not None and heading < 5.0
     assert (tmp_path / "recall.png").stat().st_size > 10_000

@@ -564,3 +564,23 @@ def test_bench_qpc_command(tmp_path):
     assert s["refine_ms"] > 0 and s["one_thread"]["refine_ms"] > 0
     assert s["threads"] == 1  # 3000 points: one block, the search stays on the calling thread
     assert (tmp_path / "bench.png").stat().st_size > 1000
+
+
+def test_motion_between_windows_needs_one_continuous_vo_frame():
+    from voloc.qpc import QPC, motion_between
+
+    def window(centre, up=(0.0, 0.0, 1.0), segments=1):
+        z = np.asarray(up, float) / np.linalg.norm(up)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        g = np.stack([x, np.cross(z, x), z])   # gravity_from_world: rows are the box axes in the world
+        return QPC(np.zeros((1, 3)), np.asarray(centre, float), g, (0, 1), np.array([0]), 1, 0.0,
+                   {"vo_segments": segments})
+
+    a = window((0.0, 0.0, 0.0))
+    np.testing.assert_allclose(motion_between(a, window((3.0, 20.0, 0.5))), [3.0, 20.0])
+    np.testing.assert_allclose(motion_between(a, window((0.0, 20.0, 0.0), up=(0.0, 0.02, 1.0))), [0.0, 20.0],
+                               atol=0.05)                                  # 1.1 degrees of tilt: still one frame
+    assert motion_between(a, window((0.0, 20.0, 0.0), up=(0.0, 0.1, 1.0))) is None       # 5.7 degrees
+    assert motion_between(a, window((0.0, 20.0, 0.0), segments=2)) is None               # the VO restarted
+    assert motion_between(a, window((0.0, 500.0, 0.0))) is None                          # a jump, not travel

@@ -73,6 +73,7 @@ class LocalizationResult:
     heading_rad: float | None = None   # verified: the camera's heading in the map at the window's centre frame
     #                                    (its optical axis, counter-clockwise from the map's +x)
     sequence_filtered: bool = False    # a session re-ordered top_k by agreement with the previous windows
+    sequence_support: float = 0.0      # what the previous windows added to the answer's value (0: none agreed)
     top_k: list[Match] = field(default_factory=list)
     map_id: str | None = None
     map_version: str | None = None
@@ -340,18 +341,22 @@ class LocalizationSession:
         return result
 
     def _filter_sequence(self, result: LocalizationResult, qpc) -> None:
+        from .qpc import motion_between
+
         top = result.top_k
-        if not top or not all(m.aligned_position is not None and m.aligned_yaw is not None for m in top):
+        n = next((i for i, m in enumerate(top) if m.aligned_position is None or m.aligned_yaw is None), len(top))
+        if n == 0:
             self._filter.reset()   # an unverified window breaks the chain
             self._previous = None
             return
-        motion, last = None, self._previous
-        if last is not None and np.allclose(last.gravity_from_world, qpc.gravity_from_world):
-            motion = (qpc.gravity_from_world @ (qpc.centre_world - last.centre_world))[:2]
-        values = self._filter.update([m.aligned_position for m in top], [m.aligned_yaw for m in top],
-                                     [m.verify_score for m in top], motion)
-        result.top_k = [top[i] for i in np.argsort(-values, kind="stable")]
+        motion = None if self._previous is None else motion_between(self._previous, qpc)
+        head = top[:n]            # the verified prefix (verify_k may be smaller than top_k)
+        values = self._filter.update([m.aligned_position for m in head], [m.aligned_yaw for m in head],
+                                     [m.verify_score for m in head], motion)
+        order = np.argsort(-values, kind="stable")
+        result.top_k = [head[i] for i in order] + top[n:]
         for name, value in _answer(result.top_k, qpc).items():
             setattr(result, name, value)
         result.sequence_filtered = True
+        result.sequence_support = float(values[order[0]] - (head[order[0]].verify_score or 0.0))
         self._previous = qpc

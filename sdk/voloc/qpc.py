@@ -617,9 +617,26 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
         out, stats = local, {"refine_ms": 0.0, "refined": False}
     forward = R @ result.world_from_cam[centre_frame, :3, 2]   # the camera's optical axis in the box frame
     stats.update(start_m=start_m, centre_frame=centre_frame,
-                 heading_box_rad=float(np.arctan2(forward[1], forward[0])))
+                 heading_box_rad=float(np.arctan2(forward[1], forward[0])),
+                 vo_segments=int(result.info.get("segments", 1)))
     return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
                stats["refine_ms"], stats)
+
+
+def motion_between(previous: QPC, current: QPC, max_tilt_deg: float = 3.0) -> np.ndarray | None:
+    """The VO's displacement (2,) of the box centre from ``previous`` to ``current``, in ``current``'s box frame,
+    when both come from one continuous VO frame: the same VO segment count, gravity estimates within
+    ``max_tilt_deg`` (a streaming VO refines its up vector as it goes) and a step no longer than two windows.
+    None otherwise (nothing to chain)."""
+    if previous.stats.get("vo_segments") != current.stats.get("vo_segments"):
+        return None
+    up0, up1 = previous.gravity_from_world[2], current.gravity_from_world[2]
+    if np.degrees(np.arccos(np.clip(float(up0 @ up1), -1.0, 1.0))) > max_tilt_deg:
+        return None
+    step = current.gravity_from_world @ (current.centre_world - previous.centre_world)
+    if not np.all(np.isfinite(step)) or np.linalg.norm(step[:2]) > 2.0 * QPCConfig().window_m:
+        return None
+    return step[:2]
 
 
 def chunk(result: VOResult, config: QPCConfig | None = None) -> list[QPC]:

@@ -275,14 +275,13 @@ def sequence_ranking(ranking, alignments, qpcs, keep: int = 5) -> np.ndarray:
     """The verified ranking of a drive's windows, in drive order, re-ordered by ``voloc.verify.SequenceFilter``
     over each window's first ``keep`` hypotheses (what a streaming client receives), as the client's session
     does."""
+    from .qpc import motion_between
     from .verify import SequenceFilter
 
     filt, out, previous = SequenceFilter(), [], None
     for row, aligned, q in zip(ranking, alignments, qpcs):
         head = aligned[:keep]
-        motion = None
-        if previous is not None and np.allclose(previous.gravity_from_world, q.gravity_from_world):
-            motion = (q.gravity_from_world @ (q.centre_world - previous.centre_world))[:2]
+        motion = None if previous is None else motion_between(previous, q)
         values = filt.update([a.position for a in head], [a.yaw_rad for a in head], [a.score for a in head], motion)
         order = np.argsort(-values, kind="stable")
         out.append(list(np.asarray(row)[:len(head)][order]) + list(row[len(head):]))

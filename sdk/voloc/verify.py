@@ -22,7 +22,8 @@ Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is de
    there); subtracting the mean removes that.
    Query structure outside the candidate's box does not match, so candidates whose box holds the whole query
    (the nearer ones) are preferred. The best yaw and shift place the query box centre in the map frame
-   (``Alignment.position``), to about one cell when the candidate is right.
+   (``Alignment.position``), to about one cell when the candidate is right; the yaw is refined between the
+   steps by the parabola through the best step's score and its neighbours'.
 
 Chosen on validation twins (03, 05, 08; never the test twins 07 and 10) in session 8, R@1 after re-ranking the
 top 25, summed over the three (at min_z -4 m): the best overlap alone 122, peak-to-sidelobe ratio 127, peak
@@ -129,8 +130,13 @@ class BevVerifier:
         i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
         shift = ((i - r) * self.config.cell_m, (j - r) * self.config.cell_m)
         score = float(excess[y]) / query.cells if query.cells else 0.0
+        # the yaw between the grid's steps: the vertex of the parabola through the best step and its neighbours
+        e0, e1, e2 = excess[y - 1], excess[y], excess[(y + 1) % len(excess)]
+        curve = e0 - 2.0 * e1 + e2
+        offset = float(np.clip(0.5 * (e0 - e2) / curve, -0.5, 0.5)) if curve < 0 else 0.0
+        yaw = float(np.angle(np.exp(1j * (query.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))))
         c = np.asarray(centre, dtype=np.float64)
-        return Alignment(round(min(max(score, 0.0), 1.0), 6), float(query.yaws[y]), shift,
+        return Alignment(round(min(max(score, 0.0), 1.0), 6), yaw, shift,
                          (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2])))
 
     def rerank(self, points, candidates, candidate_points) -> list[tuple[object, Alignment]]:
