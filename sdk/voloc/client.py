@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CalibrationError, FrameError
-from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K
+from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers, wrap_angle
 
 log = logging.getLogger("voloc.client")
 
@@ -246,10 +246,7 @@ class VOLocClient:
         timings["search"] = 1e3 * (t3 - t2)
         top = [h.to_dict() for h in hits]
         if k:
-            ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points)
-            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad)
-                   for c, a in ranked]
-            top += [h.to_dict() for h in hits[k:]]
+            top = verified_answers(self.verifier.rerank(compressed, hits[:k], self._map.segment_points), hits[k:])
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
         answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:self.config.top_k]}
         return self._result(answer, qpc, compressed, timings)
@@ -280,7 +277,7 @@ def _answer(top: list[Match], qpc) -> dict:
     verified = best.aligned_position is not None
     heading = None
     if verified and best.aligned_yaw is not None and "heading_box_rad" in qpc.stats:
-        heading = float(np.angle(np.exp(1j * (best.aligned_yaw + qpc.stats["heading_box_rad"]))))
+        heading = float(wrap_angle(best.aligned_yaw + qpc.stats["heading_box_rad"]))
     return {"segment_id": best.segment_id, "position": best.aligned_position if verified else best.position,
             "score": best.score, "verified": verified, "heading_rad": heading}
 

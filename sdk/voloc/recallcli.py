@@ -132,7 +132,7 @@ def _eval_recall(args) -> int:
     from .errors import MapFormatError
     from .mapfile import MapFile
     from .recall import plot_recall_curves, recall_at_k
-    from .verify import VerifyConfig
+    from .verify import VerifyConfig, wrap_angle
 
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
     if verify_k < 0:
@@ -204,9 +204,9 @@ def _eval_recall(args) -> int:
         hit = np.array(vr["hit_at_1"])
         err = np.linalg.norm(aligned[:, :2] - truth[:, :2], axis=1)
         centre_err = np.linalg.norm(db_pos[ranking[:, 0], :2] - truth[:, :2], axis=1)
-        axis = np.array([map_from_cam(seq)[q.centre_frame, :3, 2] for q in qpcs])   # the true optical axes
+        axis = map_from_cam(seq)[[q.centre_frame for q in qpcs], :3, 2]   # the true optical axes
         heading = yaws + np.array([q.stats["heading_box_rad"] for q in qpcs])
-        heading_err = np.rad2deg(np.abs(np.angle(np.exp(1j * (heading - np.arctan2(axis[:, 1], axis[:, 0]))))))
+        heading_err = np.rad2deg(np.abs(wrap_angle(heading - np.arctan2(axis[:, 1], axis[:, 0]))))
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
                     "verify_ms": float(np.median(ms)),
@@ -271,13 +271,15 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     return np.array(ranking), alignments, np.array(ms)
 
 
-def sequence_ranking(ranking, alignments, qpcs, keep: int = 5) -> np.ndarray:
+def sequence_ranking(ranking, alignments, qpcs, keep: int | None = None) -> np.ndarray:
     """The verified ranking of a drive's windows, in drive order, re-ordered by ``voloc.verify.SequenceFilter``
-    over each window's first ``keep`` hypotheses (what a streaming client receives), as the client's session
-    does."""
+    over each window's first ``keep`` hypotheses (default: what a streaming client receives,
+    ``ClientConfig.top_k``), as the client's session does."""
+    from .client import ClientConfig
     from .qpc import motion_between
     from .verify import SequenceFilter
 
+    keep = ClientConfig().top_k if keep is None else keep
     filt, out, previous = SequenceFilter(), [], None
     for row, aligned, q in zip(ranking, alignments, qpcs):
         head = aligned[:keep]

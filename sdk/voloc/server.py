@@ -57,7 +57,7 @@ from .errors import MapFormatError, VolocError, WireFormatError, require
 from .index import DescriptorIndex
 from . import wire
 from .mapfile import MapFile
-from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K
+from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers
 
 log = logging.getLogger("voloc.server")
 
@@ -360,7 +360,7 @@ class _Localizer:
         except (VolocError, ValueError) as exc:
             raise _HTTPError(422, "invalid_request", f"the aggregator rejected the query cloud: {exc}") from None
         descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
-        points = np.column_stack([req.xyz, req.features]) if self.verifier is not None else None
+        points = req.xyz if self.verifier is not None else None   # verification needs the geometry only
         return await self.search(served, descriptor, req.top_k, req.prior, "qpc", points)
 
     async def search(self, served: ServedMap, descriptor: np.ndarray, top_k: int, prior, dtype: str,
@@ -394,9 +394,7 @@ class _Localizer:
                 raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
             except ValueError as exc:
                 raise _HTTPError(422, "invalid_request", f"the query cloud cannot be verified: {exc}") from None
-            top = [dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad)
-                   for c, a in ranked]
-            top += [h.to_dict() for h in hits[k:]]
+            top = verified_answers(ranked, hits[k:])
         return json.dumps({"map_id": served.map_id, "map_version": served.version,
                            "top_k": top[:top_k], "searched": searched, "dtype": dtype},
                           separators=(",", ":")).encode()

@@ -83,11 +83,11 @@ class Alignment:
 
 
 class QueryGrids:
-    """A query cloud made ready for alignment (once per query): the conjugate FFTs of its grid at every yaw and
-    its count of occupied cells."""
+    """A query cloud made ready for alignment (once per query): the conjugate FFTs of its grid at every yaw of
+    its verifier and its count of occupied cells."""
 
-    def __init__(self, spectra: np.ndarray, cells: int, yaws: np.ndarray):
-        self.spectra, self.cells, self.yaws = spectra, cells, yaws
+    def __init__(self, spectra: np.ndarray, cells: int):
+        self.spectra, self.cells = spectra, cells
 
 
 class BevVerifier:
@@ -108,15 +108,13 @@ class BevVerifier:
             c, s = np.cos(a), np.sin(a)
             spectra.append(np.fft.rfft2(self._grid(xy @ np.array([[c, s], [-s, c]], np.float32))))
         cells = len(np.unique(np.floor(xy / self.config.cell_m).astype(np.int64), axis=0)) if len(xy) else 0
-        return QueryGrids(np.conj(np.array(spectra)), cells, self.yaws)
+        return QueryGrids(np.conj(np.array(spectra)), cells)
 
     def candidate(self, points) -> np.ndarray:
         """The FFT of a candidate's dilated grid (cache it per segment when one map serves many queries)."""
         g = self._grid(self._structure(points, "candidate"))
-        for _ in range(self.config.dilate_cells):
-            g = np.maximum.reduce([g, np.roll(g, 1, 0), np.roll(g, -1, 0), np.roll(g, 1, 1), np.roll(g, -1, 1),
-                                   np.roll(np.roll(g, 1, 0), 1, 1), np.roll(np.roll(g, 1, 0), -1, 1),
-                                   np.roll(np.roll(g, -1, 0), 1, 1), np.roll(np.roll(g, -1, 0), -1, 1)])
+        for _ in range(self.config.dilate_cells):   # grow by one cell: the max over the 3 x 3 neighbourhood
+            g = np.maximum.reduce([np.roll(g, (i, j), axis=(0, 1)) for i in (-1, 0, 1) for j in (-1, 0, 1)])
         return np.fft.rfft2(g)
 
     def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0)) -> Alignment:
@@ -134,7 +132,7 @@ class BevVerifier:
         e0, e1, e2 = excess[y - 1], excess[y], excess[(y + 1) % len(excess)]
         curve = e0 - 2.0 * e1 + e2
         offset = float(np.clip(0.5 * (e0 - e2) / curve, -0.5, 0.5)) if curve < 0 else 0.0
-        yaw = float(np.angle(np.exp(1j * (query.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))))
+        yaw = float(wrap_angle(self.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))
         c = np.asarray(centre, dtype=np.float64)
         return Alignment(round(min(max(score, 0.0), 1.0), 6), yaw, shift,
                          (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2])))
@@ -173,6 +171,19 @@ class BevVerifier:
         ok = ((ij >= 0) & (ij < self.n)).all(axis=1)
         g[ij[ok, 0], ij[ok, 1]] = 1.0
         return g
+
+
+def verified_answers(ranked, rest=()) -> list[dict]:
+    """The answer entries of a re-ranked shortlist (``rerank``'s output), in its order, each
+    ``Candidate.to_dict()`` plus ``verify_score``, ``aligned_position`` and ``aligned_yaw``; then the unverified
+    ``rest`` of the shortlist as they were (the offline client and the QPC endpoint answer alike)."""
+    return ([dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad)
+             for c, a in ranked] + [h.to_dict() for h in rest])
+
+
+def wrap_angle(a):
+    """Angles (radians) wrapped into (-pi, pi]."""
+    return np.angle(np.exp(1j * np.asarray(a, dtype=np.float64)))
 
 
 def _fft_size(n: int) -> int:
@@ -224,7 +235,7 @@ class SequenceFilter:
             m = np.asarray(motion, dtype=np.float64)[:2]
             expected = p0 + np.stack([c * m[0] - s * m[1], s * m[0] + c * m[1]], axis=1)   # (H0, 2)
             near = np.linalg.norm(p[:, None, :] - expected[None], axis=2) < self.position_tol_m
-            same_yaw = np.abs(np.angle(np.exp(1j * (y[:, None] - y0[None])))) < self.yaw_tol
+            same_yaw = np.abs(wrap_angle(y[:, None] - y0[None])) < self.yaw_tol
             support = np.where(near & same_yaw, v0[None], 0.0).max(axis=1)
             values += self.gamma * support
         self._previous = (p, y, values)

@@ -23,7 +23,7 @@ import numpy as np
 
 from voloc.aggregate import PlaceEncoder
 from voloc.mapfile import MapFile
-from voloc.recall import TRUE_POSITIVE_RADIUS_M
+from voloc.recall import recall_at_k
 from voloc.recallcli import query_windows
 from voloc.verify import BevVerifier, VerifyConfig
 
@@ -48,20 +48,21 @@ def evaluate(case, variants, ks, every: int, aggregator=None) -> list[dict]:
     with MapFile.open(map_path) as m:
         centres = m.centers
         sim = np.array(descriptors) @ m.descriptors.T
-        # a true place as voloc.recall counts one: box centres within 25 m (3-D)
-        true = np.linalg.norm(truth[:, None, :] - centres[None, :, :], axis=2) <= TRUE_POSITIVE_RADIUS_M
         ar = np.arange(len(truth))
+
+        def r1(pick):   # Recall@1 of one answer per query, as voloc.recall (and eval-recall) counts it
+            return recall_at_k(centres, None, truth, None, max_k=1, ranking=np.asarray(pick)[:, None])["recall_at_1"]
+
         for variant in variants:
             t0 = time.perf_counter()
             s = score_matrix(BevVerifier(VerifyConfig(**variant)), m, clouds)
             row = {"case": str(seq_dir), "variant": variant, "queries": len(truth),
-                   "descriptor_r1": 100 * float(true[ar, sim.argmax(1)].mean()),
-                   "verify_all_r1": 100 * float(true[ar, s.argmax(1)].mean()),
+                   "descriptor_r1": r1(sim.argmax(1)), "verify_all_r1": r1(s.argmax(1)),
                    "ms_per_pair": 1e3 * (time.perf_counter() - t0) / s.size}
             for k in ks:
                 top = np.argsort(-sim, axis=1)[:, :k]
                 pick = top[ar, s[ar[:, None], top].argmax(1)]
-                row[f"rerank{k}_r1"] = 100 * float(true[ar, pick].mean())
+                row[f"rerank{k}_r1"] = r1(pick)
             rows.append(row)
             print(json.dumps(row), flush=True)
     return rows
