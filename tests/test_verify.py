@@ -171,3 +171,70 @@ def test_yaw_is_refined_between_the_grid_steps():
         refined.append(abs((np.rad2deg(a.yaw_rad) - turn + 180) % 360 - 180))
         nearest_step.append(abs((round(turn / 5) * 5 - turn + 180) % 360 - 180))
     assert np.median(refined) < 1.0 and np.median(refined) < np.median(nearest_step)
+
+
+def test_peaks_are_distinct_fits_and_include_a_repeated_block():
+    """A town block copied 30 m away: one candidate holds both copies, the best fit is one of them and the other
+    is among the alignment's peaks (a grid of streets repeats itself like this)."""
+    rng = np.random.default_rng(7)
+    block = crop(town(seed=5), (0.0, 0.0))
+    block = block[(np.abs(block[:, 0]) <= 9) & (np.abs(block[:, 1]) <= 18)]
+    twin = block.copy()
+    twin[:, 0] += 30.0
+    candidate = np.concatenate([block, twin])
+    candidate[:, 0] -= 15.0                                   # the copies at x = -15 and +15 of the box centre
+    query = block[rng.random(len(block)) < 0.5]               # one copy seen, box centred on it
+    v = BevVerifier(VerifyConfig(peaks=4))
+    a = v.align(v.query(query), v.candidate(candidate), centre=(100.0, 0.0, 4.0))
+    assert 1 < len(a.peaks) <= 4
+    assert a.peaks[0] == (a.score, a.position[0], a.position[1], a.yaw_rad)
+    xy = np.array([pk[1:3] for pk in a.peaks])
+    for x in (85.0, 115.0):   # both copies are fits, unturned
+        fits = [pk for pk in a.peaks if np.hypot(pk[1] - x, pk[2]) <= 1.5 and abs(np.rad2deg(wrap(pk[3]))) <= 5.0]
+        assert fits and fits[0][0] > 0.5
+    for i in range(len(a.peaks)):   # no two peaks are one (closer than 4 m and 15 degrees)
+        for j in range(i):
+            assert (np.hypot(*(xy[i] - xy[j])) >= 4.0
+                    or abs(np.rad2deg(wrap(a.peaks[i][3] - a.peaks[j][3]))) >= 15.0)
+    scores = [pk[0] for pk in a.peaks]
+    assert scores == sorted(scores, reverse=True)
+    with pytest.raises(ValueError, match="peaks"):
+        VerifyConfig(peaks=0)
+
+
+def wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_sequence_filter_remembers_past_a_window_that_missed():
+    """Window 2's right fit is missing (a wrong one wins there); window 3's right fit still gets support from window
+    1, two windows back, with the VO's travel summed over both steps."""
+    from voloc.verify import SequenceFilter
+
+    f = SequenceFilter(gamma=0.5, position_tol_m=5.0, memory=3, decay=0.8, tol_growth=0.3)
+    f.update([(0.0, 0.0)], [0.0], [0.6])                                   # right: the box at the map origin
+    f.update([(500.0, 0.0)], [1.0], [0.7], motion=(20.0, 0.0))             # only a wrong fit
+    values = f.update([(40.0, 1.0), (300.0, 0.0)], [0.0, 0.0], [0.5, 0.6], motion=(20.0, 0.0))
+    np.testing.assert_allclose(values, [0.5 + 0.5 * 0.8 * 0.6, 0.6])       # one window older: decay once
+    g = SequenceFilter(memory=1)                                           # the previous window only: no help
+    g.update([(0.0, 0.0)], [0.0], [0.6])
+    g.update([(500.0, 0.0)], [1.0], [0.7], motion=(20.0, 0.0))
+    np.testing.assert_allclose(g.update([(40.0, 1.0)], [0.0], [0.5], motion=(20.0, 0.0)), [0.5])
+    with pytest.raises(ValueError, match="memory"):
+        SequenceFilter(memory=0)
+
+
+def test_sequence_filter_rank_picks_a_candidates_second_peak():
+    """``rank`` weighs every peak: a candidate whose second fit continues the last window's wins with that fit."""
+    from types import SimpleNamespace
+
+    from voloc.verify import SequenceFilter
+
+    f = SequenceFilter(gamma=0.7)
+    f.rank([SimpleNamespace(peaks=((0.6, 0.0, 0.0, 0.0),))])
+    a = SimpleNamespace(peaks=((0.70, 300.0, 0.0, 0.0),))                     # the best single fit, elsewhere
+    b = SimpleNamespace(peaks=((0.65, 200.0, 0.0, 0.0), (0.5, 20.0, 0.5, 0.0)))   # its 2nd fit continues
+    order, values, winner = f.rank([a, b], motion=(20.0, 0.0))
+    assert list(order) == [1, 0]
+    np.testing.assert_allclose(values, [0.70, 0.5 + 0.7 * 0.6])
+    assert winner[1] == (0.5, 20.0, 0.5, 0.0) and winner[0] == (0.70, 300.0, 0.0, 0.0)

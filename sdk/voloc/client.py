@@ -52,6 +52,7 @@ class Match:
     verify_score: float | None = None      # geometric verification (voloc.verify), where it ran: 0..1
     aligned_position: tuple[float, float, float] | None = None   # the query box centre so aligned, map frame
     aligned_yaw: float | None = None       # the query box frame's yaw in the map frame (radians), so aligned
+    aligned_peaks: tuple = ()              # verified: its distinct fits (score, x, y, yaw), best first (verify.py)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Match":
@@ -59,7 +60,8 @@ class Match:
         return cls(int(d["segment_id"]), tuple(float(v) for v in d["position"]), float(d["score"]),
                    None if d.get("verify_score") is None else float(d["verify_score"]),
                    None if aligned is None else tuple(float(v) for v in aligned),
-                   None if yaw is None else float(yaw))
+                   None if yaw is None else float(yaw),
+                   tuple(tuple(float(v) for v in pk) for pk in d.get("aligned_peaks") or ()))
 
 
 @dataclass
@@ -75,6 +77,8 @@ class LocalizationResult:
     sequence_filtered: bool = False    # a session re-ordered top_k by agreement with the previous windows
     sequence_support: float = 0.0      # what the previous windows added to the answer's value (0: none agreed)
     top_k: list[Match] = field(default_factory=list)
+    hypotheses: list[Match] = field(default_factory=list, repr=False)   # every verified candidate, with its
+    #                                   peaks, in verified order (what a session's sequence filter weighs; >= top_k)
     map_id: str | None = None
     map_version: str | None = None
     bytes_sent: int = 0
@@ -227,7 +231,9 @@ class VOLocClient:
         t1 = time.perf_counter()
         timings = {"refine": float(qpc.refine_ms), "gpc": 1e3 * (t1 - t0)}
         if self.mode == "qpc":
-            answer = self._transport.localize_qpc(self.map_id, compressed, self.config.top_k)
+            # the server verifies its own verify_k; ask for as many so that a session's filter sees them all
+            depth = max(self.config.top_k, self.config.verify_k)
+            answer = self._transport.localize_qpc(self.map_id, compressed, depth)
             timings["request"] = 1e3 * (time.perf_counter() - t1)
             return self._result(answer, qpc, compressed, timings)
         descriptor = self.encoder.aggregator.describe(compressed[:, :3], compressed[:, 3:])
@@ -248,7 +254,7 @@ class VOLocClient:
         if k:
             top = verified_answers(self.verifier.rerank(compressed, hits[:k], self._map.segment_points), hits[k:])
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
-        answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:self.config.top_k]}
+        answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:max(self.config.top_k, k)]}
         return self._result(answer, qpc, compressed, timings)
 
     @property
@@ -261,9 +267,11 @@ class VOLocClient:
         return self._verifier
 
     def _result(self, answer: dict, qpc, compressed, timings) -> LocalizationResult:
-        top = [Match.from_dict(d) for d in answer.get("top_k", [])]
+        every = [Match.from_dict(d) for d in answer.get("top_k", [])]
+        top = every[:self.config.top_k]
         return LocalizationResult(
             LocalizationStatus.OK, **_answer(top, qpc), top_k=top,
+            hypotheses=[m for m in every if m.aligned_position is not None],
             map_id=answer.get("map_id", self.map_id), map_version=answer.get("map_version", self.map_version),
             bytes_sent=int(answer.get("bytes_sent", 0)), bytes_received=int(answer.get("bytes_received", 0)),
             timings=timings, frames=tuple(qpc.frames), query_points=len(compressed))
@@ -338,22 +346,31 @@ class LocalizationSession:
         return result
 
     def _filter_sequence(self, result: LocalizationResult, qpc) -> None:
+        from dataclasses import replace
+
         from .qpc import motion_between
 
-        top = result.top_k
-        n = next((i for i, m in enumerate(top) if m.aligned_position is None or m.aligned_yaw is None), len(top))
-        if n == 0:
+        verified = [m for m in result.hypotheses if m.aligned_peaks]
+        if not verified:
             self._filter.reset()   # an unverified window breaks the chain
             self._previous = None
             return
         motion = None if self._previous is None else motion_between(self._previous, qpc)
-        head = top[:n]            # the verified prefix (verify_k may be smaller than top_k)
-        values = self._filter.update([m.aligned_position for m in head], [m.aligned_yaw for m in head],
-                                     [m.verify_score for m in head], motion)
-        order = np.argsort(-values, kind="stable")
-        result.top_k = [head[i] for i in order] + top[n:]
+        order, values, winner = self._filter.rank([_Peaks(m.aligned_peaks) for m in verified], motion)
+        # each candidate answers with its best-supported fit; the unverified rest keeps the descriptor's order
+        ranked = [replace(verified[i], verify_score=winner[i][0], aligned_yaw=winner[i][3],
+                          aligned_position=(winner[i][1], winner[i][2], verified[i].aligned_position[2]))
+                  for i in order]
+        seen = {m.segment_id for m in ranked}
+        result.hypotheses = ranked
+        result.top_k = (ranked + [m for m in result.top_k if m.segment_id not in seen])[:self.client.config.top_k]
         for name, value in _answer(result.top_k, qpc).items():
             setattr(result, name, value)
         result.sequence_filtered = True
-        result.sequence_support = float(values[order[0]] - (head[order[0]].verify_score or 0.0))
+        result.sequence_support = float(values[order[0]] - winner[order[0]][0])
         self._previous = qpc
+
+
+@dataclass(frozen=True)
+class _Peaks:   # what SequenceFilter.rank reads of a verified match
+    peaks: tuple

@@ -219,7 +219,7 @@ def _eval_recall(args) -> int:
         details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
                         "sequence_recall_at_1_ci95": sr["recall_at_1_ci95"],
                         "sequence_note": "the drive's windows in order, each verified answer re-ordered by "
-                        "voloc.verify.SequenceFilter over its 5 best hypotheses (past windows only)",
+                        "voloc.verify.SequenceFilter over the peaks of its verified candidates (past windows only)",
                         "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
                         "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
                         "verified_centre_error_m_median": float(np.median(centre_err[hit])) if hit.any() else None,
@@ -271,22 +271,17 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     return np.array(ranking), alignments, np.array(ms)
 
 
-def sequence_ranking(ranking, alignments, qpcs, keep: int | None = None) -> np.ndarray:
+def sequence_ranking(ranking, alignments, qpcs) -> np.ndarray:
     """The verified ranking of a drive's windows, in drive order, re-ordered by ``voloc.verify.SequenceFilter``
-    over each window's first ``keep`` hypotheses (default: what a streaming client receives,
-    ``ClientConfig.top_k``), as the client's session does."""
-    from .client import ClientConfig
+    over every peak of each window's verified candidates, as the client's session does."""
     from .qpc import motion_between
     from .verify import SequenceFilter
 
-    keep = ClientConfig().top_k if keep is None else keep
     filt, out, previous = SequenceFilter(), [], None
     for row, aligned, q in zip(ranking, alignments, qpcs):
-        head = aligned[:keep]
         motion = None if previous is None else motion_between(previous, q)
-        values = filt.update([a.position for a in head], [a.yaw_rad for a in head], [a.score for a in head], motion)
-        order = np.argsort(-values, kind="stable")
-        out.append(list(np.asarray(row)[:len(head)][order]) + list(row[len(head):]))
+        order, _, _ = filt.rank(aligned, motion)
+        out.append(list(np.asarray(row)[:len(aligned)][order]) + list(row[len(aligned):]))
         previous = q
     return np.array(out)
 

@@ -37,6 +37,7 @@ the query's own grids are made once per query. Pure numpy.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -54,6 +55,7 @@ class VerifyConfig:
     max_shift_m: float = 22.0    # the farthest offset between query and candidate box centres that is tried
     dilate_cells: int = 1        # the candidate's grid is grown by this many cells
     box_half_m: float = 20.0     # half the box's horizontal size (40 x 40 m sub-maps)
+    peaks: int = 6               # distinct fits kept per candidate (Alignment.peaks) for the SequenceFilter
 
     def __post_init__(self):
         for name in ("cell_m", "yaw_step_deg", "box_half_m"):
@@ -65,6 +67,8 @@ class VerifyConfig:
             raise ValueError(f"VerifyConfig.top_k must be an integer >= 0, got {self.top_k!r}")
         if int(self.dilate_cells) != self.dilate_cells or self.dilate_cells < 0:
             raise ValueError(f"VerifyConfig.dilate_cells must be an integer >= 0, got {self.dilate_cells!r}")
+        if int(self.peaks) != self.peaks or self.peaks < 1:
+            raise ValueError(f"VerifyConfig.peaks must be an integer >= 1, got {self.peaks!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -74,12 +78,19 @@ class VerifyConfig:
 class Alignment:
     """The best fit of a query on one candidate: score in [0, 1], the query box frame's yaw in the map frame
     (map = R(yaw) box + position), the shift of the query box centre from the candidate's (metres, map axes) and
-    so the query box centre in the map frame."""
+    so the query box centre in the map frame. ``peaks``: the ``VerifyConfig.peaks`` best distinct fits on this
+    candidate as (score, x, y, yaw) in the map frame, this one first (others at least ``PEAK_SEPARATION`` apart,
+    yaws on the grid's steps): on a grid of streets the right fit is often the second or third, and the
+    ``SequenceFilter`` picks it out by its agreement with the previous windows."""
 
     score: float
     yaw_rad: float
     shift: tuple[float, float]
     position: tuple[float, float, float]
+    peaks: tuple[tuple[float, float, float, float], ...] = ()
+
+
+PEAK_SEPARATION = (4.0, 15.0)   # metres, degrees: two fits closer than both are one peak
 
 
 class QueryGrids:
@@ -119,23 +130,51 @@ class BevVerifier:
 
     def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0)) -> Alignment:
         """Best yaw and shift of ``query`` on a candidate whose box centre (map frame) is ``centre``."""
-        n, r = self.n, self.radius
+        n, r, cell = self.n, self.radius, self.config.cell_m
         match = self._crop(np.fft.irfft2(query.spectra * candidate[None], s=(n, n)))
         flat = match.reshape(len(match), -1)
+        flat = flat - flat.mean(axis=1, keepdims=True)        # per yaw: each shift's overlap - the mean shift's
         peaks = flat.argmax(axis=1)
-        excess = flat[np.arange(len(flat)), peaks] - flat.mean(axis=1)      # per yaw: best shift - mean shift
+        excess = flat[np.arange(len(flat)), peaks]
         y = int(np.argmax(excess))
         i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
-        shift = ((i - r) * self.config.cell_m, (j - r) * self.config.cell_m)
-        score = float(excess[y]) / query.cells if query.cells else 0.0
+        shift = ((i - r) * cell, (j - r) * cell)
+        norm = 1.0 / query.cells if query.cells else 0.0
+        score = round(min(max(float(excess[y]) * norm, 0.0), 1.0), 6)
         # the yaw between the grid's steps: the vertex of the parabola through the best step and its neighbours
         e0, e1, e2 = excess[y - 1], excess[y], excess[(y + 1) % len(excess)]
         curve = e0 - 2.0 * e1 + e2
         offset = float(np.clip(0.5 * (e0 - e2) / curve, -0.5, 0.5)) if curve < 0 else 0.0
         yaw = float(wrap_angle(self.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))
         c = np.asarray(centre, dtype=np.float64)
-        return Alignment(round(min(max(score, 0.0), 1.0), 6), yaw, shift,
-                         (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2])))
+        position = (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2]))
+        best = (score, position[0], position[1], yaw)
+        return Alignment(score, yaw, shift, position, (best,) + self._other_peaks(flat, best, c, norm))
+
+    def _other_peaks(self, flat: np.ndarray, best, centre: np.ndarray, norm: float) -> tuple:
+        """Up to ``peaks - 1`` further fits of the excess volume ``flat`` (yaws, shifts), best first, each at least
+        ``PEAK_SEPARATION`` (metres or degrees) from every fit already kept; greedy over its 256 best cells."""
+        want = self.config.peaks - 1
+        if want <= 0:
+            return ()
+        top = np.argpartition(-flat.ravel(), min(256, flat.size - 1))[:256]
+        top = top[np.argsort(-flat.ravel()[top], kind="stable")]
+        side, r, cell = 2 * self.radius + 1, self.radius, self.config.cell_m
+        yi, rest = np.divmod(top, side * side)
+        i, j = np.divmod(rest, side)
+        xs, ys = (centre[0] + (i - r) * cell).tolist(), (centre[1] + (j - r) * cell).tolist()
+        far2, turn = PEAK_SEPARATION[0] ** 2, np.deg2rad(PEAK_SEPARATION[1])
+        kept = [best[1:]]
+        out = []
+        for f, x, y, a in zip(top.tolist(), xs, ys, self.yaws[yi].tolist()):   # greedy: plain floats are fastest
+            if any((x - kx) ** 2 + (y - ky) ** 2 < far2 and abs(math.remainder(a - ka, 2 * math.pi)) < turn
+                   for kx, ky, ka in kept):
+                continue
+            out.append((round(min(max(float(flat.flat[f]) * norm, 0.0), 1.0), 6), x, y, a))
+            kept.append((x, y, a))
+            if len(out) == want:
+                break
+        return tuple(out)
 
     def rerank(self, points, candidates, candidate_points) -> list[tuple[object, Alignment]]:
         """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
@@ -175,10 +214,11 @@ class BevVerifier:
 
 def verified_answers(ranked, rest=()) -> list[dict]:
     """The answer entries of a re-ranked shortlist (``rerank``'s output), in its order, each
-    ``Candidate.to_dict()`` plus ``verify_score``, ``aligned_position`` and ``aligned_yaw``; then the unverified
-    ``rest`` of the shortlist as they were (the offline client and the QPC endpoint answer alike)."""
-    return ([dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad)
-             for c, a in ranked] + [h.to_dict() for h in rest])
+    ``Candidate.to_dict()`` plus ``verify_score``, ``aligned_position``, ``aligned_yaw`` and ``aligned_peaks``;
+    then the unverified ``rest`` of the shortlist as they were (the offline client and the QPC endpoint answer
+    alike)."""
+    return ([dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad,
+                  aligned_peaks=[list(pk) for pk in a.peaks]) for c, a in ranked] + [h.to_dict() for h in rest])
 
 
 def wrap_angle(a):
@@ -200,43 +240,76 @@ def _fft_size(n: int) -> int:
 
 class SequenceFilter:
     """Consecutive query windows of one drive, verified, agree with each other: the same VO frame gives them the
-    same yaw to the map, and their box centres move by what the VO travelled. ``update`` adds to each verified
-    hypothesis of the current window ``gamma`` times the best value of a previous hypothesis it agrees with
-    (yaw within ``yaw_tol_deg``, position within ``position_tol_m`` of where the VO motion puts it), and returns
-    the values; the best is the filtered answer. Causal: it uses past windows only, so a streaming client can
-    apply it as windows complete.
+    same yaw to the map, and their box centres move by what the VO travelled. ``update`` adds to each hypothesis
+    (a fit: position and yaw in the map) of the current window ``gamma`` times the best value of an earlier
+    window's hypothesis it agrees with: yaw within ``yaw_tol_deg``, position within ``position_tol_m`` of where
+    the VO's travel since then puts it. The last ``memory`` windows count, the value of one ``a`` windows before
+    the previous weighted by ``decay ** a`` and its tolerance grown by ``1 + tol_growth * a`` (drift), so that a
+    window whose right fit is missing does not break the chain. Causal: it uses past windows only, so a streaming
+    client applies it as windows complete.
 
-    Chosen on the validation twins 03, 05 and 08 (session 8; all windows in drive order, the 5 hypotheses a
-    client receives): R@1 88.9 / 55.5 / 22.4 -> 92.6 / 61.8 / 29.8; it helps most where single windows are
-    ambiguous (a grid of streets fits many places, a sequence of them fewer)."""
+    Chosen on the validation twins 03, 05 and 08 (all windows in drive order; see ``tools/export/README.md``).
+    Session 8's filter (the previous window only, each candidate's best fit, the 5 a client receives) took R@1
+    from 88.9 / 55.5 / 22.4 to 92.6 / 61.8 / 29.8 (sum 184.2); session 9's (10 windows, the 6 distinct fits of
+    each of the 25 verified candidates) to 92.6 / 77.3 / 61.5 (231.4). It helps most where single windows are
+    ambiguous: a grid of streets fits many places, a sequence of them few."""
 
-    def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0):
+    def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0,
+                 memory: int = 10, decay: float = 0.9, tol_growth: float = 0.3):
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"SequenceFilter gamma must be in [0, 1), got {gamma!r}")
         if position_tol_m <= 0 or yaw_tol_deg <= 0:
             raise ValueError(f"SequenceFilter tolerances must be > 0, got {position_tol_m!r} m, {yaw_tol_deg!r} deg")
+        if int(memory) != memory or memory < 1 or not 0.0 < decay <= 1.0 or tol_growth < 0:
+            raise ValueError(f"SequenceFilter needs memory >= 1 windows, decay in (0, 1] and tol_growth >= 0, got "
+                             f"{memory!r}, {decay!r}, {tol_growth!r}")
         self.gamma, self.position_tol_m, self.yaw_tol = gamma, position_tol_m, np.deg2rad(yaw_tol_deg)
-        self._previous = None   # (positions (H, 2), yaws (H,), values (H,))
+        self.memory, self.decay, self.tol_growth = int(memory), decay, tol_growth
+        self._past = []            # the last windows, oldest first: (positions (H, 2), yaws (H,), values (H,), travel)
+        self._travel = np.zeros(2)  # the VO's travel summed since the chain began (box frame)
 
     def reset(self) -> None:
         """Forget the past (a new drive, or the VO restarted in a new frame)."""
-        self._previous = None
+        self._past, self._travel = [], np.zeros(2)
 
     def update(self, positions, yaws, scores, motion=None) -> np.ndarray:
         """``positions`` (H, 2+) aligned positions, ``yaws`` (H,) aligned yaws, ``scores`` (H,) verification
         scores of the current window's hypotheses; ``motion`` (2,) the VO displacement of the box centre since the
-        previous window, in the box frame (None: no previous window to agree with). Returns (H,) values."""
+        previous window, in the box frame (None: the chain is broken, nothing earlier agrees). Returns (H,)
+        values."""
         p = np.asarray(positions, dtype=np.float64).reshape(len(scores), -1)[:, :2]
         y = np.asarray(yaws, dtype=np.float64).reshape(-1)
         values = np.asarray(scores, dtype=np.float64).reshape(-1).copy()
-        if self._previous is not None and motion is not None and len(values):
-            p0, y0, v0 = self._previous
+        if motion is None:
+            self.reset()
+        else:
+            self._travel = self._travel + np.asarray(motion, dtype=np.float64)[:2]
+        support = np.zeros(len(values))
+        for age, (p0, y0, v0, travel0) in enumerate(reversed(self._past)):
+            if not len(values) or not len(v0):
+                continue
             c, s = np.cos(y0), np.sin(y0)
-            m = np.asarray(motion, dtype=np.float64)[:2]
+            m = self._travel - travel0
             expected = p0 + np.stack([c * m[0] - s * m[1], s * m[0] + c * m[1]], axis=1)   # (H0, 2)
-            near = np.linalg.norm(p[:, None, :] - expected[None], axis=2) < self.position_tol_m
+            near = (np.linalg.norm(p[:, None, :] - expected[None], axis=2)
+                    < self.position_tol_m * (1.0 + self.tol_growth * age))
             same_yaw = np.abs(wrap_angle(y[:, None] - y0[None])) < self.yaw_tol
-            support = np.where(near & same_yaw, v0[None], 0.0).max(axis=1)
-            values += self.gamma * support
-        self._previous = (p, y, values)
+            support = np.maximum(support, self.decay ** age * np.where(near & same_yaw, v0[None], 0.0).max(axis=1))
+        values += self.gamma * support
+        self._past = (self._past + [(p, y, values, self._travel.copy())])[-self.memory:]
         return values
+
+    def rank(self, alignments, motion=None) -> tuple[np.ndarray, np.ndarray, list]:
+        """One window's verified candidates (their ``Alignment``, or anything with ``peaks``) through ``update``:
+        every peak of every candidate is a hypothesis, a candidate's value is its best peak's. Returns the
+        candidates' order (best first, ties keep the given order), their values and the winning peak of each
+        (score, x, y, yaw)."""
+        owner = np.array([i for i, a in enumerate(alignments) for _ in a.peaks], dtype=np.int64)
+        peaks = np.array([pk for a in alignments for pk in a.peaks], dtype=np.float64).reshape(-1, 4)
+        values = self.update(peaks[:, 1:3], peaks[:, 3], peaks[:, 0], motion)
+        best = np.full(len(alignments), -np.inf)
+        winner = [None] * len(alignments)
+        for h in np.argsort(-values, kind="stable"):
+            if winner[owner[h]] is None:
+                best[owner[h]], winner[owner[h]] = values[h], tuple(peaks[h])
+        return np.argsort(-best, kind="stable"), best, winner

@@ -24,21 +24,22 @@ import numpy as np
 from voloc.aggregate import PlaceEncoder
 from voloc.mapfile import MapFile
 from voloc.recall import recall_at_k
-from voloc.recallcli import query_windows
-from voloc.verify import BevVerifier, VerifyConfig
+from voloc.recallcli import query_windows, sequence_ranking
+from voloc.verify import DEFAULT_TOP_K, BevVerifier, VerifyConfig
 
 
-def score_matrix(verifier: BevVerifier, m: MapFile, clouds) -> np.ndarray:
-    """(Q, S) verification scores of every query cloud against every segment of the map."""
+def score_matrix(verifier: BevVerifier, m: MapFile, clouds) -> tuple[np.ndarray, list]:
+    """(Q, S) verification scores of every query cloud against every segment of the map, and the alignments."""
     candidates = [verifier.candidate(m.segment_points(i)) for i in range(len(m.segments))]
-    out = np.zeros((len(clouds), len(candidates)))
+    out, alignments = np.zeros((len(clouds), len(candidates))), []
     for r, cloud in enumerate(clouds):
         q = verifier.query(cloud)
-        out[r] = [verifier.align(q, c).score for c in candidates]
-    return out
+        alignments.append([verifier.align(q, c, centre) for c, centre in zip(candidates, m.centers)])
+        out[r] = [a.score for a in alignments[-1]]
+    return out, alignments
 
 
-def evaluate(case, variants, ks, every: int, aggregator=None) -> list[dict]:
+def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = False) -> list[dict]:
     seq_dir, map_path, vo_cache = case
     encoder = PlaceEncoder(aggregator_path=aggregator)
     _, _, qpcs, truth = query_windows(seq_dir, vo_cache=vo_cache)
@@ -55,7 +56,7 @@ def evaluate(case, variants, ks, every: int, aggregator=None) -> list[dict]:
 
         for variant in variants:
             t0 = time.perf_counter()
-            s = score_matrix(BevVerifier(VerifyConfig(**variant)), m, clouds)
+            s, alignments = score_matrix(BevVerifier(VerifyConfig(**variant)), m, clouds)
             row = {"case": str(seq_dir), "variant": variant, "queries": len(truth),
                    "descriptor_r1": r1(sim.argmax(1)), "verify_all_r1": r1(s.argmax(1)),
                    "ms_per_pair": 1e3 * (time.perf_counter() - t0) / s.size}
@@ -63,6 +64,12 @@ def evaluate(case, variants, ks, every: int, aggregator=None) -> list[dict]:
                 top = np.argsort(-sim, axis=1)[:, :k]
                 pick = top[ar, s[ar[:, None], top].argmax(1)]
                 row[f"rerank{k}_r1"] = r1(pick)
+            if sequence:   # the session's filter over the verified top 25, the windows in drive order
+                top = np.argsort(-sim, axis=1)[:, :DEFAULT_TOP_K]
+                order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's order
+                ranked = sequence_ranking(np.array(order), [[alignments[r][j] for j in o] for r, o in enumerate(order)],
+                                          qpcs)
+                row["sequence_r1"] = r1(ranked[:, 0])
             rows.append(row)
             print(json.dumps(row), flush=True)
     return rows
@@ -74,6 +81,8 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default="[{}]", help="JSON list of VerifyConfig keyword sets")
     p.add_argument("--k", default="10,25", help="re-ranking depths (comma-separated)")
     p.add_argument("--every", type=int, default=1, help="use every n-th query window")
+    p.add_argument("--sequence", action="store_true", help="also R@1 of voloc.verify.SequenceFilter over the "
+                   "verified top 25 (all windows in drive order: needs --every 1)")
     p.add_argument("--aggregator", help="int8 aggregator of the queries (default: the shipped one); the maps "
                    "must have been built with its fp32 twin")
     p.add_argument("--json", required=True, metavar="OUT")
@@ -83,8 +92,10 @@ def main(argv=None) -> int:
         [VerifyConfig(**v) for v in variants]
     except (ValueError, TypeError) as exc:
         sys.exit(f"--variants: {exc}")
+    if args.sequence and args.every != 1:
+        sys.exit("--sequence chains consecutive windows: use it with --every 1")
     ks = [int(k) for k in args.k.split(",")]
-    rows = [r for case in args.case for r in evaluate(case, variants, ks, args.every, args.aggregator)]
+    rows = [r for case in args.case for r in evaluate(case, variants, ks, args.every, args.aggregator, args.sequence)]
     sums = {}
     for r in rows:
         key = json.dumps(r["variant"], sort_keys=True)
