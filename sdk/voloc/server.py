@@ -13,8 +13,10 @@ Endpoints (JSON answers; errors are ``{"detail": message, "error": code}``):
 - ``POST /v1/localize/qpc?map_id=ID``: body a compressed query cloud (``voloc.wire``); the server runs its
   aggregator (``describe(xyz, features) -> (D,)``) and searches as above, then re-ranks the top ``verify_k``
   (25) by geometric verification against the map's points (``voloc.verify``): those entries come in that order
-  and also carry ``verify_score`` (0..1), ``aligned_position`` (the query box centre so aligned, map frame) and
-  ``aligned_yaw`` (the query box frame's yaw in the map frame, radians).
+  and also carry ``verify_score`` (0..1), ``aligned_position`` (the query box centre so aligned, map frame),
+  ``aligned_yaw`` (the query box frame's yaw in the map frame, radians) and ``aligned_peaks`` (the candidate's
+  best distinct fits, ``[[score, x, y, yaw], ...]``, best first: what a client session's sequence filter weighs;
+  a client asks for ``top_k`` >= ``verify_k`` to receive them all).
   503 when no aggregator is loaded.
 - ``GET /v1/maps``: ``{"maps": [manifest, ...]}``; ``GET /v1/maps/{id}``: the manifest ``{"id", "version",
   "size", "sha256", "segments", "descriptor_dim", "created", "format_version", "models", "file"}``.
