@@ -226,14 +226,12 @@ def test_sequence_filter_remembers_past_a_window_that_missed():
 
 def test_sequence_filter_rank_picks_a_candidates_second_peak():
     """``rank`` weighs every peak: a candidate whose second fit continues the last window's wins with that fit."""
-    from types import SimpleNamespace
-
     from voloc.verify import SequenceFilter
 
     f = SequenceFilter(gamma=0.7)
-    f.rank([SimpleNamespace(peaks=((0.6, 0.0, 0.0, 0.0),))])
-    a = SimpleNamespace(peaks=((0.70, 300.0, 0.0, 0.0),))                     # the best single fit, elsewhere
-    b = SimpleNamespace(peaks=((0.65, 200.0, 0.0, 0.0), (0.5, 20.0, 0.5, 0.0)))   # its 2nd fit continues
+    f.rank([((0.6, 0.0, 0.0, 0.0),)])
+    a = ((0.70, 300.0, 0.0, 0.0),)                                 # the best single fit, elsewhere
+    b = ((0.65, 200.0, 0.0, 0.0), (0.5, 20.0, 0.5, 0.0))           # its second fit continues the last window
     order, values, winner = f.rank([a, b], motion=(20.0, 0.0))
     assert list(order) == [1, 0]
     np.testing.assert_allclose(values, [0.70, 0.5 + 0.7 * 0.6])

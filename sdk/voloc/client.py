@@ -356,7 +356,7 @@ class LocalizationSession:
             self._previous = None
             return
         motion = None if self._previous is None else motion_between(self._previous, qpc)
-        order, values, winner = self._filter.rank([_Peaks(m.aligned_peaks) for m in verified], motion)
+        order, values, winner = self._filter.rank([m.aligned_peaks for m in verified], motion)
         # each candidate answers with its best-supported fit; the unverified rest keeps the descriptor's order
         ranked = [replace(verified[i], verify_score=winner[i][0], aligned_yaw=winner[i][3],
                           aligned_position=(winner[i][1], winner[i][2], verified[i].aligned_position[2]))
@@ -369,8 +369,3 @@ class LocalizationSession:
         result.sequence_filtered = True
         result.sequence_support = float(values[order[0]] - winner[order[0]][0])
         self._previous = qpc
-
-
-@dataclass(frozen=True)
-class _Peaks:   # what SequenceFilter.rank reads of a verified match
-    peaks: tuple

@@ -280,7 +280,7 @@ def sequence_ranking(ranking, alignments, qpcs) -> np.ndarray:
     filt, out, previous = SequenceFilter(), [], None
     for row, aligned, q in zip(ranking, alignments, qpcs):
         motion = None if previous is None else motion_between(previous, q)
-        order, _, _ = filt.rank(aligned, motion)
+        order, _, _ = filt.rank([a.peaks for a in aligned], motion)
         out.append(list(np.asarray(row)[:len(aligned)][order]) + list(row[len(aligned):]))
         previous = q
     return np.array(out)

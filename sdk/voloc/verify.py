@@ -299,16 +299,16 @@ class SequenceFilter:
         self._past = (self._past + [(p, y, values, self._travel.copy())])[-self.memory:]
         return values
 
-    def rank(self, alignments, motion=None) -> tuple[np.ndarray, np.ndarray, list]:
-        """One window's verified candidates (their ``Alignment``, or anything with ``peaks``) through ``update``:
-        every peak of every candidate is a hypothesis, a candidate's value is its best peak's. Returns the
-        candidates' order (best first, ties keep the given order), their values and the winning peak of each
-        (score, x, y, yaw)."""
-        owner = np.array([i for i, a in enumerate(alignments) for _ in a.peaks], dtype=np.int64)
-        peaks = np.array([pk for a in alignments for pk in a.peaks], dtype=np.float64).reshape(-1, 4)
+    def rank(self, candidate_peaks, motion=None) -> tuple[np.ndarray, np.ndarray, list]:
+        """One window's verified candidates through ``update``: ``candidate_peaks`` holds each candidate's fits
+        (``Alignment.peaks``, ``Match.aligned_peaks``: (score, x, y, yaw) each); every fit is a hypothesis and a
+        candidate's value is its best fit's. Returns the candidates' order (best first, ties keep the given
+        order), their values and the winning fit of each."""
+        owner = np.array([i for i, fits in enumerate(candidate_peaks) for _ in fits], dtype=np.int64)
+        peaks = np.array([pk for fits in candidate_peaks for pk in fits], dtype=np.float64).reshape(-1, 4)
         values = self.update(peaks[:, 1:3], peaks[:, 3], peaks[:, 0], motion)
-        best = np.full(len(alignments), -np.inf)
-        winner = [None] * len(alignments)
+        best = np.full(len(candidate_peaks), -np.inf)
+        winner = [None] * len(candidate_peaks)
         for h in np.argsort(-values, kind="stable"):
             if winner[owner[h]] is None:
                 best[owner[h]], winner[owner[h]] = values[h], tuple(peaks[h])
