@@ -198,4 +198,7 @@ def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
         r["details"]["verified_position_error_m_median"] < r["details"]["verified_centre_error_m_median"] + 1.0
     heading = r["details"]["verified_heading_error_deg_median"]   # 0.3 degrees on the twins of 07 / 10
     assert heading is not None and heading < 5.0
+    if r["sequence_recall_at_1"] > 0:   # the fit a session answers with lands near the truth too
+        assert r["details"]["sequence_position_error_m_median"] < r["details"]["verified_centre_error_m_median"] + 1.0
+        assert r["details"]["sequence_heading_error_deg_median"] < 5.0
     assert (tmp_path / "recall.png").stat().st_size > 10_000

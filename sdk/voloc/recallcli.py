@@ -197,7 +197,8 @@ def _eval_recall(args) -> int:
         ranking, alignments, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
-        sr = recall_at_k(db_pos, None, truth, None, ranking=sequence_ranking(ranking, alignments, qpcs))
+        seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
+        sr = recall_at_k(db_pos, None, truth, None, ranking=seq_ranking)
         curves["ours + verification + sequence filter"] = sr["curve"]
         vr = recall_at_k(db_pos, None, truth, None, ranking=ranking)
         curves[f"ours + verification of the top {verify_k}"] = vr["curve"]
@@ -207,6 +208,10 @@ def _eval_recall(args) -> int:
         axis = map_from_cam(seq)[[q.centre_frame for q in qpcs], :3, 2]   # the true optical axes
         heading = yaws + np.array([q.stats["heading_box_rad"] for q in qpcs])
         heading_err = np.rad2deg(np.abs(wrap_angle(heading - np.arctan2(axis[:, 1], axis[:, 0]))))
+        seq_hit = np.array(sr["hit_at_1"])
+        seq_err = np.linalg.norm(seq_fits[:, 1:3] - truth[:, :2], axis=1)
+        seq_heading = seq_fits[:, 3] + np.array([q.stats["heading_box_rad"] for q in qpcs])
+        seq_heading_err = np.rad2deg(np.abs(wrap_angle(seq_heading - np.arctan2(axis[:, 1], axis[:, 0]))))
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
                     "verify_ms": float(np.median(ms)),
@@ -218,6 +223,10 @@ def _eval_recall(args) -> int:
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
         details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
                         "sequence_recall_at_1_ci95": sr["recall_at_1_ci95"],
+                        "sequence_position_error_m_median": float(np.median(seq_err[seq_hit]))
+                        if seq_hit.any() else None,
+                        "sequence_heading_error_deg_median": float(np.median(seq_heading_err[seq_hit]))
+                        if seq_hit.any() else None,
                         "sequence_note": "the drive's windows in order, each verified answer re-ordered by "
                         "voloc.verify.SequenceFilter over the peaks of its verified candidates (past windows only)",
                         "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
@@ -271,19 +280,21 @@ def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
     return np.array(ranking), alignments, np.array(ms)
 
 
-def sequence_ranking(ranking, alignments, qpcs) -> np.ndarray:
+def sequence_ranking(ranking, alignments, qpcs) -> tuple[np.ndarray, np.ndarray]:
     """The verified ranking of a drive's windows, in drive order, re-ordered by ``voloc.verify.SequenceFilter``
-    over every peak of each window's verified candidates, as the client's session does."""
+    over every peak of each window's verified candidates, as the client's session does; and the fit each window
+    answers with, (Q, 4) (score, x, y, yaw), as a session reports it."""
     from .qpc import motion_between
     from .verify import SequenceFilter
 
-    filt, out, previous = SequenceFilter(), [], None
+    filt, out, fits, previous = SequenceFilter(), [], [], None
     for row, aligned, q in zip(ranking, alignments, qpcs):
         motion = None if previous is None else motion_between(previous, q)
-        order, _, _ = filt.rank([a.peaks for a in aligned], motion)
+        order, _, winner = filt.rank([a.peaks for a in aligned], motion)
         out.append(list(np.asarray(row)[:len(aligned)][order]) + list(row[len(aligned):]))
+        fits.append(winner[order[0]])
         previous = q
-    return np.array(out)
+    return np.array(out), np.array(fits, dtype=np.float64).reshape(-1, 4)
 
 
 def _uncompressed_submaps(folder, lidar_dir):

@@ -67,7 +67,7 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
             if sequence:   # the session's filter over the verified top 25, the windows in drive order
                 top = np.argsort(-sim, axis=1)[:, :DEFAULT_TOP_K]
                 order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's order
-                ranked = sequence_ranking(np.array(order), [[alignments[r][j] for j in o] for r, o in enumerate(order)],
+                ranked, _ = sequence_ranking(np.array(order), [[alignments[r][j] for j in o] for r, o in enumerate(order)],
                                           qpcs)
                 row["sequence_r1"] = r1(ranked[:, 0])
             rows.append(row)
