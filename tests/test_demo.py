@@ -79,7 +79,11 @@ def test_demo_renders_maps_serves_and_localizes(demo_run):
     assert loc["offline_equals_qpc_top_k"] == f"{n}/{n}"   # both verify the same cloud against the same map
     assert {"vo", "refine", "gpc", "aggregate", "request"} <= set(loc["descriptor"]["timings_ms_median"])
     assert {"search", "verify"} <= set(loc["offline"]["timings_ms_median"])
-    assert [row[0] for row in report.table] == ["mode", "descriptor", "qpc", "offline"]
+    # what VOLocClient.localize answers: the offline windows through a session's sequence filter, which does not
+    # lose to the windows alone on this loop (measured 2026-12-16: 89.5% against 78.9%)
+    assert len(loc["offline session"]["hit_at_1"]) == n
+    assert loc["offline session"]["recall_at_1"] >= loc["offline"]["recall_at_1"]
+    assert [row[0] for row in report.table] == ["mode", "descriptor", "qpc", "offline", "offline session"]
     assert all(f.is_file() for f in report.files)
     assert (out / "demo_localization.png").stat().st_size > 10_000
 
@@ -97,7 +101,7 @@ def test_demo_second_run_reuses_world_and_map(demo_run, tmp_path, monkeypatch):
     assert "(cached)" in rows["world"] and "(cached)" in rows["map"]
     assert rows["server"].startswith("skipped")
     assert map_path.stat().st_mtime_ns == built_at
-    assert set(again.summary["localization"]) == {"offline"}
+    assert set(again.summary["localization"]) == {"offline", "offline session"}
     # The same frames and the same map give the same answers offline as in the first run.
     assert again.summary["localization"]["offline"]["top1"] == first.summary["localization"]["offline"]["top1"]
 

@@ -236,3 +236,27 @@ def test_sequence_filter_rank_picks_a_candidates_second_peak():
     assert list(order) == [1, 0]
     np.testing.assert_allclose(values, [0.70, 0.5 + 0.7 * 0.6])
     assert winner[1] == (0.5, 20.0, 0.5, 0.0) and winner[0] == (0.70, 300.0, 0.0, 0.0)
+
+
+def test_candidate_spectra_are_made_once_and_the_least_recently_used_go():
+    from voloc.verify import CandidateSpectra
+
+    world, reads = town(seed=3), []
+    centres = {0: (0.0, 0.0), 1: (40.0, 0.0), 2: (0.0, 40.0)}
+
+    def points(row):
+        reads.append(row)
+        return crop(world, centres[row])
+
+    v = BevVerifier()
+    cache = CandidateSpectra(v, points, size=2)
+    np.testing.assert_array_equal(cache(0), v.candidate(crop(world, centres[0])))
+    cache(1), cache(0), cache(2)          # 1 is now the least recently used of the two kept: it goes
+    cache(0), cache(1)
+    assert reads == [0, 1, 2, 1] and (cache.hits, cache.misses) == (2, 4)
+    cands = [Candidate(i, i, (*centres[i], 4.0), 1.0) for i in (2, 0, 1)]
+    query = crop(world, (40.0, 0.0), 0.5)
+    assert ([(c.row, a) for c, a in v.rerank(query, cands, points, spectra=cache)]
+            == [(c.row, a) for c, a in v.rerank(query, cands, points)])
+    with pytest.raises(ValueError, match="size"):
+        CandidateSpectra(v, points, size=0)

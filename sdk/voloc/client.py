@@ -135,7 +135,7 @@ class VOLocClient:
         self.camera = _camera_matrix(camera)
         self.map_url = str(map_url)
         self._encoder = None
-        self._index = self._transport = self._map = self._verifier = None
+        self._index = self._transport = self._map = self._verifier = self._spectra = None
         if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
             raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
         self.map_id, self.map_version = map_id, None
@@ -252,7 +252,8 @@ class VOLocClient:
         timings["search"] = 1e3 * (t3 - t2)
         top = [h.to_dict() for h in hits]
         if k:
-            top = verified_answers(self.verifier.rerank(compressed, hits[:k], self._map.segment_points), hits[k:])
+            ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points, spectra=self._spectra)
+            top = verified_answers(ranked, hits[k:])
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
         answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:max(self.config.top_k, k)]}
         return self._result(answer, qpc, compressed, timings)
@@ -261,9 +262,11 @@ class VOLocClient:
     def verifier(self):
         """The geometric verifier of offline mode (``voloc.verify``), made on first use."""
         if self._verifier is None:
-            from .verify import BevVerifier, VerifyConfig
+            from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
             self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k))
+            if self._map is not None:   # consecutive windows share most candidates: keep their spectra
+                self._spectra = CandidateSpectra(self._verifier, self._map.segment_points)
         return self._verifier
 
     def _result(self, answer: dict, qpc, compressed, timings) -> LocalizationResult:
@@ -293,10 +296,9 @@ def _answer(top: list[Match], qpc) -> dict:
 class LocalizationSession:
     """Frames one at a time; ``add`` returns a result whenever a window of travel completes, else None.
 
-    Verified windows (offline, or QPC mode) pass through a ``voloc.verify.SequenceFilter``: each window's top-k
-    is re-ordered by how well its hypotheses agree with the previous windows' (same yaw to the map, positions
-    moved by the VO's travel); ``result.sequence_filtered`` says so (``ClientConfig(sequence_filter=False)``:
-    off)."""
+    Verified windows (offline, or QPC mode) pass through a ``WindowSequence``: each window's top-k is re-ordered
+    by how well its candidates' fits agree with the past windows' (same yaw to the map, positions moved by the
+    VO's travel); ``result.sequence_filtered`` says so (``ClientConfig(sequence_filter=False)``: off)."""
 
     def __init__(self, client: VOLocClient, K: np.ndarray):
         from .qpc import QPCStream
@@ -306,12 +308,7 @@ class LocalizationSession:
         vo = VisualOdometry(K, config_from_preset(client.config.vo_preset,
                                                   camera_height_m=client.config.camera_height_m))
         self._stream = QPCStream(vo)
-        self._filter = None
-        if client.config.sequence_filter:
-            from .verify import SequenceFilter
-
-            self._filter = SequenceFilter()
-        self._previous = None   # the last verified QPC
+        self._sequence = WindowSequence(client.config.top_k) if client.config.sequence_filter else None
         self._vo_ms = 0.0
         self._frames = 0
         self._shape = None
@@ -341,29 +338,43 @@ class LocalizationSession:
         result = self.client.query(qpc)
         result.timings = {"vo": self._vo_ms - qpc.refine_ms, **result.timings}
         self._vo_ms = 0.0
-        if self._filter is not None:
-            self._filter_sequence(result, qpc)
+        if self._sequence is not None:
+            self._sequence.apply(result, qpc)
         return result
 
-    def _filter_sequence(self, result: LocalizationResult, qpc) -> None:
+
+class WindowSequence:
+    """A drive's results, window after window, through a ``voloc.verify.SequenceFilter`` (what a
+    ``LocalizationSession`` does to its verified windows): ``apply(result, qpc)`` re-orders a result in place by
+    how well its candidates' fits agree with the past windows', and answers with the supported fit. An unverified
+    result breaks the chain."""
+
+    def __init__(self, top_k: int):
+        from .verify import SequenceFilter
+
+        self.top_k = top_k
+        self.filter = SequenceFilter()
+        self._previous = None   # the last verified QPC
+
+    def apply(self, result: LocalizationResult, qpc) -> None:
         from dataclasses import replace
 
         from .qpc import motion_between
 
         verified = [m for m in result.hypotheses if m.aligned_peaks]
         if not verified:
-            self._filter.reset()   # an unverified window breaks the chain
+            self.filter.reset()
             self._previous = None
             return
         motion = None if self._previous is None else motion_between(self._previous, qpc)
-        order, values, winner = self._filter.rank([m.aligned_peaks for m in verified], motion)
+        order, values, winner = self.filter.rank([m.aligned_peaks for m in verified], motion)
         # each candidate answers with its best-supported fit; the unverified rest keeps the descriptor's order
         ranked = [replace(verified[i], verify_score=winner[i][0], aligned_yaw=winner[i][3],
                           aligned_position=(winner[i][1], winner[i][2], verified[i].aligned_position[2]))
                   for i in order]
         seen = {m.segment_id for m in ranked}
         result.hypotheses = ranked
-        result.top_k = (ranked + [m for m in result.top_k if m.segment_id not in seen])[:self.client.config.top_k]
+        result.top_k = (ranked + [m for m in result.top_k if m.segment_id not in seen])[:self.top_k]
         for name, value in _answer(result.top_k, qpc).items():
             setattr(result, name, value)
         result.sequence_filtered = True

@@ -21,6 +21,7 @@ file itself). Library code: :func:`run_demo` returns a :class:`DemoReport`; ``vo
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import tempfile
@@ -37,6 +38,7 @@ DEMO_SEED = 7
 DEMO_LOOP_M = 300.0
 DEMO_LAPS = 1.25
 MODES = ("descriptor", "qpc", "offline")
+SESSION = "offline session"   # the offline results through a session's sequence filter (client.WindowSequence)
 STAGES = ("vo", "refine", "gpc", "aggregate", "request", "search")  # per query window, in pipeline order
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
@@ -142,6 +144,7 @@ class Query:
 def localize_drive(seq, clients: dict, progress: Progress | None = None) -> tuple[list[Query], object, float]:
     """The drive through the VO and the query-cloud windows once (the client session's stages); every window is
     localized by each client (``VOLocClient.query``). Returns the queries, the VO result and the VO seconds."""
+    from .client import WindowSequence
     from .qpc import QPCStream
     from .vo import VisualOdometry, config_from_preset
 
@@ -152,12 +155,18 @@ def localize_drive(seq, clients: dict, progress: Progress | None = None) -> tupl
     queries: list[Query] = []
     vo_s = 0.0
 
+    # what a session (VOLocClient.localize, .session) answers offline: the same results through its filter
+    sequence = WindowSequence(clients["offline"].config.top_k) if "offline" in clients else None
+
     def localize(qpc, vo_ms: float) -> None:
         q = Query(tuple(qpc.frames), qpc.centre_frame)
         for mode, client in clients.items():
             result = client.query(qpc)
             result.timings = {"vo": vo_ms, **result.timings}
             q.results[mode] = result
+        if sequence is not None:
+            q.results[SESSION] = copy.copy(q.results["offline"])
+            sequence.apply(q.results[SESSION], qpc)
         queries.append(q)
 
     n = len(seq)
@@ -191,7 +200,7 @@ def score_queries(queries: list[Query], map_path: Path, truth: np.ndarray) -> di
         centers = np.array([s.center for s in m.segments], np.float64)
         row_of = {s.id: i for i, s in enumerate(m.segments)}
     out: dict = {}
-    modes = [mode for mode in MODES if queries and mode in queries[0].results]
+    modes = [mode for mode in (*MODES, SESSION) if queries and mode in queries[0].results]
     for mode in modes:
         results = [q.results[mode] for q in queries]
         k = min(min(len(r.top_k) for r in results), 5)
@@ -363,10 +372,10 @@ def run_demo(out_dir: Path, *, seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_
                                          f"{scores['offline_equals_qpc_top_k']} windows; verified top-1 = the "
                                          f"descriptor's (descriptor mode) for {scores['qpc_equals_descriptor_top_1']}"))
     table = [("mode", "queries", "recall@1", "recall@5", "bytes sent / query", "bytes received / query")]
-    for mode in MODES:
+    for mode in (*MODES, SESSION):
         if mode in scores:
             s = scores[mode]
-            sent = (f"{s['bytes_sent_median']:.0f}" if mode != "offline"
+            sent = (f"{s['bytes_sent_median']:.0f}" if mode not in ("offline", SESSION)
                     else f"0 (map {map_info['bytes'] / 1e3:.1f} KB once)")
             table.append((mode, str(s["n_queries"]), f"{s['recall_at_1']:.1f}%",
                           "-" if s["recall_at_5"] is None else f"{s['recall_at_5']:.1f}%", sent,

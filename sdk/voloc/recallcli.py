@@ -332,7 +332,7 @@ def _bench_query(args) -> int:
         from .vo.cli import synthetic_street_cloud
 
         clouds = [synthetic_street_cloud(args.points, np.random.default_rng(0))]
-    stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": []}
+    stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": [], "verify_cached": []}
     sizes = []
     for _ in range(args.repeat):
         for c in clouds:
@@ -350,7 +350,15 @@ def _bench_query(args) -> int:
             for _ in range(k):
                 verifier.align(query, verifier.candidate(compressed))
             t4 = time.perf_counter()
-            for name, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3)):
+            # the same with the candidates' spectra already made (a server's, or a session's repeated candidates:
+            # voloc.verify.CandidateSpectra)
+            spectrum = verifier.candidate(compressed)
+            t5 = time.perf_counter()
+            query = verifier.query(compressed)
+            for _ in range(k):
+                verifier.align(query, spectrum)
+            t6 = time.perf_counter()
+            for name, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3, t6 - t5)):
                 stages[name].append(1e3 * v)
             sizes.append((len(c), len(refined), len(compressed)))
     sizes = np.array(sizes)
@@ -360,7 +368,8 @@ def _bench_query(args) -> int:
            **{f"{k}_ms_median": float(np.median(v)) for k, v in stages.items()},
            **{f"{k}_ms_p90": float(np.percentile(v, 90)) for k, v in stages.items()},
            "targets": {"aggregate_ms": 25, "total_ms": 80}, "verify_k": k,
-           "verify_note": "geometric verification of the top verify_k (voloc.verify), after the total; not in it",
+           "verify_note": "geometric verification of the top verify_k (voloc.verify), after the total; not in it; "
+           "verify_cached: the same with the candidates' spectra already made (voloc.verify.CandidateSpectra)",
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
            "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -368,7 +377,8 @@ def _bench_query(args) -> int:
     _plot_stages(stages, args.png or str(Path(args.json).with_suffix(".png")))
     print(f"per query: refine {out['refine_ms_median']:.1f} ms, GPC {out['gpc_ms_median']:.1f} ms, aggregate "
           f"{out['aggregate_ms_median']:.1f} ms, total {out['total_ms_median']:.1f} ms (median of "
-          f"{len(stages['total'])}; targets 25 / 80 ms); verification of the top {k} {out['verify_ms_median']:.1f} ms")
+          f"{len(stages['total'])}; targets 25 / 80 ms); verification of the top {k} {out['verify_ms_median']:.1f} ms "
+          f"({out['verify_cached_ms_median']:.1f} ms with the candidates' spectra kept)")
     return 0
 
 
@@ -378,7 +388,7 @@ def _plot_stages(stages: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    fig, ax = plt.subplots(figsize=(7.5, 3.6), dpi=120)
     ax.boxplot([stages[k] for k in stages], tick_labels=list(stages))
     ax.axhline(80, color="tab:red", ls="--", lw=1, label="total target 80 ms")
     ax.axhline(25, color="tab:orange", ls=":", lw=1, label="aggregate target 25 ms")

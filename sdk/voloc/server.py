@@ -307,9 +307,12 @@ class _Localizer:
         self.verify_k = verify_k
         self.verifier = None
         if verify_k:
-            from .verify import BevVerifier, VerifyConfig
+            from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
             self.verifier = BevVerifier(VerifyConfig(top_k=verify_k))
+            # every query of a map draws its candidates from it: their spectra are kept (~23 KB each)
+            self.spectra = {map_id: CandidateSpectra(self.verifier, served.mapfile.segment_points)
+                            for map_id, served in maps.items()}
         self.batchers = {map_id: _Batcher(served.index, batch_window) for map_id, served in maps.items()}
 
     def pick(self, map_id: str | None) -> ServedMap:
@@ -391,7 +394,7 @@ class _Localizer:
             k = self.verify_k
             try:
                 ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k],
-                                                 served.mapfile.segment_points)
+                                                 served.mapfile.segment_points, self.spectra[served.map_id])
             except MapFormatError as exc:   # a candidate's points chunk is damaged on disk
                 raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
             except ValueError as exc:

@@ -38,6 +38,8 @@ the query's own grids are made once per query. Pure numpy.
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -176,12 +178,14 @@ class BevVerifier:
                 break
         return tuple(out)
 
-    def rerank(self, points, candidates, candidate_points) -> list[tuple[object, Alignment]]:
+    def rerank(self, points, candidates, candidate_points, spectra=None) -> list[tuple[object, Alignment]]:
         """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
         descriptor, re-ordered by alignment score (ties keep the descriptor's order). ``candidate_points(row)``
-        returns a candidate's compressed points (N, 3+F) in its box frame."""
+        returns a candidate's compressed points (N, 3+F) in its box frame; ``spectra(row)``, when given (a
+        ``CandidateSpectra`` of this verifier), its spectrum instead."""
         q = self.query(points)
-        scored = [(c, self.align(q, self.candidate(candidate_points(c.row)), c.position)) for c in candidates]
+        spectrum = spectra or (lambda row: self.candidate(candidate_points(row)))
+        scored = [(c, self.align(q, spectrum(c.row), c.position)) for c in candidates]
         order = sorted(range(len(scored)), key=lambda k: (-scored[k][1].score, k))
         return [scored[k] for k in order]
 
@@ -210,6 +214,37 @@ class BevVerifier:
         ok = ((ij >= 0) & (ij < self.n)).all(axis=1)
         g[ij[ok, 0], ij[ok, 1]] = 1.0
         return g
+
+
+class CandidateSpectra:
+    """One map's candidate spectra (``BevVerifier.candidate`` of ``candidate_points(row)``), made on first use
+    and kept for the ``size`` rows used last: the windows of a drive share most of their 25 candidates, and a
+    server's queries share its map (a spectrum is ~23 KB). Call it with a row; thread-safe (a server verifies in
+    worker threads)."""
+
+    def __init__(self, verifier: BevVerifier, candidate_points, size: int = 256):
+        if int(size) != size or size < 1:
+            raise ValueError(f"CandidateSpectra size must be an integer >= 1, got {size!r}")
+        self.verifier, self.candidate_points, self.size = verifier, candidate_points, int(size)
+        self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def __call__(self, row: int) -> np.ndarray:
+        with self._lock:
+            spectrum = self._items.get(row)
+            if spectrum is not None:
+                self._items.move_to_end(row)
+                self.hits += 1
+                return spectrum
+        spectrum = self.verifier.candidate(self.candidate_points(row))   # outside the lock: reads the map file
+        with self._lock:
+            self.misses += 1
+            self._items[row] = spectrum
+            self._items.move_to_end(row)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return spectrum
 
 
 def verified_answers(ranked, rest=()) -> list[dict]:
