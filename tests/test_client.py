@@ -117,3 +117,36 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
         VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=-1))
     with pytest.raises(MapNotFoundError):
         VOLocClient(tmp_path / "missing.vlmap", mode="offline")
+
+
+def test_answer_entries_with_bad_peaks_are_refused_by_name():
+    from voloc.client import Match
+
+    entry = {"segment_id": 3, "position": [0, 0, 4], "score": 0.5, "verify_score": 0.4,
+             "aligned_position": [1, 2, 4], "aligned_yaw": 0.1, "aligned_peaks": [[0.4, 1, 2]]}
+    with pytest.raises(ValueError, match="aligned_peaks"):
+        Match.from_dict(entry)
+    assert Match.from_dict({**entry, "aligned_peaks": [[0.4, 1, 2, 0.1]]}).aligned_peaks == ((0.4, 1.0, 2.0, 0.1),)
+
+
+def test_window_sequence_chains_answers_without_peaks():
+    """Answers from a server that sends no aligned_peaks still chain: each match's aligned fit is its one peak. The
+    second window's runner-up continues the first window's answer by the VO's 20 m, so it wins."""
+    from voloc.client import LocalizationResult, LocalizationStatus, Match, WindowSequence
+    from voloc.qpc import QPC
+
+    def qpc(x):
+        return QPC(np.zeros((0, 3)), np.array([x, 0.0, 0.0]), np.eye(3), (0, 1), np.array([0]), 0, 0.0,
+                   {"vo_segments": 1, "heading_box_rad": 0.0})
+
+    def result(*fits):
+        top = [Match(i, (0.0, 0.0, 4.0), 0.5, score, (x, y, 4.0), 0.0) for i, (score, x, y) in enumerate(fits)]
+        return LocalizationResult(LocalizationStatus.OK, top_k=list(top), hypotheses=list(top))
+
+    seq = WindowSequence(top_k=5)
+    first = result((0.6, 0.0, 0.0), (0.5, 300.0, 0.0))
+    seq.apply(first, qpc(0.0))
+    assert first.sequence_filtered and first.position[:2] == (0.0, 0.0)
+    second = result((0.7, 500.0, 0.0), (0.55, 20.0, 0.0))
+    seq.apply(second, qpc(20.0))
+    assert second.segment_id == 1 and second.position[:2] == (20.0, 0.0) and second.sequence_support > 0.4

@@ -192,10 +192,10 @@ def test_peaks_are_distinct_fits_and_include_a_repeated_block():
     for x in (85.0, 115.0):   # both copies are fits, unturned
         fits = [pk for pk in a.peaks if np.hypot(pk[1] - x, pk[2]) <= 1.5 and abs(np.rad2deg(wrap(pk[3]))) <= 5.0]
         assert fits and fits[0][0] > 0.5
-    for i in range(len(a.peaks)):   # no two peaks are one (closer than 4 m and 15 degrees)
-        for j in range(i):
+    for i in range(len(a.peaks)):   # no two peaks are one: 4 m or 15 degrees apart on the grid's steps, so at
+        for j in range(i):          # least 10 degrees once each yaw is refined by up to half a 5-degree step
             assert (np.hypot(*(xy[i] - xy[j])) >= 4.0
-                    or abs(np.rad2deg(wrap(a.peaks[i][3] - a.peaks[j][3]))) >= 15.0)
+                    or abs(np.rad2deg(wrap(a.peaks[i][3] - a.peaks[j][3]))) >= 10.0)
     scores = [pk[0] for pk in a.peaks]
     assert scores == sorted(scores, reverse=True)
     with pytest.raises(ValueError, match="peaks"):

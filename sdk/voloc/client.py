@@ -61,7 +61,15 @@ class Match:
                    None if d.get("verify_score") is None else float(d["verify_score"]),
                    None if aligned is None else tuple(float(v) for v in aligned),
                    None if yaw is None else float(yaw),
-                   tuple(tuple(float(v) for v in pk) for pk in d.get("aligned_peaks") or ()))
+                   _peaks(d.get("aligned_peaks")))
+
+
+def _peaks(value) -> tuple:
+    """``aligned_peaks`` of an answer entry: (score, x, y, yaw) tuples."""
+    peaks = tuple(tuple(float(v) for v in pk) for pk in value or ())
+    if any(len(pk) != 4 for pk in peaks):
+        raise ValueError(f"aligned_peaks: each fit must be [score, x, y, yaw], got {value!r}")
+    return peaks
 
 
 @dataclass
@@ -77,8 +85,8 @@ class LocalizationResult:
     sequence_filtered: bool = False    # a session re-ordered top_k by agreement with the previous windows
     sequence_support: float = 0.0      # what the previous windows added to the answer's value (0: none agreed)
     top_k: list[Match] = field(default_factory=list)
-    hypotheses: list[Match] = field(default_factory=list, repr=False)   # every verified candidate, with its
-    #                                   peaks, in verified order (what a session's sequence filter weighs; >= top_k)
+    hypotheses: list[Match] = field(default_factory=list, repr=False)   # every verified candidate with its
+    #                                   peaks, by verification (by the sequence filter's values once it ran)
     map_id: str | None = None
     map_version: str | None = None
     bytes_sent: int = 0
@@ -96,7 +104,8 @@ class LocalizationResult:
 class ClientConfig:
     top_k: int = 5
     verify_k: int = DEFAULT_VERIFY_K      # offline: re-rank this many candidates by geometry (0 = descriptor only);
-    #                                       in "qpc" mode the server's own setting decides (voloc serve --verify-k)
+    #                                       in "qpc" mode the server's setting decides (voloc serve --verify-k) and a
+    #                                       session asks it for this many answers, for its sequence filter
     sequence_filter: bool = True          # sessions: verified windows agree with the previous ones (verify.py)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
@@ -225,14 +234,19 @@ class VOLocClient:
 
     # ---- one query cloud -> a result
 
-    def query(self, qpc) -> LocalizationResult:
+    def query(self, qpc, hypotheses: bool = False) -> LocalizationResult:
+        """One query cloud -> a result. ``hypotheses``: in "qpc" mode, also fetch every verified candidate
+        (``verify_k`` answers instead of ``top_k``, ~0.5 KB each) into ``result.hypotheses``, as a session's
+        sequence filter needs; offline they are always there (nothing is sent)."""
         t0 = time.perf_counter()
         compressed = self.encoder.compress(qpc.points)
         t1 = time.perf_counter()
         timings = {"refine": float(qpc.refine_ms), "gpc": 1e3 * (t1 - t0)}
         if self.mode == "qpc":
-            # the server verifies its own verify_k; ask for as many so that a session's filter sees them all
-            depth = max(self.config.top_k, self.config.verify_k)
+            # the server verifies its own verify_k; a session asks for as many, for its filter
+            from .wire import MAX_TOP_K
+
+            depth = min(max(self.config.top_k, self.config.verify_k if hypotheses else 0), MAX_TOP_K)
             answer = self._transport.localize_qpc(self.map_id, compressed, depth)
             timings["request"] = 1e3 * (time.perf_counter() - t1)
             return self._result(answer, qpc, compressed, timings)
@@ -335,7 +349,7 @@ class LocalizationSession:
     def _emit(self, qpc) -> LocalizationResult | None:
         if qpc is None:
             return None
-        result = self.client.query(qpc)
+        result = self.client.query(qpc, hypotheses=self._sequence is not None)
         result.timings = {"vo": self._vo_ms - qpc.refine_ms, **result.timings}
         self._vo_ms = 0.0
         if self._sequence is not None:
@@ -361,13 +375,15 @@ class WindowSequence:
 
         from .qpc import motion_between
 
-        verified = [m for m in result.hypotheses if m.aligned_peaks]
+        verified = [m for m in result.hypotheses if m.aligned_position is not None and m.aligned_yaw is not None]
         if not verified:
             self.filter.reset()
             self._previous = None
             return
         motion = None if self._previous is None else motion_between(self._previous, qpc)
-        order, values, winner = self.filter.rank([m.aligned_peaks for m in verified], motion)
+        # an answer without peaks (an older server) still has its best fit
+        fits = [m.aligned_peaks or ((m.verify_score or 0.0, *m.aligned_position[:2], m.aligned_yaw),) for m in verified]
+        order, values, winner = self.filter.rank(fits, motion)
         # each candidate answers with its best-supported fit; the unverified rest keeps the descriptor's order
         ranked = [replace(verified[i], verify_score=winner[i][0], aligned_yaw=winner[i][3],
                           aligned_position=(winner[i][1], winner[i][2], verified[i].aligned_position[2]))

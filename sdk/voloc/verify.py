@@ -143,19 +143,23 @@ class BevVerifier:
         shift = ((i - r) * cell, (j - r) * cell)
         norm = 1.0 / query.cells if query.cells else 0.0
         score = round(min(max(float(excess[y]) * norm, 0.0), 1.0), 6)
-        # the yaw between the grid's steps: the vertex of the parabola through the best step and its neighbours
-        e0, e1, e2 = excess[y - 1], excess[y], excess[(y + 1) % len(excess)]
-        curve = e0 - 2.0 * e1 + e2
-        offset = float(np.clip(0.5 * (e0 - e2) / curve, -0.5, 0.5)) if curve < 0 else 0.0
-        yaw = float(wrap_angle(self.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))
+        yaw = self._refined_yaw(y, excess[y - 1], excess[y], excess[(y + 1) % len(excess)])
         c = np.asarray(centre, dtype=np.float64)
         position = (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2]))
         best = (score, position[0], position[1], yaw)
         return Alignment(score, yaw, shift, position, (best,) + self._other_peaks(flat, best, c, norm))
 
+    def _refined_yaw(self, y: int, e0: float, e1: float, e2: float) -> float:
+        """The yaw between the grid's steps: the vertex of the parabola through step ``y``'s value ``e1`` and its
+        neighbours' (``e0`` before, ``e2`` after), wrapped into (-pi, pi]."""
+        curve = e0 - 2.0 * e1 + e2
+        offset = float(np.clip(0.5 * (e0 - e2) / curve, -0.5, 0.5)) if curve < 0 else 0.0
+        return float(wrap_angle(self.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))
+
     def _other_peaks(self, flat: np.ndarray, best, centre: np.ndarray, norm: float) -> tuple:
         """Up to ``peaks - 1`` further fits of the excess volume ``flat`` (yaws, shifts), best first, each at least
-        ``PEAK_SEPARATION`` (metres or degrees) from every fit already kept; greedy over its 256 best cells."""
+        ``PEAK_SEPARATION`` (metres or degrees) from every fit already kept; greedy over its 256 best cells. Each
+        yaw is refined like the best fit's, through its neighbouring steps at the same shift."""
         want = self.config.peaks - 1
         if want <= 0:
             return ()
@@ -168,11 +172,14 @@ class BevVerifier:
         far2, turn = PEAK_SEPARATION[0] ** 2, np.deg2rad(PEAK_SEPARATION[1])
         kept = [best[1:]]
         out = []
-        for f, x, y, a in zip(top.tolist(), xs, ys, self.yaws[yi].tolist()):   # greedy: plain floats are fastest
+        steps = len(flat)
+        for f, x, y, a, k, cell_index in zip(top.tolist(), xs, ys, self.yaws[yi].tolist(), yi.tolist(),
+                                             rest.tolist()):   # greedy on plain floats: the fastest here
             if any((x - kx) ** 2 + (y - ky) ** 2 < far2 and abs(math.remainder(a - ka, 2 * math.pi)) < turn
                    for kx, ky, ka in kept):
                 continue
-            out.append((round(min(max(float(flat.flat[f]) * norm, 0.0), 1.0), 6), x, y, a))
+            yaw = self._refined_yaw(k, flat[k - 1, cell_index], flat[k, cell_index], flat[(k + 1) % steps, cell_index])
+            out.append((round(min(max(float(flat.flat[f]) * norm, 0.0), 1.0), 6), x, y, yaw))
             kept.append((x, y, a))
             if len(out) == want:
                 break
@@ -238,6 +245,7 @@ class CandidateSpectra:
                 self.hits += 1
                 return spectrum
         spectrum = self.verifier.candidate(self.candidate_points(row))   # outside the lock: reads the map file
+        spectrum.setflags(write=False)                                    # shared by every caller
         with self._lock:
             self.misses += 1
             self._items[row] = spectrum
@@ -253,7 +261,8 @@ def verified_answers(ranked, rest=()) -> list[dict]:
     then the unverified ``rest`` of the shortlist as they were (the offline client and the QPC endpoint answer
     alike)."""
     return ([dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad,
-                  aligned_peaks=[list(pk) for pk in a.peaks]) for c, a in ranked] + [h.to_dict() for h in rest])
+                  aligned_peaks=[[pk[0], round(pk[1], 3), round(pk[2], 3), round(pk[3], 5)] for pk in a.peaks])
+             for c, a in ranked] + [h.to_dict() for h in rest])
 
 
 def wrap_angle(a):
@@ -286,7 +295,7 @@ class SequenceFilter:
     Chosen on the validation twins 03, 05 and 08 (all windows in drive order; see ``tools/export/README.md``).
     Session 8's filter (the previous window only, each candidate's best fit, the 5 a client receives) took R@1
     from 88.9 / 55.5 / 22.4 to 92.6 / 61.8 / 29.8 (sum 184.2); session 9's (10 windows, the 6 distinct fits of
-    each of the 25 verified candidates) to 92.6 / 77.3 / 61.5 (231.4). It helps most where single windows are
+    each of the 25 verified candidates) to 96.3 / 76.4 / 59.6 (232.3). It helps most where single windows are
     ambiguous: a grid of streets fits many places, a sequence of them few."""
 
     def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0,
@@ -312,9 +321,9 @@ class SequenceFilter:
         scores of the current window's hypotheses; ``motion`` (2,) the VO displacement of the box centre since the
         previous window, in the box frame (None: the chain is broken, nothing earlier agrees). Returns (H,)
         values."""
-        p = np.asarray(positions, dtype=np.float64).reshape(len(scores), -1)[:, :2]
-        y = np.asarray(yaws, dtype=np.float64).reshape(-1)
         values = np.asarray(scores, dtype=np.float64).reshape(-1).copy()
+        p = np.asarray(positions, dtype=np.float64).reshape(len(values), -1)[:, :2] if len(values) else np.zeros((0, 2))
+        y = np.asarray(yaws, dtype=np.float64).reshape(-1)
         if motion is None:
             self.reset()
         else:
@@ -332,7 +341,7 @@ class SequenceFilter:
             support = np.maximum(support, self.decay ** age * np.where(near & same_yaw, v0[None], 0.0).max(axis=1))
         values += self.gamma * support
         self._past = (self._past + [(p, y, values, self._travel.copy())])[-self.memory:]
-        return values
+        return values.copy()   # the filter keeps its own
 
     def rank(self, candidate_peaks, motion=None) -> tuple[np.ndarray, np.ndarray, list]:
         """One window's verified candidates through ``update``: ``candidate_peaks`` holds each candidate's fits
