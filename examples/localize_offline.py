@@ -11,6 +11,7 @@ reused while the server's version does not change (also when the server is down)
     python examples/localize_offline.py $D/map.vlmap $D/sequences/loop
 """
 
+import math
 import sys
 
 from voloc.client import VOLocClient
@@ -21,7 +22,10 @@ with VOLocClient(map_source, mode="offline") as client:   # verifies the descrip
     results = client.localize_all(seq_dir)
 for r in results:
     x, y, z = r.position   # the aligned position of the query (verified), else the sub-map's centre
+    heading = "-" if r.heading_rad is None else f"{math.degrees(r.heading_rad):6.1f} deg"
+    # sequence_support > 0: the answer agrees with the drive's past windows (the session's sequence filter)
     print(f"frames {r.frames[0]:4d}-{r.frames[1]:4d}: segment {r.segment_id:3d} at ({x:7.1f}, {y:7.1f}) m, "
-          f"score {r.score:.3f}, verified {r.verified}, top-5 {[m.segment_id for m in r.top_k]}")
+          f"heading {heading}, verified {r.verified}, support {r.sequence_support:.2f}, "
+          f"top-5 {[m.segment_id for m in r.top_k]}")
 if results:
     print(f"the drive ends near segment {results[-1].segment_id}")
