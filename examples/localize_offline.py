@@ -17,7 +17,7 @@ import sys
 from voloc.client import VOLocClient
 
 map_source, seq_dir = sys.argv[1], sys.argv[2]
-with VOLocClient(map_source, mode="offline") as client:   # verifies the descriptor's top 25 on the device
+with VOLocClient(map_source, mode="offline") as client:   # verifies the descriptor's top 50 on the device
     print(f"map {client.map_id} (version {client.map_version}) from {client.map_path}")
     results = client.localize_all(seq_dir)
 for r in results:

@@ -289,9 +289,10 @@ def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
     import json
 
     from voloc.server import app_from_env
+    from voloc.verify import DEFAULT_TOP_K
 
     a, _, _ = make_map(tmp_path / "a.vlmap", 5, seed=1, map_id="a")
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None, "verify_k": 3}))
     assert app_from_env().state.localizer.verify_k == 3
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None}))
-    assert app_from_env().state.localizer.verify_k == 25
+    assert app_from_env().state.localizer.verify_k == DEFAULT_TOP_K   # the verifier's default (50)

@@ -27,7 +27,10 @@ def test_align_recovers_shift_and_yaw_of_a_turned_sparse_query():
     #                        the mean overlap of all placements
 
 
-def test_rerank_puts_the_true_place_first_among_distractors():
+@pytest.mark.parametrize("yaw_step,margin", [(10.0, 0.1), (5.0, 0.2)])
+def test_rerank_puts_the_true_place_first_among_distractors(yaw_step, margin):
+    """The true place wins by a margin: at the default 10-degree steps the query's -75 degrees lies between two
+    steps (measured: 0.58 against 0.43 for the runner-up), at 5 degrees on one (0.2 and more)."""
     world = town(seed=2)
     rng = np.random.default_rng(3)
     centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
@@ -36,9 +39,9 @@ def test_rerank_puts_the_true_place_first_among_distractors():
     query = query[rng.random(len(query)) < 0.25]
     order = rng.permutation(len(centres))                  # the descriptor's (here random) ranking
     cands = [Candidate(i, i, (*centres[i], 4.0), 1.0 - 0.01 * k) for k, i in enumerate(order)]
-    ranked = BevVerifier().rerank(query, cands, lambda row: crop(world, centres[row]))
+    ranked = BevVerifier(VerifyConfig(yaw_step_deg=yaw_step)).rerank(query, cands, lambda row: crop(world, centres[row]))
     assert ranked[0][0].row == truth
-    assert ranked[0][1].score > ranked[1][1].score + 0.2
+    assert ranked[0][1].score > ranked[1][1].score + margin
     best = ranked[0][1].position
     assert np.hypot(best[0] - 5.0, best[1] - 3.0) <= 1.5
     scores = [a.score for _, a in ranked]
@@ -159,7 +162,8 @@ def test_sequence_filter_prefers_hypotheses_that_agree_with_the_last_window():
 
 def test_yaw_is_refined_between_the_grid_steps():
     """Over random turns and shifts of sparse queries, the refined yaw is closer to the truth than even the nearest
-    5-degree step could be (measured: median 0.57 against 1.23 degrees over 40 towns)."""
+    5-degree step could be, with the default 10-degree steps (measured on these 20 towns: median 0.92 degrees,
+    against 1.35 for the nearest 5-degree step and 2.37 for the nearest 10-degree one; at 5-degree steps 0.66)."""
     rng = np.random.default_rng(0)
     v = BevVerifier()
     refined, nearest_step = [], []

@@ -12,7 +12,7 @@ encoder -> the aggregator -> a 256-d descriptor. What leaves the device depends 
 - ``"offline"``: nothing; ``map_url`` is a local ``.vlmap`` or a map URL whose file is downloaded once into the
   cache (``voloc.mapcache``) and searched on the device. The descriptor is rounded exactly as it would be sent, so
   offline and online answers agree. Offline, the client also holds the map's compressed points, so by default it
-  re-ranks the descriptor's top ``verify_k`` (25) by geometric verification (``voloc.verify``): ``top_k`` is then
+  re-ranks the descriptor's top ``verify_k`` (50) by geometric verification (``voloc.verify``): ``top_k`` is then
   in verification order, each match carries its ``verify_score`` and ``aligned_position``, ``result.position`` is
   the aligned position of the query box centre, ``result.heading_rad`` the camera's heading in the map and
   ``result.verified`` is True. ``verify_k=0`` gives the

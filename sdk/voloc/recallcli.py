@@ -36,13 +36,13 @@ def register(subparsers) -> None:
     p.add_argument("--aggregator-fp32", help="fp32 aggregator (default: models/aggregator.onnx)")
     p.add_argument("--verify-k", type=int, default=None, metavar="K",
                    help="also re-rank the descriptor's top K by geometric verification against the map's compressed "
-                   "points (voloc.verify; default: 25; 0: off)")
+                   "points (voloc.verify; default: 50; 0: off)")
     p.set_defaults(func=_eval_recall)
 
     from .benchcli import bench_subparsers
 
     q = bench_subparsers(subparsers).add_parser("query", help="refine + GPC + aggregate time per query cloud "
-                                                "(and the geometric verification of the top 25 after it)")
+                                                "(and the geometric verification of the top 50 after it)")
     q.add_argument("--json", required=True, metavar="OUT")
     q.add_argument("--png", metavar="PNG", help="plot (default: OUT with .png)")
     q.add_argument("--seq", metavar="SEQ_DIR", help="camera sequence whose QPCs are timed (default: a synthetic "

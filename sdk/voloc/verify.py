@@ -29,10 +29,13 @@ Chosen on validation twins (03, 05, 08; never the test twins 07 and 10) in sessi
 top 25, summed over the three (at min_z -4 m): the best overlap alone 122, peak-to-sidelobe ratio 127, peak
 minus the mean over all yaws 153, this score 148; at -3.5 m 119 / - / 156 / 169 (the pick); at -4.5, -3 and
 -2.5 m this score 141, 155 and 123. Dividing by the query cells inside the candidate's box lost too (see
-``tools/export/README.md``).
+``tools/export/README.md``). Session 9 (the same validation twins, all windows): 10-degree steps scored the same
+as 5 (R@1 after re-ranking 25: 165.5 against 166.7; in sequence 232.3 both) at 0.43x the cost, and the saving went
+into a deeper shortlist: the top 50 at 10 degrees cost about what the top 25 did at 5 and scored 175.5 (in
+sequence 269.5).
 
-Grids are small (N ~ 72 cells a side at 1 m), so a candidate costs ~72 small FFTs (~2 ms here, one thread) and
-the query's own grids are made once per query. Pure numpy.
+Grids are small (N ~ 80 cells a side at 1 m), so a candidate costs 36 small FFTs (~1.5 ms here, one thread, with
+its 6 best fits) and the query's own grids are made once per query. Pure numpy.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 
-DEFAULT_TOP_K = 25   # candidates verified per query: R@1 after re-ranking 25 beat 10 on every validation twin
+DEFAULT_TOP_K = 50   # candidates verified per query (session 9: at 10-degree yaws 50 cost what 25 did at 5)
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ class VerifyConfig:
     top_k: int = DEFAULT_TOP_K   # candidates of the descriptor search that are verified (0 = no verification)
     cell_m: float = 1.0          # bird's-eye grid cell
     min_z_m: float = -3.5        # keep points above this height in the box frame (centre = sensor + 4 m)
-    yaw_step_deg: float = 5.0
+    yaw_step_deg: float = 10.0
     max_shift_m: float = 22.0    # the farthest offset between query and candidate box centres that is tried
     dilate_cells: int = 1        # the candidate's grid is grown by this many cells
     box_half_m: float = 20.0     # half the box's horizontal size (40 x 40 m sub-maps)
@@ -225,7 +228,7 @@ class BevVerifier:
 
 class CandidateSpectra:
     """One map's candidate spectra (``BevVerifier.candidate`` of ``candidate_points(row)``), made on first use
-    and kept for the ``size`` rows used last: the windows of a drive share most of their 25 candidates, and a
+    and kept for the ``size`` rows used last: the windows of a drive share most of their 50 candidates, and a
     server's queries share its map (a spectrum is ~23 KB). Call it with a row; thread-safe (a server verifies in
     worker threads)."""
 

@@ -64,12 +64,12 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
                 top = np.argsort(-sim, axis=1)[:, :k]
                 pick = top[ar, s[ar[:, None], top].argmax(1)]
                 row[f"rerank{k}_r1"] = r1(pick)
-            if sequence:   # the session's filter over the verified top 25, the windows in drive order
-                top = np.argsort(-sim, axis=1)[:, :DEFAULT_TOP_K]
+            for k in ks if sequence else ():   # the session's filter over the verified top k, in drive order
+                top = np.argsort(-sim, axis=1)[:, :k]
                 order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's order
-                ranked, _ = sequence_ranking(np.array(order), [[alignments[r][j] for j in o] for r, o in enumerate(order)],
-                                          qpcs)
-                row["sequence_r1"] = r1(ranked[:, 0])
+                ranked, _ = sequence_ranking(np.array(order),
+                                             [[alignments[r][j] for j in o] for r, o in enumerate(order)], qpcs)
+                row["sequence_r1" if k == DEFAULT_TOP_K else f"sequence{k}_r1"] = r1(ranked[:, 0])
             rows.append(row)
             print(json.dumps(row), flush=True)
     return rows
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("--k", default="10,25", help="re-ranking depths (comma-separated)")
     p.add_argument("--every", type=int, default=1, help="use every n-th query window")
     p.add_argument("--sequence", action="store_true", help="also R@1 of voloc.verify.SequenceFilter over the "
-                   "verified top 25 (all windows in drive order: needs --every 1)")
+                   "verified top K of each --k (all windows in drive order: needs --every 1)")
     p.add_argument("--aggregator", help="int8 aggregator of the queries (default: the shipped one); the maps "
                    "must have been built with its fp32 twin")
     p.add_argument("--json", required=True, metavar="OUT")
