@@ -236,7 +236,7 @@ class VOLocClient:
 
     def query(self, qpc, hypotheses: bool = False) -> LocalizationResult:
         """One query cloud -> a result. ``hypotheses``: in "qpc" mode, also fetch every verified candidate
-        (``verify_k`` answers instead of ``top_k``, ~0.5 KB each) into ``result.hypotheses``, as a session's
+        (``verify_k`` answers instead of ``top_k``, ~0.4 KB each) into ``result.hypotheses``, as a session's
         sequence filter needs; offline they are always there (nothing is sent)."""
         t0 = time.perf_counter()
         compressed = self.encoder.compress(qpc.points)

@@ -39,6 +39,7 @@ DEMO_LOOP_M = 300.0
 DEMO_LAPS = 1.25
 MODES = ("descriptor", "qpc", "offline")
 SESSION = "offline session"   # the offline results through a session's sequence filter (client.WindowSequence)
+REPORTED = (*MODES, SESSION)   # the rows of the report, in order
 STAGES = ("vo", "refine", "gpc", "aggregate", "request", "search")  # per query window, in pipeline order
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
@@ -200,7 +201,7 @@ def score_queries(queries: list[Query], map_path: Path, truth: np.ndarray) -> di
         centers = np.array([s.center for s in m.segments], np.float64)
         row_of = {s.id: i for i, s in enumerate(m.segments)}
     out: dict = {}
-    modes = [mode for mode in (*MODES, SESSION) if queries and mode in queries[0].results]
+    modes = [mode for mode in REPORTED if queries and mode in queries[0].results]
     for mode in modes:
         results = [q.results[mode] for q in queries]
         k = min(min(len(r.top_k) for r in results), 5)
@@ -372,7 +373,7 @@ def run_demo(out_dir: Path, *, seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_
                                          f"{scores['offline_equals_qpc_top_k']} windows; verified top-1 = the "
                                          f"descriptor's (descriptor mode) for {scores['qpc_equals_descriptor_top_1']}"))
     table = [("mode", "queries", "recall@1", "recall@5", "bytes sent / query", "bytes received / query")]
-    for mode in (*MODES, SESSION):
+    for mode in REPORTED:
         if mode in scores:
             s = scores[mode]
             sent = (f"{s['bytes_sent_median']:.0f}" if mode not in ("offline", SESSION)

@@ -206,12 +206,16 @@ def _eval_recall(args) -> int:
         err = np.linalg.norm(aligned[:, :2] - truth[:, :2], axis=1)
         centre_err = np.linalg.norm(db_pos[ranking[:, 0], :2] - truth[:, :2], axis=1)
         axis = map_from_cam(seq)[[q.centre_frame for q in qpcs], :3, 2]   # the true optical axes
-        heading = yaws + np.array([q.stats["heading_box_rad"] for q in qpcs])
-        heading_err = np.rad2deg(np.abs(wrap_angle(heading - np.arctan2(axis[:, 1], axis[:, 0]))))
+        true_heading = np.arctan2(axis[:, 1], axis[:, 0])
+        box_heading = np.array([q.stats["heading_box_rad"] for q in qpcs])   # the camera's, in each box frame
+
+        def heading_err(yaw):   # degrees between the camera heading so aligned (map = yaw + box) and the truth
+            return np.rad2deg(np.abs(wrap_angle(yaw + box_heading - true_heading)))
+
+        heading_err_verified = heading_err(yaws)
         seq_hit = np.array(sr["hit_at_1"])
         seq_err = np.linalg.norm(seq_fits[:, 1:3] - truth[:, :2], axis=1)
-        seq_heading = seq_fits[:, 3] + np.array([q.stats["heading_box_rad"] for q in qpcs])
-        seq_heading_err = np.rad2deg(np.abs(wrap_angle(seq_heading - np.arctan2(axis[:, 1], axis[:, 0]))))
+        seq_heading_err = heading_err(seq_fits[:, 3])
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
                     "verify_ms": float(np.median(ms)),
@@ -232,8 +236,9 @@ def _eval_recall(args) -> int:
                         "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
                         "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
                         "verified_centre_error_m_median": float(np.median(centre_err[hit])) if hit.any() else None,
-                        "verified_heading_error_deg_median": float(np.median(heading_err[hit])) if hit.any() else None,
-                        "verified_heading_error_deg_p90": float(np.percentile(heading_err[hit], 90))
+                        "verified_heading_error_deg_median": float(np.median(heading_err_verified[hit]))
+                        if hit.any() else None,
+                        "verified_heading_error_deg_p90": float(np.percentile(heading_err_verified[hit], 90))
                         if hit.any() else None,
                         "verify_ms_note": "median per query, one thread: query grids + candidate grids from the "
                         "map's compressed points + alignment of each of the top K"})

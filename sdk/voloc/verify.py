@@ -84,9 +84,9 @@ class Alignment:
     """The best fit of a query on one candidate: score in [0, 1], the query box frame's yaw in the map frame
     (map = R(yaw) box + position), the shift of the query box centre from the candidate's (metres, map axes) and
     so the query box centre in the map frame. ``peaks``: the ``VerifyConfig.peaks`` best distinct fits on this
-    candidate as (score, x, y, yaw) in the map frame, this one first (others at least ``PEAK_SEPARATION`` apart,
-    yaws on the grid's steps): on a grid of streets the right fit is often the second or third, and the
-    ``SequenceFilter`` picks it out by its agreement with the previous windows."""
+    candidate as (score, x, y, yaw) in the map frame, this one first (others at least ``PEAK_SEPARATION`` apart
+    on the grid's steps, each yaw then refined like this one's): on a grid of streets the right fit is often the
+    second or third, and the ``SequenceFilter`` picks it out by its agreement with the previous windows."""
 
     score: float
     yaw_rad: float
@@ -145,7 +145,7 @@ class BevVerifier:
         i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
         shift = ((i - r) * cell, (j - r) * cell)
         norm = 1.0 / query.cells if query.cells else 0.0
-        score = round(min(max(float(excess[y]) * norm, 0.0), 1.0), 6)
+        score = _score(excess[y], norm)
         yaw = self._refined_yaw(y, excess[y - 1], excess[y], excess[(y + 1) % len(excess)])
         c = np.asarray(centre, dtype=np.float64)
         position = (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2]))
@@ -182,7 +182,7 @@ class BevVerifier:
                    for kx, ky, ka in kept):
                 continue
             yaw = self._refined_yaw(k, flat[k - 1, cell_index], flat[k, cell_index], flat[(k + 1) % steps, cell_index])
-            out.append((round(min(max(float(flat.flat[f]) * norm, 0.0), 1.0), 6), x, y, yaw))
+            out.append((_score(flat.flat[f], norm), x, y, yaw))
             kept.append((x, y, a))
             if len(out) == want:
                 break
@@ -268,6 +268,11 @@ def verified_answers(ranked, rest=()) -> list[dict]:
              for c, a in ranked] + [h.to_dict() for h in rest])
 
 
+def _score(excess, norm: float) -> float:
+    """An excess overlap as a score: divided by the query's occupied cells (``norm`` = 1 / cells), in [0, 1]."""
+    return round(min(max(float(excess) * norm, 0.0), 1.0), 6)
+
+
 def wrap_angle(a):
     """Angles (radians) wrapped into (-pi, pi]."""
     return np.angle(np.exp(1j * np.asarray(a, dtype=np.float64)))
@@ -298,7 +303,8 @@ class SequenceFilter:
     Chosen on the validation twins 03, 05 and 08 (all windows in drive order; see ``tools/export/README.md``).
     Session 8's filter (the previous window only, each candidate's best fit, the 5 a client receives) took R@1
     from 88.9 / 55.5 / 22.4 to 92.6 / 61.8 / 29.8 (sum 184.2); session 9's (10 windows, the 6 distinct fits of
-    each of the 25 verified candidates) to 96.3 / 76.4 / 59.6 (232.3). It helps most where single windows are
+    each of the 25 verified candidates) to 96.3 / 76.4 / 59.6 (232.3), and over the top 50 at 10-degree yaws (the
+    defaults) to 100.0 / 90.0 / 79.5 (269.5). It helps most where single windows are
     ambiguous: a grid of streets fits many places, a sequence of them few."""
 
     def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0,

@@ -25,7 +25,7 @@ from voloc.aggregate import PlaceEncoder
 from voloc.mapfile import MapFile
 from voloc.recall import recall_at_k
 from voloc.recallcli import query_windows, sequence_ranking
-from voloc.verify import DEFAULT_TOP_K, BevVerifier, VerifyConfig
+from voloc.verify import BevVerifier, VerifyConfig
 
 
 def score_matrix(verifier: BevVerifier, m: MapFile, clouds) -> tuple[np.ndarray, list]:
@@ -60,16 +60,15 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
             row = {"case": str(seq_dir), "variant": variant, "queries": len(truth),
                    "descriptor_r1": r1(sim.argmax(1)), "verify_all_r1": r1(s.argmax(1)),
                    "ms_per_pair": 1e3 * (time.perf_counter() - t0) / s.size}
+            by_descriptor = np.argsort(-sim, axis=1)
             for k in ks:
-                top = np.argsort(-sim, axis=1)[:, :k]
-                pick = top[ar, s[ar[:, None], top].argmax(1)]
-                row[f"rerank{k}_r1"] = r1(pick)
-            for k in ks if sequence else ():   # the session's filter over the verified top k, in drive order
-                top = np.argsort(-sim, axis=1)[:, :k]
-                order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's order
-                ranked, _ = sequence_ranking(np.array(order),
-                                             [[alignments[r][j] for j in o] for r, o in enumerate(order)], qpcs)
-                row["sequence_r1" if k == DEFAULT_TOP_K else f"sequence{k}_r1"] = r1(ranked[:, 0])
+                top = by_descriptor[:, :k]
+                row[f"rerank{k}_r1"] = r1(top[ar, s[ar[:, None], top].argmax(1)])
+                if sequence:   # the session's filter over the verified top k, the windows in drive order
+                    order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's
+                    ranked, _ = sequence_ranking(np.array(order),
+                                                 [[alignments[r][j] for j in o] for r, o in enumerate(order)], qpcs)
+                    row[f"sequence{k}_r1"] = r1(ranked[:, 0])
             rows.append(row)
             print(json.dumps(row), flush=True)
     return rows
