@@ -584,3 +584,16 @@ def test_motion_between_windows_needs_one_continuous_vo_frame():
     assert motion_between(a, window((0.0, 20.0, 0.0), up=(0.0, 0.1, 1.0))) is None       # 5.7 degrees
     assert motion_between(a, window((0.0, 20.0, 0.0), segments=2)) is None               # the VO restarted
     assert motion_between(a, window((0.0, 500.0, 0.0))) is None                          # a jump, not travel
+
+
+def test_qpc_keeps_the_camera_path_of_its_window_in_its_box_frame():
+    """A straight 40 m window: five positions from one end to the other along the heading, through the centre."""
+    from voloc.qpc import PATH_SAMPLES
+
+    q = build_qpc(_straight_run(100.0), 20.0)
+    assert q.path.shape == (PATH_SAMPLES, 2)
+    c, s = np.cos(q.stats["heading_box_rad"]), np.sin(q.stats["heading_box_rad"])
+    along = q.path @ np.array([c, s])                       # metres along the camera's heading
+    across = q.path @ np.array([-s, c])
+    np.testing.assert_allclose(along, [-20, -10, 0, 10, 20], atol=1.01)   # frames every metre
+    np.testing.assert_allclose(across, 0, atol=1e-6)

@@ -125,10 +125,10 @@ def test_verified_ranking_through_a_map_file(tmp_path):
     desc = np.stack([np.eye(8)[k] * 0.2 + q_desc * w for k, w in zip(range(1, 7), (0.9, 0.8, 0.7, 0.3, 0.2, 0.1))])
     desc = (desc / np.linalg.norm(desc, axis=1, keepdims=True)).astype(np.float32)   # row 0 best, row 5 worst
     write_map(tmp_path / "t.vlmap", segments, points, desc, map_id="t")
-    truth = np.array([[centres[2][0] + 4.0, -6.0, 4.0]])
+    truth = np.array([[centres[2][0] + 4.0, -2.0, 4.0]])   # 2 m beside the route (the centres, y = 0)
     query = crop(world, truth[0, :2], np.deg2rad(200.0))
     query = query[rng.random(len(query)) < 0.3]
-    ranking, alignments, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], k=5)
+    ranking, alignments, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], VerifyConfig(top_k=5))
     aligned = np.array([a[0].position for a in alignments])
     yaws = np.array([a[0].yaw_rad for a in alignments])
     assert ranking.shape == (1, 6) and sorted(ranking[0]) == list(range(6)) and ranking[0, 5] == 5

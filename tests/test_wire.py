@@ -144,3 +144,31 @@ def test_qpc_points_snapped_like_the_map_arrive_exactly():
     want = np.hstack([xyz, features])
     order = lambda a: a[np.lexsort(a.T[::-1])]  # noqa: E731
     assert np.array_equal(order(got), order(want))
+
+
+def test_qpc_heading_and_path_travel_with_a_prior_and_without():
+    pts = _query_cloud(np.random.default_rng(5), 200)
+    plain = wire.decode_qpc_request(wire.encode_qpc_request(pts))
+    assert plain.heading is None and plain.path is None
+    path = np.array([[-20.0, 0.5], [-10.0, 0.25], [0.0, 0.0], [10.0, -0.5], [19.5, -1.0]])
+    for prior in (None, ((1, 2, 3), 40)):
+        for sent in (None, path):
+            body = wire.encode_qpc_request(pts, prior=prior, heading=7.0, path=sent)   # wrapped into [-pi, pi]
+            req = wire.decode_qpc_request(body)
+            assert req.heading == pytest.approx(7.0 - 2 * np.pi, abs=1e-6)
+            assert (req.prior is None) == (prior is None)
+            if sent is None:
+                assert req.path is None
+            else:
+                np.testing.assert_array_equal(req.path, path)   # these values are exact in float32
+            np.testing.assert_array_equal(np.sort(req.xyz, axis=0), np.sort(plain.xyz, axis=0))
+    for bad in [{"heading": float("nan")}, {"path": path}, {"heading": 0.0, "path": np.zeros((17, 2))},
+                {"heading": 0.0, "path": [[0.0, np.inf]]}]:
+        with pytest.raises(ValueError, match="heading|path"):
+            wire.encode_qpc_request(pts, **bad)
+    body = wire.encode_qpc_request(pts, heading=0.5, path=path)
+    at = body.index(struct.pack("<fB", 0.5, 5))
+    with pytest.raises(WireFormatError, match="heading"):
+        wire.decode_qpc_request(body[:at] + struct.pack("<f", float("inf")) + body[at + 4:])
+    with pytest.raises(WireFormatError, match="path"):
+        wire.decode_qpc_request(body[:at + 4] + bytes([200]) + body[at + 5:])

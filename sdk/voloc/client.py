@@ -144,7 +144,7 @@ class VOLocClient:
         self.camera = _camera_matrix(camera)
         self.map_url = str(map_url)
         self._encoder = None
-        self._index = self._transport = self._map = self._verifier = self._spectra = None
+        self._index = self._transport = self._map = self._verifier = self._spectra = self._route = None
         if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
             raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
         self.map_id, self.map_version = map_id, None
@@ -247,7 +247,9 @@ class VOLocClient:
             from .wire import MAX_TOP_K
 
             depth = min(max(self.config.top_k, self.config.verify_k if hypotheses else 0), MAX_TOP_K)
-            answer = self._transport.localize_qpc(self.map_id, compressed, depth)
+            heading = qpc.stats.get("heading_box_rad")
+            answer = self._transport.localize_qpc(self.map_id, compressed, depth, heading=heading,
+                                                  path=None if heading is None else qpc.path)
             timings["request"] = 1e3 * (time.perf_counter() - t1)
             return self._result(answer, qpc, compressed, timings)
         descriptor = self.encoder.aggregator.describe(compressed[:, :3], compressed[:, 3:])
@@ -266,7 +268,9 @@ class VOLocClient:
         timings["search"] = 1e3 * (t3 - t2)
         top = [h.to_dict() for h in hits]
         if k:
-            ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points, spectra=self._spectra)
+            ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points, spectra=self._spectra,
+                                          route=self._route, heading=qpc.stats.get("heading_box_rad"),
+                                          path=qpc.path)
             top = verified_answers(ranked, hits[k:])
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
         answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:max(self.config.top_k, k)]}
@@ -280,7 +284,10 @@ class VOLocClient:
 
             self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k))
             if self._map is not None:   # consecutive windows share most candidates: keep their spectra
+                from .route import Route
+
                 self._spectra = CandidateSpectra(self._verifier, self._map.segment_points)
+                self._route = Route.from_segments(self._map.segments)
         return self._verifier
 
     def _result(self, answer: dict, qpc, compressed, timings) -> LocalizationResult:

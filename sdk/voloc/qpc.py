@@ -34,6 +34,7 @@ from .refine_workspace import workspace as _workspace
 from .vo.result import VOResult
 
 log = logging.getLogger("voloc.qpc")
+PATH_SAMPLES = 5   # camera positions a QPC keeps along its window (ends included): the verifier's route gate
 
 
 @dataclass
@@ -65,6 +66,7 @@ class QPC:
     raw_points: int                   # cropped points before refinement
     refine_ms: float
     stats: dict = field(default_factory=dict)
+    path: np.ndarray | None = None    # (PATH_SAMPLES, 2) camera positions along the window, box frame, metres
 
     @property
     def centre_frame(self) -> int:
@@ -616,11 +618,13 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     else:
         out, stats = local, {"refine_ms": 0.0, "refined": False}
     forward = R @ result.world_from_cam[centre_frame, :3, 2]   # the camera's optical axis in the box frame
+    path = (result.positions[frames[np.linspace(0, len(frames) - 1, PATH_SAMPLES).round().astype(int)]]
+            - centre_world) @ R.T
     stats.update(start_m=start_m, centre_frame=centre_frame,
                  heading_box_rad=float(np.arctan2(forward[1], forward[0])),
                  vo_segments=int(result.info.get("segments", 1)))
     return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
-               stats["refine_ms"], stats)
+               stats["refine_ms"], stats, path[:, :2].copy())
 
 
 def motion_between(previous: QPC, current: QPC, max_tilt_deg: float = 3.0) -> np.ndarray | None:

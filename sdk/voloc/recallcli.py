@@ -37,6 +37,9 @@ def register(subparsers) -> None:
     p.add_argument("--verify-k", type=int, default=None, metavar="K",
                    help="also re-rank the descriptor's top K by geometric verification against the map's compressed "
                    "points (voloc.verify; default: 50; 0: off)")
+    p.add_argument("--route-gate", type=float, default=None, metavar="M",
+                   help="verification keeps only fits within M metres of the map's route, the camera along it "
+                   "(voloc.route; default: VerifyConfig's; 0: off)")
     p.set_defaults(func=_eval_recall)
 
     from .benchcli import bench_subparsers
@@ -111,20 +114,25 @@ def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
     return seq, result, qpcs, true_centres(seq, qpcs)
 
 
-def lidar_queries(lidar_dir, qpcs, truth) -> list[np.ndarray]:
-    """The LiDAR of every query window, around the true centre, in the vehicle's heading (a LiDAR query)."""
+def lidar_queries(lidar_dir, qpcs, truth) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The LiDAR of every query window, around the true centre, in the vehicle's heading (a LiDAR query), and
+    the sensor's path through it in the same frame (as ``QPC.path``: ``PATH_SAMPLES`` (x, y) positions)."""
     from .kitti import load_sequence
     from .mapbuild import window_cloud
+    from .qpc import PATH_SAMPLES
 
     seq = load_sequence(lidar_dir)
     m = seq.map_from_velo
-    out = []
+    out, paths = [], []
     for q, centre in zip(qpcs, truth):
         cloud = window_cloud(seq.scan, m, range(q.frames[0], q.frames[1] + 1), centre)
         yaw = np.arctan2(m[q.centre_frame, 1, 0], m[q.centre_frame, 0, 0])
         c, s = np.cos(-yaw), np.sin(-yaw)
-        out.append((cloud @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32).T).astype(np.float32))
-    return out
+        turn = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
+        out.append((cloud @ turn.T).astype(np.float32))
+        frames = np.linspace(q.frames[0], q.frames[1], PATH_SAMPLES).round().astype(int)
+        paths.append(((m[frames, :3, 3] - np.asarray(centre)[:3]) @ turn.T.astype(np.float64))[:, :2])
+    return out, paths
 
 
 def _eval_recall(args) -> int:
@@ -137,6 +145,12 @@ def _eval_recall(args) -> int:
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
     if verify_k < 0:
         print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
+        return 1
+    try:
+        verify_config = VerifyConfig(top_k=verify_k, **({} if args.route_gate is None else
+                                                         {"route_gate_m": args.route_gate}))
+    except ValueError as exc:
+        print(f"voloc: error: --route-gate: {exc}", file=sys.stderr)
         return 1
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
@@ -180,7 +194,7 @@ def _eval_recall(args) -> int:
     if args.lidar:
         from .scancontext import rank
 
-        clouds = lidar_queries(args.lidar, qpcs, truth)
+        clouds, lidar_paths = lidar_queries(args.lidar, qpcs, truth)
         lidar_compressed, lq = zip(*(encoder.encode(c) for c in clouds))
         lq = np.array(lq)
         lr = recall_at_k(db_pos, db_desc, truth, lq)
@@ -194,7 +208,9 @@ def _eval_recall(args) -> int:
         curves["Scan Context (LiDAR, raw sub-maps)"] = sc["curve"]
         details["scan_context_database"] = sc["n_database"]
     if verify_k:
-        ranking, alignments, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_k)
+        box_heading = np.array([q.stats["heading_box_rad"] for q in qpcs])   # the camera's, in each box frame
+        ranking, alignments, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_config,
+                                                   headings=box_heading, paths=[q.path for q in qpcs])
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
         seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
@@ -207,7 +223,6 @@ def _eval_recall(args) -> int:
         centre_err = np.linalg.norm(db_pos[ranking[:, 0], :2] - truth[:, :2], axis=1)
         axis = map_from_cam(seq)[[q.centre_frame for q in qpcs], :3, 2]   # the true optical axes
         true_heading = np.arctan2(axis[:, 1], axis[:, 0])
-        box_heading = np.array([q.stats["heading_box_rad"] for q in qpcs])   # the camera's, in each box frame
 
         def heading_err(yaw):   # degrees between the camera heading so aligned (map = yaw + box) and the truth
             return np.rad2deg(np.abs(wrap_angle(yaw + box_heading - true_heading)))
@@ -221,7 +236,9 @@ def _eval_recall(args) -> int:
                     "verify_ms": float(np.median(ms)),
                     "sequence_recall_at_1": sr["recall_at_1"], "sequence_recall_at_5": sr["recall_at_5"]})
         if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
-            lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_k)
+            lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_config,   # cut along the
+                                            headings=np.zeros(len(lq)),              # vehicle: box x forward
+                                            paths=lidar_paths)
             lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
@@ -233,7 +250,7 @@ def _eval_recall(args) -> int:
                         if seq_hit.any() else None,
                         "sequence_note": "the drive's windows in order, each verified answer re-ordered by "
                         "voloc.verify.SequenceFilter over the peaks of its verified candidates (past windows only)",
-                        "verify_config": VerifyConfig(top_k=verify_k).to_dict(),
+                        "verify_config": verify_config.to_dict(),
                         "verified_position_error_m_median": float(np.median(err[hit])) if hit.any() else None,
                         "verified_centre_error_m_median": float(np.median(centre_err[hit])) if hit.any() else None,
                         "verified_heading_error_deg_median": float(np.median(heading_err_verified[hit]))
@@ -263,22 +280,28 @@ def _eval_recall(args) -> int:
     return 0
 
 
-def verified_ranking(map_path, queries, descriptors, k: int, max_k: int = 25):
-    """The descriptor ranking (Q, <= max_k) with its first ``k`` entries re-ordered by ``voloc.verify``, their
-    alignments (per query, the ``k`` ``Alignment`` in the new order) and the verification time per query (ms)."""
+def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None):
+    """The descriptor ranking (Q, <= max_k) with its first ``config.top_k`` entries (a ``VerifyConfig``)
+    re-ordered by ``voloc.verify`` (with the map's route and each query's camera heading and path in its box
+    frame, ``headings`` and ``paths``, when given), their alignments (per query, the ``k`` ``Alignment`` in the new order) and the
+    verification time per query (ms)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
-    from .verify import BevVerifier, VerifyConfig
+    from .route import Route
+    from .verify import BevVerifier
 
-    verifier = BevVerifier(VerifyConfig(top_k=k))
+    verifier, k = BevVerifier(config), config.top_k
+    headings = [None] * len(queries) if headings is None else headings
+    paths = [None] * len(queries) if paths is None else paths
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
+        route = Route.from_segments(m.segments)
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
         ranking, alignments, ms = [], [], []
-        for q, d in zip(queries, descriptors):
+        for q, d, heading, path in zip(queries, descriptors, headings, paths):
             hits = index.search(d, depth)
             t = time.perf_counter()
-            ranked = verifier.rerank(q, hits[:k], m.segment_points)
+            ranked = verifier.rerank(q, hits[:k], m.segment_points, route=route, heading=heading, path=path)
             ms.append(1e3 * (time.perf_counter() - t))
             ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
             alignments.append([a for _, a in ranked])
@@ -333,14 +356,25 @@ def _bench_query(args) -> int:
     if args.seq:
         _, _, qpcs, _ = query_windows(args.seq, vo_cache=args.vo_cache, refined=False)
         clouds = [q.points for q in qpcs]
+        hints = [(q.stats["heading_box_rad"], q.path) for q in qpcs]
     else:
         from .vo.cli import synthetic_street_cloud
 
         clouds = [synthetic_street_cloud(args.points, np.random.default_rng(0))]
+        hints = [(0.0, np.column_stack([np.linspace(-20, 20, 5), np.zeros(5)]))]
+    # the route gate's work: a straight route through k candidates 20 m apart, each with its own raster of the
+    # route (made on a candidate's first use and kept, like its spectrum)
+    centres = np.column_stack([20.0 * np.arange(k), np.zeros(k), np.zeros(k)])
+    from .route import Route
+
+    def route():
+        return Route(centres[:-1, :2], centres[1:, :2]) if k > 1 else Route(centres[:, :2], centres[:, :2])
+
+    kept_route = route()
     stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": [], "verify_cached": []}
     sizes = []
     for _ in range(args.repeat):
-        for c in clouds:
+        for c, (heading, path) in zip(clouds, hints):
             t0 = time.perf_counter()
             refined, _ = refine(c, one_core)
             refined = refined[np.all(np.abs(refined) <= [20.0, 20.0, 7.5], axis=1)]
@@ -351,17 +385,17 @@ def _bench_query(args) -> int:
             t3 = time.perf_counter()
             # verification of the top k: the query's grids, then each candidate's grid (read from the map's
             # compressed points, here the query's own, which costs the same) and its alignment
-            query = verifier.query(compressed)
-            for _ in range(k):
-                verifier.align(query, verifier.candidate(compressed))
+            query, cold_route = verifier.query(compressed, heading, path), route()
+            for centre in centres:
+                verifier.align(query, verifier.candidate(compressed), centre, cold_route)
             t4 = time.perf_counter()
             # the same with the candidates' spectra already made (a server's, or a session's repeated candidates:
             # voloc.verify.CandidateSpectra)
             spectrum = verifier.candidate(compressed)
             t5 = time.perf_counter()
-            query = verifier.query(compressed)
-            for _ in range(k):
-                verifier.align(query, spectrum)
+            query = verifier.query(compressed, heading, path)
+            for centre in centres:
+                verifier.align(query, spectrum, centre, kept_route)
             t6 = time.perf_counter()
             for name, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3, t6 - t5)):
                 stages[name].append(1e3 * v)
@@ -374,7 +408,9 @@ def _bench_query(args) -> int:
            **{f"{k}_ms_p90": float(np.percentile(v, 90)) for k, v in stages.items()},
            "targets": {"aggregate_ms": 25, "total_ms": 80}, "verify_k": k,
            "verify_note": "geometric verification of the top verify_k (voloc.verify), after the total; not in it; "
-           "verify_cached: the same with the candidates' spectra already made (voloc.verify.CandidateSpectra)",
+           "with the route gate (a straight route through the candidates, the window's heading and path); "
+           "verify_cached: the same with the candidates' spectra and route rasters already made "
+           "(voloc.verify.CandidateSpectra, voloc.route.Route.within)",
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
            "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

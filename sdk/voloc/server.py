@@ -307,12 +307,14 @@ class _Localizer:
         self.verify_k = verify_k
         self.verifier = None
         if verify_k:
+            from .route import Route
             from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
             self.verifier = BevVerifier(VerifyConfig(top_k=verify_k))
             # every query of a map draws its candidates from it: their spectra are kept (~23 KB each)
             self.spectra = {map_id: CandidateSpectra(self.verifier, served.mapfile.segment_points)
                             for map_id, served in maps.items()}
+            self.routes = {map_id: Route.from_segments(served.mapfile.segments) for map_id, served in maps.items()}
         self.batchers = {map_id: _Batcher(served.index, batch_window) for map_id, served in maps.items()}
 
     def pick(self, map_id: str | None) -> ServedMap:
@@ -366,12 +368,13 @@ class _Localizer:
             raise _HTTPError(422, "invalid_request", f"the aggregator rejected the query cloud: {exc}") from None
         descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
         points = req.xyz if self.verifier is not None else None   # verification needs the geometry only
-        return await self.search(served, descriptor, req.top_k, req.prior, "qpc", points)
+        return await self.search(served, descriptor, req.top_k, req.prior, "qpc", points, req.heading, req.path)
 
     async def search(self, served: ServedMap, descriptor: np.ndarray, top_k: int, prior, dtype: str,
-                     points: np.ndarray | None = None) -> bytes:
+                     points: np.ndarray | None = None, heading: float | None = None, path=None) -> bytes:
         """Search (batched where there is no prior); with the query's compressed ``points``, re-rank the top
-        ``verify_k`` by geometric verification in a worker thread and answer them in that order."""
+        ``verify_k`` by geometric verification in a worker thread (with the map's route, and the camera's
+        ``heading`` and ``path`` when the request carried them) and answer them in that order."""
         index = served.index
         if index.dim == 0:
             raise _HTTPError(409, "no_descriptors", f"map {served.map_id!r} has no descriptors (built before the "
@@ -394,7 +397,8 @@ class _Localizer:
             k = self.verify_k
             try:
                 ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k],
-                                                 served.mapfile.segment_points, self.spectra[served.map_id])
+                                                 served.mapfile.segment_points, self.spectra[served.map_id],
+                                                 self.routes[served.map_id], heading, path)
             except MapFormatError as exc:   # a candidate's points chunk is damaged on disk
                 raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
             except ValueError as exc:

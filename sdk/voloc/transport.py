@@ -90,10 +90,11 @@ class Transport:
         return self._localize("/v1/localize", map_id, body, wire.DESCRIPTOR_MEDIA_TYPE)
 
     def localize_qpc(self, map_id: str | None, points, top_k: int = 5, prior=None, *,
-                     xyz_step: float = wire.DEFAULT_QPC_XYZ_STEP) -> dict:
+                     xyz_step: float = wire.DEFAULT_QPC_XYZ_STEP, heading: float | None = None, path=None) -> dict:
         """``POST /v1/localize/qpc`` with the compressed query cloud ``points`` (M, 3 + F): the GPC encoder's
-        xyz (metres, relative to the query box centre) and features. Answer as ``localize_descriptor``."""
-        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step)
+        xyz (metres, relative to the query box centre) and features, and the camera's ``heading`` (radians) and
+        ``path`` ((K, 2) metres) in the box frame when known. Answer as ``localize_descriptor``."""
+        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step, heading=heading, path=path)
         return self._localize("/v1/localize/qpc", map_id, body, wire.QPC_MEDIA_TYPE)
 
     def maps(self) -> list[dict]:

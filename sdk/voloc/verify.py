@@ -61,6 +61,8 @@ class VerifyConfig:
     dilate_cells: int = 1        # the candidate's grid is grown by this many cells
     box_half_m: float = 20.0     # half the box's horizontal size (40 x 40 m sub-maps)
     peaks: int = 6               # distinct fits kept per candidate (Alignment.peaks) for the SequenceFilter
+    route_gate_m: float = 5.0    # > 0: only fits within this of the map's route (voloc.route) when one is given
+    route_heading_deg: float = 30.0   # ... whose camera heading is within this of the route's direction (either way)
 
     def __post_init__(self):
         for name in ("cell_m", "yaw_step_deg", "box_half_m"):
@@ -74,6 +76,10 @@ class VerifyConfig:
             raise ValueError(f"VerifyConfig.dilate_cells must be an integer >= 0, got {self.dilate_cells!r}")
         if int(self.peaks) != self.peaks or self.peaks < 1:
             raise ValueError(f"VerifyConfig.peaks must be an integer >= 1, got {self.peaks!r}")
+        if not np.isfinite(self.route_gate_m) or self.route_gate_m < 0:
+            raise ValueError(f"VerifyConfig.route_gate_m must be >= 0 (0: no gate), got {self.route_gate_m!r}")
+        if not 0 < self.route_heading_deg <= 180:
+            raise ValueError(f"VerifyConfig.route_heading_deg must be in (0, 180], got {self.route_heading_deg!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,10 +106,11 @@ PEAK_SEPARATION = (4.0, 15.0)   # metres, degrees: two fits closer than both are
 
 class QueryGrids:
     """A query cloud made ready for alignment (once per query): the conjugate FFTs of its grid at every yaw of
-    its verifier and its count of occupied cells."""
+    its verifier, its count of occupied cells, and where known the camera's heading (radians) and path ((K, 2)
+    positions, metres) in its box frame."""
 
-    def __init__(self, spectra: np.ndarray, cells: int):
-        self.spectra, self.cells = spectra, cells
+    def __init__(self, spectra: np.ndarray, cells: int, heading: float | None = None, path=None):
+        self.spectra, self.cells, self.heading, self.path = spectra, cells, heading, path
 
 
 class BevVerifier:
@@ -116,15 +123,24 @@ class BevVerifier:
         self.n = _fft_size(reach + c.dilate_cells + self.radius + 2)
         self.yaws = np.deg2rad(np.arange(0.0, 360.0, c.yaw_step_deg))
         self._shifts = np.arange(-self.radius, self.radius + 1) % self.n   # grid rows of the shifts -r..r
+        i, j = np.meshgrid(np.arange(-self.radius, self.radius + 1), np.arange(-self.radius, self.radius + 1),
+                           indexing="ij")
+        self._offsets = np.stack([i.ravel(), j.ravel()], axis=1) * c.cell_m   # metres, in the volume's order
 
-    def query(self, points) -> QueryGrids:
+    def query(self, points, heading: float | None = None, path=None) -> QueryGrids:
+        """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's, ``QPC.heading`` and
+        ``QPC.path``) feed the route gate."""
+        if path is not None:
+            path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+            if not np.isfinite(path).all():
+                raise ValueError("the query's camera path must be finite (K, 2) positions in its box frame")
         xy = self._structure(points, "query")
         spectra = []
         for a in self.yaws:
             c, s = np.cos(a), np.sin(a)
             spectra.append(np.fft.rfft2(self._grid(xy @ np.array([[c, s], [-s, c]], np.float32))))
         cells = len(np.unique(np.floor(xy / self.config.cell_m).astype(np.int64), axis=0)) if len(xy) else 0
-        return QueryGrids(np.conj(np.array(spectra)), cells)
+        return QueryGrids(np.conj(np.array(spectra)), cells, None if heading is None else float(heading), path)
 
     def candidate(self, points) -> np.ndarray:
         """The FFT of a candidate's dilated grid (cache it per segment when one map serves many queries)."""
@@ -133,24 +149,75 @@ class BevVerifier:
             g = np.maximum.reduce([np.roll(g, (i, j), axis=(0, 1)) for i in (-1, 0, 1) for j in (-1, 0, 1)])
         return np.fft.rfft2(g)
 
-    def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0)) -> Alignment:
-        """Best yaw and shift of ``query`` on a candidate whose box centre (map frame) is ``centre``."""
+    def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0), route=None) -> Alignment:
+        """Best yaw and shift of ``query`` on a candidate whose box centre (map frame) is ``centre``. With the
+        map's ``route`` (``voloc.route.Route``) and ``route_gate_m`` > 0, only fits the route allows count; a
+        candidate on which it allows none keeps its best fit at score 0 (last among the verified)."""
         n, r, cell = self.n, self.radius, self.config.cell_m
         match = self._crop(np.fft.irfft2(query.spectra * candidate[None], s=(n, n)))
         flat = match.reshape(len(match), -1)
         flat = flat - flat.mean(axis=1, keepdims=True)        # per yaw: each shift's overlap - the mean shift's
-        peaks = flat.argmax(axis=1)
-        excess = flat[np.arange(len(flat)), peaks]
+        c = np.asarray(centre, dtype=np.float64)
+        allowed = None if route is None else self._route_gate(route, c, query.heading, query.path)
+        pick = flat if allowed is None else np.where(allowed, flat, -np.inf)
+        if allowed is not None and not allowed.any():
+            pick, allowed, zero = flat, None, True
+        else:
+            zero = False
+        peaks = pick.argmax(axis=1)
+        excess = pick[np.arange(len(pick)), peaks]
         y = int(np.argmax(excess))
         i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
         shift = ((i - r) * cell, (j - r) * cell)
         norm = 1.0 / query.cells if query.cells else 0.0
-        score = _score(excess[y], norm)
-        yaw = self._refined_yaw(y, excess[y - 1], excess[y], excess[(y + 1) % len(excess)])
-        c = np.asarray(centre, dtype=np.float64)
+        score = 0.0 if zero else _score(excess[y], norm)
+        e = excess if allowed is None else np.where(np.isfinite(excess), excess, flat[:, peaks[y]])
+        yaw = self._refined_yaw(y, e[y - 1], e[y], e[(y + 1) % len(e)])
         position = (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2]))
         best = (score, position[0], position[1], yaw)
-        return Alignment(score, yaw, shift, position, (best,) + self._other_peaks(flat, best, c, norm))
+        if zero:
+            return Alignment(score, yaw, shift, position, (best,))
+        return Alignment(score, yaw, shift, position, (best,) + self._other_peaks(flat, best, c, norm, pick))
+
+    def _route_gate(self, route, centre: np.ndarray, heading: float | None, path=None) -> np.ndarray | None:
+        """(yaws, shifts) mask of the fits that put the query box centre, and every point of the camera's
+        ``path`` (box frame), within ``route_gate_m`` of the route, with the camera heading (``heading`` in the
+        box frame, turned by the fit's yaw) along it either way (``route_heading_deg``); what is unknown is not
+        checked. None: no gate."""
+        cfg, r = self.config, self.radius
+        if cfg.route_gate_m <= 0 or not len(route):
+            return None
+        # the route near the candidate, once per candidate (cached): wide enough for a box-sized path at any yaw
+        reach = int(np.ceil(self.config.box_half_m * 1.25 / cfg.cell_m))
+        ok, direction = route.within(centre[:2], r + reach, cfg.cell_m, cfg.route_gate_m)
+        inner = slice(reach, reach + 2 * r + 1)
+        near, direction = ok[inner, inner].ravel(), direction[inner, inner].ravel()
+        if path is not None and len(path):
+            near = near[None] & self._path_near(ok, reach, path)
+        else:
+            near = np.broadcast_to(near, (len(self.yaws), near.size))
+        if heading is None or cfg.route_heading_deg >= 90:
+            return near
+        cells = np.flatnonzero(near.any(axis=0))   # the heading is checked where the distance allows
+        d = direction[cells]
+        across = np.abs((self.yaws[:, None] + heading - d[None] + np.pi / 2) % np.pi - np.pi / 2)
+        allowed = np.zeros((len(self.yaws), near.shape[1]), bool)
+        allowed[:, cells] = near[:, cells] & ((across <= np.deg2rad(cfg.route_heading_deg)) | np.isnan(d)[None])
+        return allowed
+
+    def _path_near(self, ok: np.ndarray, reach: int, path: np.ndarray) -> np.ndarray:
+        """(yaws, shifts): every point of ``path`` on a cell of the raster ``ok`` (``Route.within`` around the
+        candidate, ``reach`` cells wider than the shifts on each side; points farther out are clipped to its
+        rim). Each (yaw, point) reads a shifted window of it, to the nearest cell."""
+        cfg, r = self.config, self.radius
+        n = 2 * r + 1
+        c, s = np.cos(self.yaws)[:, None], np.sin(self.yaws)[:, None]
+        di = np.clip(np.rint((c * path[:, 0] - s * path[:, 1]) / cfg.cell_m).astype(np.int64), -reach, reach) + reach
+        dj = np.clip(np.rint((s * path[:, 0] + c * path[:, 1]) / cfg.cell_m).astype(np.int64), -reach, reach) + reach
+        out = np.empty((len(self.yaws), n, n), bool)
+        for y in range(len(self.yaws)):
+            np.logical_and.reduce([ok[a:a + n, b:b + n] for a, b in zip(di[y], dj[y])], out=out[y])
+        return out.reshape(len(self.yaws), n * n)
 
     def _refined_yaw(self, y: int, e0: float, e1: float, e2: float) -> float:
         """The yaw between the grid's steps: the vertex of the parabola through step ``y``'s value ``e1`` and its
@@ -159,15 +226,18 @@ class BevVerifier:
         offset = float(np.clip(0.5 * (e0 - e2) / curve, -0.5, 0.5)) if curve < 0 else 0.0
         return float(wrap_angle(self.yaws[y] + offset * np.deg2rad(self.config.yaw_step_deg)))
 
-    def _other_peaks(self, flat: np.ndarray, best, centre: np.ndarray, norm: float) -> tuple:
+    def _other_peaks(self, flat: np.ndarray, best, centre: np.ndarray, norm: float, pick=None) -> tuple:
         """Up to ``peaks - 1`` further fits of the excess volume ``flat`` (yaws, shifts), best first, each at least
-        ``PEAK_SEPARATION`` (metres or degrees) from every fit already kept; greedy over its 256 best cells. Each
-        yaw is refined like the best fit's, through its neighbouring steps at the same shift."""
+        ``PEAK_SEPARATION`` (metres or degrees) from every fit already kept; greedy over the 256 best cells of
+        ``pick`` (``flat`` with the fits a route gate forbids at -inf; default ``flat``). Each yaw is refined like
+        the best fit's, through its neighbouring steps at the same shift."""
         want = self.config.peaks - 1
         if want <= 0:
             return ()
-        top = np.argpartition(-flat.ravel(), min(256, flat.size - 1))[:256]
-        top = top[np.argsort(-flat.ravel()[top], kind="stable")]
+        values = (flat if pick is None else pick).ravel()
+        top = np.argpartition(-values, min(256, values.size - 1))[:256]
+        top = top[np.argsort(-values[top], kind="stable")]
+        top = top[np.isfinite(values[top])]
         side, r, cell = 2 * self.radius + 1, self.radius, self.config.cell_m
         yi, rest = np.divmod(top, side * side)
         i, j = np.divmod(rest, side)
@@ -188,14 +258,16 @@ class BevVerifier:
                 break
         return tuple(out)
 
-    def rerank(self, points, candidates, candidate_points, spectra=None) -> list[tuple[object, Alignment]]:
+    def rerank(self, points, candidates, candidate_points, spectra=None, route=None,
+               heading: float | None = None, path=None) -> list[tuple[object, Alignment]]:
         """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
         descriptor, re-ordered by alignment score (ties keep the descriptor's order). ``candidate_points(row)``
         returns a candidate's compressed points (N, 3+F) in its box frame; ``spectra(row)``, when given (a
-        ``CandidateSpectra`` of this verifier), its spectrum instead."""
-        q = self.query(points)
+        ``CandidateSpectra`` of this verifier), its spectrum instead. ``route``, ``heading`` and ``path`` (the
+        camera's, in the query box frame): the route gate's (``align``)."""
+        q = self.query(points, heading, path)
         spectrum = spectra or (lambda row: self.candidate(candidate_points(row)))
-        scored = [(c, self.align(q, spectrum(c.row), c.position)) for c in candidates]
+        scored = [(c, self.align(q, spectrum(c.row), c.position, route)) for c in candidates]
         order = sorted(range(len(scored)), key=lambda k: (-scored[k][1].score, k))
         return [scored[k] for k in order]
 

@@ -35,7 +35,8 @@ levels, ``voloc.aggregate.snap_to_map_grid``) arrive exactly as sent::
     0       2     magic b"VQ"
     2       1     version, 1
     3       1     flags: bit 0 = a position prior follows; bit 1 = features on the fixed grid
-                  (value = code * 2/255 - 1), so the next two fields are left out
+                  (value = code * 2/255 - 1), so the next two fields are left out; bit 2 = the camera's
+                  heading and path follow
     4       2     top_k, uint16
     6       1     F, number of features (0..16)
     7       1     coding, 1 = mapfile "sorted-delta-x"
@@ -45,6 +46,10 @@ levels, ``voloc.aggregate.snap_to_map_grid``) arrive exactly as sent::
     36      4F    feature offsets, float32 (only without flag bit 1)
     ..      4F    feature steps, float32 (only without flag bit 1)
     ..      16    prior (only with flag bit 0), as above
+    ..      4     heading (only with flag bit 2): the camera's, in the query box frame, float32 radians
+    ..      1     K, path positions that follow (only with flag bit 2), uint8 0..MAX_PATH_POINTS
+    ..      8K    the camera's path (only with flag bit 2): K (x, y) float32 metres in the query box frame
+                  (the server's verifier checks its fits against the map's route with these: voloc.route)
     ..      ...   zstd frame (content size declared) of M * (6 + F) bytes
 
 Measured on the GPC-compressed sub-maps of the twin of 07 (2081 points on average, snapped as the map stores
@@ -82,11 +87,14 @@ _DTYPE_NAMES = {code: name for name, code in DTYPES.items()}
 _ITEM = {"int8": np.dtype("i1"), "float16": np.dtype("<f2"), "float32": np.dtype("<f4")}
 _FLAG_PRIOR = 1
 _FLAG_UNIT_FEATURES = 2
+_FLAG_HEADING = 4
 _CODING_SORTED = 1
 
 _DESC_HEAD = struct.Struct("<2sBBBBH")  # magic, version, dtype, flags, reserved, top_k
 _QPC_HEAD = struct.Struct("<2sBBHBBI3f3f")  # magic, version, flags, top_k, F, coding, M, origin, step
 _PRIOR = struct.Struct("<4f")
+_HEADING = struct.Struct("<fB")   # heading, path length
+MAX_PATH_POINTS = 16
 _SCALE = struct.Struct("<f")
 
 
@@ -125,12 +133,15 @@ class DescriptorRequest:
 
 @dataclass(frozen=True)
 class QPCRequest:
-    """A decoded compressed-QPC request: xyz (M, 3) and features (M, F) float32, top_k and prior."""
+    """A decoded compressed-QPC request: xyz (M, 3) and features (M, F) float32, top_k, prior, and the camera's
+    heading (radians) and path ((K, 2) metres) in the query box frame (None when not sent)."""
 
     xyz: np.ndarray
     features: np.ndarray
     top_k: int
     prior: Prior | None
+    heading: float | None = None
+    path: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------------------------------------ descriptor
@@ -231,10 +242,12 @@ def descriptor_request_from_json(obj) -> DescriptorRequest:
 
 
 def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = DEFAULT_QPC_XYZ_STEP,
-                       level: int = DEFAULT_QPC_ZSTD_LEVEL) -> bytes:
+                       level: int = DEFAULT_QPC_ZSTD_LEVEL, heading: float | None = None, path=None) -> bytes:
     """The request body for compressed query points (M, 3 + F): xyz in metres (relative to the query box centre,
     as the GPC encoder outputs them) then F features; finite, M >= 1. The step grows where the extent of the
-    points would not fit uint16 codes."""
+    points would not fit uint16 codes. ``heading`` (radians) and ``path`` ((K, 2) metres, K <= MAX_PATH_POINTS):
+    the camera's in the box frame (``QPC.stats["heading_box_rad"]``, ``QPC.path``), when known; a path needs a
+    heading."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] < 3 or len(pts) == 0:
         raise ValueError(f"points must be (M >= 1, 3 + F), got shape {pts.shape}")
@@ -248,6 +261,12 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
         raise ValueError(f"xyz_step must be positive, got {xyz_step}")
     top_k = _check_top_k(top_k)
     prior = make_prior(prior)
+    if heading is not None and not math.isfinite(heading):
+        raise ValueError(f"heading must be a finite angle in radians, got {heading!r}")
+    if path is not None:
+        path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+        if heading is None or len(path) > MAX_PATH_POINTS or not np.isfinite(path).all():
+            raise ValueError(f"path must be at most {MAX_PATH_POINTS} finite (x, y) positions, sent with a heading")
     lo, hi = pts[:, :3].min(axis=0), pts[:, :3].max(axis=0)
     step = np.maximum(np.float64(xyz_step), (hi - lo) / (XYZ_LEVELS - 2))
     # Origin and step travel as float32: quantize with the rounded values so both sides agree exactly.
@@ -262,12 +281,18 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
         f_offset = pts[:, 3:].min(axis=0).astype(np.float32).astype(np.float64)
         f_step = ((pts[:, 3:].max(axis=0) - f_offset) / 255).astype(np.float32).astype(np.float64)
     raw = _encode_points(pts, origin, step, f_offset, f_step, "sorted-delta-x")
-    flags = (_FLAG_PRIOR if prior else 0) | (_FLAG_UNIT_FEATURES if unit_features else 0)
+    flags = ((_FLAG_PRIOR if prior else 0) | (_FLAG_UNIT_FEATURES if unit_features else 0)
+             | (_FLAG_HEADING if heading is not None else 0))
     parts = [_QPC_HEAD.pack(b"VQ", WIRE_VERSION, flags, top_k, n_features, _CODING_SORTED, n, *origin, *step)]
     if not unit_features:
         parts += [f_offset.astype("<f4").tobytes(), f_step.astype("<f4").tobytes()]
     if prior is not None:
         parts.append(_PRIOR.pack(*prior.center, prior.radius))
+    if heading is not None:
+        k = 0 if path is None else len(path)
+        parts.append(_HEADING.pack(math.remainder(heading, 2 * math.pi), k))
+        if k:
+            parts.append(path.astype("<f4").tobytes())
     parts.append(zstandard.ZstdCompressor(level=level, write_content_size=True).compress(raw))
     return b"".join(parts)
 
@@ -282,7 +307,7 @@ def decode_qpc_request(body: bytes) -> QPCRequest:
         raise WireFormatError(f"QPC request: magic {magic!r}, expected b'VQ'")
     if version != WIRE_VERSION:
         raise WireFormatError(f"QPC request: wire version {version}, this server speaks {WIRE_VERSION}")
-    if flags & ~(_FLAG_PRIOR | _FLAG_UNIT_FEATURES):
+    if flags & ~(_FLAG_PRIOR | _FLAG_UNIT_FEATURES | _FLAG_HEADING):
         raise WireFormatError(f"QPC request: unknown flags 0x{flags:02x}")
     if coding != _CODING_SORTED:
         raise WireFormatError(f"QPC request: unknown point coding {coding}")
@@ -305,6 +330,18 @@ def decode_qpc_request(body: bytes) -> QPCRequest:
     if not np.all(np.isfinite(quant)) or np.any(step <= 0) or np.any(f_step < 0):
         raise WireFormatError("QPC request: quantization origin/step are not finite, or a step is not positive")
     prior, pos = _read_prior(body, pos, flags, "QPC request")
+    heading = path = None
+    if flags & _FLAG_HEADING:
+        if len(body) < pos + _HEADING.size:
+            raise WireFormatError("QPC request: body ends inside the heading")
+        heading, k = _HEADING.unpack_from(body, pos)
+        pos += _HEADING.size
+        if k > MAX_PATH_POINTS or len(body) < pos + 8 * k:
+            raise WireFormatError(f"QPC request: a path of {k} positions (at most {MAX_PATH_POINTS}) does not fit")
+        path = np.frombuffer(body, "<f4", 2 * k, pos).astype(np.float64).reshape(k, 2) if k else None
+        pos += 8 * k
+        if not math.isfinite(heading) or (path is not None and not np.isfinite(path).all()):
+            raise WireFormatError(f"QPC request: heading {heading} or the camera path is not finite")
     raw_length = n * (6 + n_features)
     frame = body[pos:]
     try:
@@ -323,7 +360,7 @@ def decode_qpc_request(body: bytes) -> QPCRequest:
     if not np.all(np.isfinite(pts)):
         raise WireFormatError("QPC request: decoded points are not finite (quantization overflows float32)")
     return QPCRequest(xyz=np.ascontiguousarray(pts[:, :3]), features=np.ascontiguousarray(pts[:, 3:]),
-                      top_k=int(top_k), prior=prior)
+                      top_k=int(top_k), prior=prior, heading=None if heading is None else float(heading), path=path)
 
 
 # --------------------------------------------------------------------------------------------------- helpers

@@ -25,18 +25,35 @@ from voloc.aggregate import PlaceEncoder
 from voloc.mapfile import MapFile
 from voloc.recall import recall_at_k
 from voloc.recallcli import query_windows, sequence_ranking
+from voloc.route import SMOOTH_STEPS, Route
 from voloc.verify import BevVerifier, VerifyConfig
 
 
-def score_matrix(verifier: BevVerifier, m: MapFile, clouds) -> tuple[np.ndarray, list]:
-    """(Q, S) verification scores of every query cloud against every segment of the map, and the alignments."""
+def score_matrix(verifier: BevVerifier, m: MapFile, clouds, qpcs, smooth: int = SMOOTH_STEPS,
+                 path: bool = True, offset_m: float = 0.0) -> tuple[np.ndarray, list]:
+    """(Q, S) verification scores of every query cloud against every segment of the map, and the alignments
+    (with the map's route, curved in ``smooth`` pieces a link, which gates the fits when the variant sets
+    ``route_gate_m``; the camera's path too unless ``path`` is False). ``offset_m`` moves every piece of the
+    route sideways (to its left), as if the queries drove that far beside the map's drive (another lane)."""
     candidates = [verifier.candidate(m.segment_points(i)) for i in range(len(m.segments))]
+    route = Route.from_segments(m.segments, smooth=smooth)
+    if offset_m:
+        d = route.ends - route.starts
+        normal = np.column_stack([-d[:, 1], d[:, 0]]) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        route = Route(route.starts + offset_m * normal, route.ends + offset_m * normal)
     out, alignments = np.zeros((len(clouds), len(candidates))), []
-    for r, cloud in enumerate(clouds):
-        q = verifier.query(cloud)
-        alignments.append([verifier.align(q, c, centre) for c, centre in zip(candidates, m.centers)])
+    for r, (cloud, qpc) in enumerate(zip(clouds, qpcs)):
+        q = verifier.query(cloud, qpc.stats["heading_box_rad"], qpc.path if path else None)
+        alignments.append([verifier.align(q, c, centre, route) for c, centre in zip(candidates, m.centers)])
         out[r] = [a.score for a in alignments[-1]]
     return out, alignments
+
+
+ROUTE_KEYS = ("route_smooth", "route_path", "route_offset_m")   # variant keys for the route, not VerifyConfig
+
+
+def _config(variant: dict) -> dict:
+    return {k: v for k, v in variant.items() if k not in ROUTE_KEYS}
 
 
 def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = False) -> list[dict]:
@@ -56,7 +73,9 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
 
         for variant in variants:
             t0 = time.perf_counter()
-            s, alignments = score_matrix(BevVerifier(VerifyConfig(**variant)), m, clouds)
+            s, alignments = score_matrix(BevVerifier(VerifyConfig(**_config(variant))), m, clouds, qpcs,
+                                         variant.get("route_smooth", SMOOTH_STEPS), variant.get("route_path", True),
+                                         variant.get("route_offset_m", 0.0))
             row = {"case": str(seq_dir), "variant": variant, "queries": len(truth),
                    "descriptor_r1": r1(sim.argmax(1)), "verify_all_r1": r1(s.argmax(1)),
                    "ms_per_pair": 1e3 * (time.perf_counter() - t0) / s.size}
@@ -77,7 +96,9 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--case", nargs=3, action="append", required=True, metavar=("SEQ_DIR", "MAP", "VO_CACHE"))
-    p.add_argument("--variants", default="[{}]", help="JSON list of VerifyConfig keyword sets")
+    p.add_argument("--variants", default="[{}]", help="JSON list of VerifyConfig keyword sets; route_smooth (pieces "
+                   "per route link, Route.from_segments), route_path (false: no camera path) and route_offset_m (the "
+                   "route moved sideways: queries from another lane) set the route gate")
     p.add_argument("--k", default="10,25", help="re-ranking depths (comma-separated)")
     p.add_argument("--every", type=int, default=1, help="use every n-th query window")
     p.add_argument("--sequence", action="store_true", help="also R@1 of voloc.verify.SequenceFilter over the "
@@ -88,7 +109,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         variants = json.loads(args.variants)
-        [VerifyConfig(**v) for v in variants]
+        [VerifyConfig(**_config(v)) for v in variants]
     except (ValueError, TypeError) as exc:
         sys.exit(f"--variants: {exc}")
     if args.sequence and args.every != 1:

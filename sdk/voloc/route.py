@@ -1,0 +1,136 @@
+"""The map's drive as a route: where a vehicle that queries the map can be, and which way it can face.
+
+A map is cut along the drives that recorded it: one sub-map every 20 m of travel, each with its sequence, the
+frame of its key position and its box centre. Joining consecutive centres of one sequence gives the route, a
+polyline that runs along the roads the mapping vehicle drove. A query made on those roads lies within a few
+metres of it (lane offsets, and the chords cutting a corner), its camera looking along it one way or the other.
+``BevVerifier.align`` can gate its fits with it (``VerifyConfig.route_gate_m``): on a grid of similar streets
+the best bird's-eye fit of a window is often turned by 90 degrees or shifted onto a parallel street, and both
+land off the route or across it.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+import numpy as np
+
+MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
+SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
+RASTERS = 256       # raster pairs a Route keeps (Route.within): ~45 KB each at the verifier's 95 x 95 cells
+
+
+class Route:
+    """Straight links between consecutive key positions (map frame, metres): ``starts`` and ``ends`` (L, 2)."""
+
+    def __init__(self, starts, ends):
+        self.starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2)
+        self.ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
+        if len(self.starts) != len(self.ends):
+            raise ValueError(f"a route needs as many link starts as ends, got {len(self.starts)} and {len(self.ends)}")
+        if not (np.isfinite(self.starts).all() and np.isfinite(self.ends).all()):
+            raise ValueError("route links must be finite")
+        self._direction = np.arctan2(*(self.ends - self.starts)[:, ::-1].T)
+        self._direction[np.all(self.starts == self.ends, axis=1)] = np.nan   # a lone key position: no direction
+        self._rasters: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_segments(cls, segments, max_link_m: float = MAX_LINK_M, smooth: int = SMOOTH_STEPS) -> Route:
+        """The route of a map's ``segments`` (``mapfile.Segment``: sequence, frame, centre): each sequence's
+        centres in frame order, chained where consecutive ones are at most ``max_link_m`` apart; each chain a
+        Catmull-Rom curve through its centres in ``smooth`` straight pieces per link (1: the chords), which
+        follows a turn the way the drive did instead of cutting its corner. A centre chained to neither
+        neighbour stays as a point (a zero-length link)."""
+        by_sequence: dict[str, list] = {}
+        for s in segments:
+            by_sequence.setdefault(s.sequence, []).append((s.frame, np.asarray(s.center[:2], dtype=np.float64)))
+        starts, ends = [], []
+        for entries in by_sequence.values():
+            entries.sort(key=lambda e: e[0])
+            chain = [entries[0][1]] if entries else []
+            for (_, a), (_, b) in zip(entries, entries[1:]):
+                if np.linalg.norm(b - a) > max_link_m:
+                    cls._add_chain(chain, smooth, starts, ends)
+                    chain = []
+                chain.append(b)
+            cls._add_chain(chain, smooth, starts, ends)
+        return cls(starts, ends)
+
+    @staticmethod
+    def _add_chain(chain: list, smooth: int, starts: list, ends: list) -> None:
+        if len(chain) == 1:
+            starts.append(chain[0])
+            ends.append(chain[0])
+            return
+        p = np.array(chain)
+        p = np.vstack([p[:1], p, p[-1:]])          # the ends repeat: the curve starts and stops on them
+        t = np.arange(max(int(smooth), 1))[:, None] / max(int(smooth), 1)
+        for k in range(1, len(p) - 2):
+            p0, p1, p2, p3 = p[k - 1], p[k], p[k + 1], p[k + 2]
+            curve = 0.5 * (2 * p1 + (p2 - p0) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t ** 2
+                           + (3 * p1 - p0 - 3 * p2 + p3) * t ** 3)
+            points = np.vstack([curve, p2])
+            starts.extend(points[:-1])
+            ends.extend(points[1:])
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def within(self, centre, half_cells: int, cell_m: float, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Two (2h+1, 2h+1) rasters, h = ``half_cells``, of the cells of ``cell_m`` around ``centre`` (x, y; row
+        i, column j at offset ((i - h) cell, (j - h) cell)): whether each lies within ``distance_m`` of the
+        route, and the direction of its nearest link (``near``). The last ``RASTERS`` asked for are kept (a
+        verifier asks once per candidate and query); read-only."""
+        key = (round(float(centre[0]), 3), round(float(centre[1]), 3), int(half_cells), float(cell_m),
+               float(distance_m))
+        with self._lock:
+            raster = self._rasters.get(key)
+            if raster is not None:
+                self._rasters.move_to_end(key)
+                return raster
+        h, side = int(half_cells), 2 * int(half_cells) + 1
+        origin = np.asarray(centre[:2], dtype=np.float64) - h * cell_m
+        dist, direction = np.full((side, side), np.inf), np.full((side, side), np.nan)
+        # each link only touches the cells of its own bounding box grown by distance_m: a few hundred
+        lo_all = (np.minimum(self.starts, self.ends) - distance_m - origin) / cell_m
+        hi_all = (np.maximum(self.starts, self.ends) + distance_m - origin) / cell_m
+        for k in np.flatnonzero(np.all((hi_all >= 0) & (lo_all <= side - 1), axis=1)):
+            lo = np.clip(np.floor(lo_all[k]), 0, side - 1).astype(int)   # a cell more: the test below decides
+            hi = np.clip(np.ceil(hi_all[k]), 0, side - 1).astype(int)
+            ii, jj = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+            xy = origin + np.stack([ii, jj], axis=-1) * cell_m
+            a, d = self.starts[k], self.ends[k] - self.starts[k]
+            t = np.clip(((xy - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+            gap = np.linalg.norm(xy - (a + t[..., None] * d), axis=-1)
+            window = dist[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
+            closer = gap < window
+            window[closer] = gap[closer]
+            direction[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1][closer] = self._direction[k]
+        raster = (dist <= distance_m, direction.astype(np.float32))
+        for a in raster:
+            a.setflags(write=False)
+        with self._lock:
+            self._rasters[key] = raster
+            while len(self._rasters) > RASTERS:
+                self._rasters.popitem(last=False)
+        return raster
+
+    def near(self, xy, reach_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """For points ``xy`` (P, 2): the distance to the nearest link and that link's direction (radians; NaN
+        for a lone key position). Only links that come within ``reach_m`` of the points' bounding box are
+        searched (farther points get ``inf``): a verifier asks about one candidate's neighbourhood at a time."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        a, b, direction = self.starts, self.ends, self._direction
+        if np.isfinite(reach_m) and len(a):
+            lo, hi = xy.min(axis=0) - reach_m, xy.max(axis=0) + reach_m
+            keep = np.all((np.maximum(a, b) >= lo) & (np.minimum(a, b) <= hi), axis=1)
+            a, b, direction = a[keep], b[keep], direction[keep]
+        if not len(a):
+            return np.full(len(xy), np.inf), np.full(len(xy), np.nan)
+        d = b - a
+        t = np.clip(np.einsum("pld,ld->pl", xy[:, None] - a[None], d) / np.maximum((d * d).sum(axis=1), 1e-12), 0, 1)
+        dist = np.linalg.norm(xy[:, None] - (a[None] + t[..., None] * d[None]), axis=2)
+        nearest = dist.argmin(axis=1)
+        return dist[np.arange(len(xy)), nearest], direction[nearest]
