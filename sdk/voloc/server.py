@@ -12,7 +12,8 @@ Endpoints (JSON answers; errors are ``{"detail": message, "error": code}``):
   cosine similarity; ``searched`` counts the segments inside the prior (all without one).
 - ``POST /v1/localize/qpc?map_id=ID``: body a compressed query cloud (``voloc.wire``); the server runs its
   aggregator (``describe(xyz, features) -> (D,)``) and searches as above, then re-ranks the top ``verify_k``
-  (50) by geometric verification against the map's points (``voloc.verify``): those entries come in that order
+  (50) by geometric verification against the map's points (``voloc.verify``; with the map's route, gated by the
+  camera's heading and path when the request carries them): those entries come in that order
   and also carry ``verify_score`` (0..1), ``aligned_position`` (the query box centre so aligned, map frame),
   ``aligned_yaw`` (the query box frame's yaw in the map frame, radians) and ``aligned_peaks`` (the candidate's
   best distinct fits, ``[[score, x, y, yaw], ...]``, best first: what a client session's sequence filter weighs;

@@ -24,6 +24,13 @@ Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is de
    (the nearer ones) are preferred. The best yaw and shift place the query box centre in the map frame
    (``Alignment.position``), to about one cell when the candidate is right; the yaw is refined between the
    steps by the parabola through the best step's score and its neighbours'.
+5. The route gate: a query is made on a road the map was driven along. With the map's route
+   (``voloc.route.Route``: each sequence's sub-map centres joined in frame order as a curve) a fit counts only
+   when it puts the query box centre and every point of the camera's path through the window (``QPC.path``, 5
+   positions) within ``route_gate_m`` (5 m) of the route, the camera heading along it one way or the other
+   (``route_heading_deg``, 30 degrees). On a grid of similar streets a window's best fit is often turned by 90
+   degrees, shifted onto a parallel street or laid across a corner: those leave the route. 5 m allows a query
+   one lane (3.5 m) beside the mapping drive; a query without heading or path is gated by what it has.
 
 Chosen on validation twins (03, 05, 08; never the test twins 07 and 10) in session 8, R@1 after re-ranking the
 top 25, summed over the three (at min_z -4 m): the best overlap alone 122, peak-to-sidelobe ratio 127, peak
@@ -33,6 +40,12 @@ minus the mean over all yaws 153, this score 148; at -3.5 m 119 / - / 156 / 169 
 as 5 (R@1 after re-ranking 25: 165.5 against 166.7; in sequence 232.3 both) at 0.43x the cost, and the saving went
 into a deeper shortlist: the top 50 at 10 degrees cost about what the top 25 did at 5 and scored 175.5 (in
 sequence 269.5).
+
+Session 10 (the same validation twins, all windows, maps of the shipped aggregator): the route gate took R@1
+after re-ranking 50 from 96.3 / 57.3 / 38.5 to 100 / 68.2 / 50.3 (in sequence 96.3 / 86.4 / 80.7 to 100 / 90.9 /
+83.9). Tighter gates scored higher on these twins, whose queries retrace the map's drive exactly (3 m: 72.7 on
+05, 54.7 on 08), but 3 m fell to 50.0 on 05 when the route was moved 3.5 m sideways (queries from the next lane)
+while 5 m kept 70.0; the centre and heading alone (no path) gave 60.9 on 05.
 
 Grids are small (N ~ 80 cells a side at 1 m), so a candidate costs 36 small FFTs (~1.5 ms here, one thread, with
 its 6 best fits) and the query's own grids are made once per query. Pure numpy.
