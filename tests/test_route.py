@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from voloc.mapfile import Segment
-from voloc.route import Route
+from voloc.route import DIRECTION_BINS, Route, direction_bin, direction_bits
 from voloc.verify import BevVerifier, VerifyConfig
 
-from towns import crop, town  # noqa: E402  (tests/ is on sys.path)
+from towns import crop, repeated_block, town  # noqa: E402  (tests/ is on sys.path)
 
 
 def segments(*rows):
@@ -62,20 +62,8 @@ def test_bad_route_settings_name_the_field(field, value):
         VerifyConfig(**{field: value})
 
 
-def repeated_block():
-    """A town block and its copy 30 m east, in one candidate centred between them at (100, 0): the copies sit
-    at x = 85 and 115. The query sees one copy, unturned."""
-    rng = np.random.default_rng(7)
-    block = crop(town(seed=5), (0.0, 0.0))
-    block = block[(np.abs(block[:, 0]) <= 9) & (np.abs(block[:, 1]) <= 18)]
-    twin = block.copy()
-    twin[:, 0] += 30.0
-    candidate = np.concatenate([block, twin])
-    candidate[:, 0] -= 15.0
-    return block[rng.random(len(block)) < 0.5], candidate
-
-
 def test_route_gate_keeps_the_copy_the_route_passes_and_its_heading():
+    """The candidate (box centre at (100, 0)) holds a block at x = 85 and its copy at x = 115."""
     query, candidate = repeated_block()
     v = BevVerifier(VerifyConfig(route_gate_m=6.0, route_heading_deg=30.0))
     spectrum, centre = v.candidate(candidate), (100.0, 0.0, 4.0)
@@ -144,15 +132,85 @@ def wrap(a):
 
 def test_route_raster_matches_the_direct_distance_and_is_kept():
     r = Route.from_segments(segments(("a", 0, 0.0, 0.0), ("a", 1, 20.0, 0.0), ("a", 2, 33.0, 14.0),
-                                     ("a", 3, 35.0, 33.0), ("b", 0, -30.0, 30.0)))
-    ok, direction = r.within((10.0, 5.0), 30, 1.0, 4.0)
+                                     ("a", 3, 35.0, 33.0), ("b", 0, -15.0, 30.0)))
+    ok, bins = r.within((10.0, 5.0), 30, 1.0, 4.0)   # the raster reaches past the route's ends on every side
     i, j = np.meshgrid(np.arange(-30, 31), np.arange(-30, 31), indexing="ij")
     dist, nearest = r.near(np.column_stack([10.0 + i.ravel(), 5.0 + j.ravel()]))
     clear = np.abs(dist - 4.0) > 1e-6                        # cells exactly on the boundary may go either way
     np.testing.assert_array_equal(ok.ravel()[clear], (dist <= 4.0)[clear])
     inside = ok.ravel() & ~np.isnan(nearest)
-    np.testing.assert_allclose(direction.ravel()[inside], nearest[inside], atol=1e-6)
-    assert ok.sum() > 100
+    bit = np.left_shift(np.uint64(1), direction_bin(nearest[inside]).astype(np.uint64))
+    assert np.all(bins.ravel()[inside] & bit)               # the nearest link's direction is among the bits
+    assert not np.any(bins.ravel()[~ok.ravel()])            # and cells beyond the distance hold none
+    lone = ok.ravel() & np.isnan(nearest)                    # around the lone key position: every direction
+    assert lone.any() and np.all(bins.ravel()[lone] == np.uint64((1 << DIRECTION_BINS) - 1))
     assert r.within((10.0, 5.0), 30, 1.0, 4.0)[0] is ok       # kept, not recomputed
-    with pytest.raises(ValueError):
-        ok[0, 0] = True                                      # shared: read-only
+    for a in (ok, bins):
+        with pytest.raises(ValueError):
+            a[0, 0] = 1                                      # shared: read-only
+
+
+def test_direction_bits_match_either_way_within_the_tolerance():
+    bits = direction_bits(np.deg2rad([0.0, 180.0, 100.0]), np.deg2rad(30.0))
+    assert bits[0] == bits[1]                                  # a direction and its reverse
+    for angle, expect in [(25.0, True), (-25.0, True), (155.0, True), (45.0, False), (90.0, False)]:
+        b = np.uint64(1) << np.uint64(direction_bin(np.deg2rad(angle)))
+        assert bool(bits[0] & b) == expect, angle
+    assert not bits[2] & (np.uint64(1) << np.uint64(direction_bin(0.0)))
+
+
+def test_route_gate_lets_a_fit_through_where_another_drive_crosses():
+    """A route 3.5 m beside the true copy (the next lane) and a second drive crossing the candidate north-south
+    right through it: the cells there are nearer the crossing road, but the east-west road is within the gate
+    too, so the camera looking east still fits there."""
+    query, candidate = repeated_block()
+    path = np.column_stack([np.linspace(-15.0, 15.0, 5), np.zeros(5)])
+    v = BevVerifier(VerifyConfig(route_gate_m=5.0))
+    spectrum, centre = v.candidate(candidate), (100.0, 0.0, 4.0)
+    along = Route([[60.0, 3.5]], [[140.0, 3.5]])
+    crossing = Route([[60.0, 3.5], [85.0, -40.0]], [[140.0, 3.5], [85.0, 40.0]])
+    for route in (along, crossing):
+        a = v.align(v.query(query, heading=0.0, path=path), spectrum, centre, route)
+        assert np.hypot(a.position[0] - 85.0, a.position[1]) <= 1.5 and a.score > 0.5
+
+
+def test_route_gate_turns_the_fit_so_the_camera_runs_along_the_route():
+    """The camera looks 34 degrees left of its box's x axis; the route runs east, so the allowed fits turn the box
+    by about -34 degrees (the camera looking east) or +146 (looking west): the query, cut from an unturned world
+    and turned by -34 degrees itself, fits at -34 and the gate keeps it."""
+    world = town(seed=5)
+    turn = np.deg2rad(-34.0)
+    query = crop(world, (0.0, 0.0), turn)    # the box turned by -34 degrees: map = R(-34) box
+    v = BevVerifier(VerifyConfig(route_gate_m=5.0, route_heading_deg=30.0))
+    spectrum = v.candidate(crop(world, (0.0, 0.0)))
+    east = Route([[-40.0, 0.0]], [[40.0, 0.0]])
+    a = v.align(v.query(query, heading=np.deg2rad(34.0)), spectrum, (0.0, 0.0, 4.0), east)
+    assert abs(np.rad2deg(wrap(a.yaw_rad - turn))) <= 5.0 and np.hypot(*a.position[:2]) <= 1.5
+    north = Route([[0.0, -40.0]], [[0.0, 40.0]])   # a route across the camera's heading at the true fit
+    b = v.align(v.query(query, heading=np.deg2rad(34.0)), spectrum, (0.0, 0.0, 4.0), north)
+    assert abs(np.rad2deg(np.abs((b.yaw_rad + np.deg2rad(34.0) - np.pi / 2 + np.pi / 2) % np.pi - np.pi / 2))) \
+        <= 30.0 + 5.0                                      # the fit kept faces north or south (refined yaw: +5)
+    assert b.score < a.score
+
+
+def test_sequence_filter_ignores_a_fit_the_route_gate_refused():
+    """A candidate whose fits the gate refused (score 0) is ranked last and lends no support, even where its fit
+    sits where the previous window's fit predicts."""
+    from voloc.verify import SequenceFilter
+
+    f = SequenceFilter()
+    f.rank([((0.8, 0.0, 30.0, 0.0),)])
+    order, values, winner = f.rank([((0.3, 50.0, 0.0, 0.0),), ((0.0, 20.0, 0.0, 0.0),)], motion=(20.0, 0.0))
+    assert list(order) == [0, 1] and values[1] == -np.inf and winner[1] == (0.0, 20.0, 0.0, 0.0)
+    _, values, _ = f.rank([((0.2, 40.0, 0.0, 0.0),), ((0.2, 40.0, 30.0, 0.0),)], motion=(20.0, 0.0))
+    assert values[0] == pytest.approx(0.2)                    # where only the refused fit points: no support
+    assert values[1] == pytest.approx(0.2 + 0.7 * 0.9 * 0.8)  # where the first window's fit points: support
+
+
+def test_query_refuses_a_non_finite_heading_or_a_malformed_path():
+    query, _ = repeated_block()
+    v = BevVerifier()
+    for kwargs in ({"heading": float("nan")}, {"heading": 0.0, "path": np.zeros((3, 3))},
+                   {"heading": 0.0, "path": [[0.0, np.inf]]}):
+        with pytest.raises(ValueError, match="heading|path"):
+            v.query(query, **kwargs)

@@ -103,3 +103,22 @@ def test_api_key_and_body_are_sent(server):
     assert headers["x-api-key"] == "abc" and headers["content-type"] == "application/vnd.voloc.descriptor"
     assert int(headers["content-length"]) == answer["bytes_sent"] == 284
     assert answer["bytes_received"] > 0
+
+
+def test_qpc_heading_and_path_are_dropped_for_a_server_that_refuses_them(server):
+    """An older server answers 422 "unknown flags" to the heading and path (wire flag bit 2): the transport asks
+    again without them, and keeps to that for the next requests; other 422s are raised as they are."""
+    ok = (200, {}, json.dumps({"map_id": "t", "map_version": "1", "top_k": []}).encode())
+    refused = _error(422, "QPC request: unknown flags 0x04", "invalid_request")
+    points = np.column_stack([np.random.default_rng(1).uniform(-10, 10, (50, 3)), np.zeros((50, 3))])
+    path = np.column_stack([np.linspace(-20, 20, 5), np.zeros(5)])
+    server.canned = [refused, ok, ok]
+    with Transport(server.url) as t:
+        first = t.localize_qpc("t", points, heading=0.5, path=path)
+        again = t.localize_qpc("t", points, heading=0.5, path=path)
+    sizes = [int(h["content-length"]) for _, p, h in server.requests if p == "/v1/localize/qpc"]
+    assert len(sizes) == 3 and sizes[0] - sizes[1] == 4 + 1 + 8 * 5 and sizes[1] == sizes[2]
+    assert first["bytes_sent"] == again["bytes_sent"] == sizes[1]
+    server.canned = [_error(422, "QPC request: 3 points is outside 1..", "invalid_request")]
+    with Transport(server.url) as t, pytest.raises(RequestRejectedError, match="outside"):
+        t.localize_qpc("t", points, heading=0.5, path=path)

@@ -8,7 +8,7 @@ import pytest
 from voloc.index import Candidate
 from voloc.verify import BevVerifier, VerifyConfig
 
-from towns import GROUND, crop, town  # noqa: E402  (tests/ is on sys.path, as for loopback)
+from towns import GROUND, crop, repeated_block, town  # noqa: E402  (tests/ is on sys.path, as for loopback)
 
 
 def test_align_recovers_shift_and_yaw_of_a_turned_sparse_query():
@@ -180,14 +180,7 @@ def test_yaw_is_refined_between_the_grid_steps():
 def test_peaks_are_distinct_fits_and_include_a_repeated_block():
     """A town block copied 30 m away: one candidate holds both copies, the best fit is one of them and the other
     is among the alignment's peaks (a grid of streets repeats itself like this)."""
-    rng = np.random.default_rng(7)
-    block = crop(town(seed=5), (0.0, 0.0))
-    block = block[(np.abs(block[:, 0]) <= 9) & (np.abs(block[:, 1]) <= 18)]
-    twin = block.copy()
-    twin[:, 0] += 30.0
-    candidate = np.concatenate([block, twin])
-    candidate[:, 0] -= 15.0                                   # the copies at x = -15 and +15 of the box centre
-    query = block[rng.random(len(block)) < 0.5]               # one copy seen, box centred on it
+    query, candidate = repeated_block()   # the copies at x = -15 and +15 of the box centre; the query sees one
     v = BevVerifier(VerifyConfig(peaks=4))
     a = v.align(v.query(query), v.candidate(candidate), centre=(100.0, 0.0, 4.0))
     assert 1 < len(a.peaks) <= 4

@@ -31,3 +31,17 @@ def crop(world: np.ndarray, centre, yaw: float = 0.0) -> np.ndarray:
     local = (world[:, :2] - np.asarray(centre)) @ np.array([[c, -s], [s, c]])
     inside = np.all(np.abs(local) <= 20.0, axis=1) & (np.abs(world[:, 2]) <= 7.5)
     return np.column_stack([local[inside], world[inside, 2]]).astype(np.float32)
+
+
+def repeated_block() -> tuple[np.ndarray, np.ndarray]:
+    """A town block and its copy 30 m east, in one candidate whose box centre lies between them: the copies sit
+    at x = -15 and +15 of it (a grid of streets repeats itself like this). Returns (query, candidate): the query
+    sees one copy, unturned, its box centred on it, half its points kept."""
+    rng = np.random.default_rng(7)
+    block = crop(town(seed=5), (0.0, 0.0))
+    block = block[(np.abs(block[:, 0]) <= 9) & (np.abs(block[:, 1]) <= 18)]
+    twin = block.copy()
+    twin[:, 0] += 30.0
+    candidate = np.concatenate([block, twin])
+    candidate[:, 0] -= 15.0
+    return block[rng.random(len(block)) < 0.5], candidate

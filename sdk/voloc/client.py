@@ -401,5 +401,6 @@ class WindowSequence:
         for name, value in _answer(result.top_k, qpc).items():
             setattr(result, name, value)
         result.sequence_filtered = True
-        result.sequence_support = float(values[order[0]] - winner[order[0]][0])
+        top = values[order[0]]   # -inf: no candidate had a fit of positive score
+        result.sequence_support = float(top - winner[order[0]][0]) if np.isfinite(top) else 0.0
         self._previous = qpc

@@ -618,13 +618,14 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     else:
         out, stats = local, {"refine_ms": 0.0, "refined": False}
     forward = R @ result.world_from_cam[centre_frame, :3, 2]   # the camera's optical axis in the box frame
-    path = (result.positions[frames[np.linspace(0, len(frames) - 1, PATH_SAMPLES).round().astype(int)]]
-            - centre_world) @ R.T
+    placed = frames[np.isfinite(result.positions[frames]).all(axis=1)]   # a valid frame should have a pose
+    path = (result.positions[placed[np.linspace(0, len(placed) - 1, PATH_SAMPLES).round().astype(int)]]
+            - centre_world) @ R.T if len(placed) else None
     stats.update(start_m=start_m, centre_frame=centre_frame,
                  heading_box_rad=float(np.arctan2(forward[1], forward[0])),
                  vo_segments=int(result.info.get("segments", 1)))
     return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
-               stats["refine_ms"], stats, path[:, :2].copy())
+               stats["refine_ms"], stats, None if path is None else path[:, :2].copy())
 
 
 def motion_between(previous: QPC, current: QPC, max_tilt_deg: float = 3.0) -> np.ndarray | None:

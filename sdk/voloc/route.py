@@ -6,7 +6,8 @@ polyline that runs along the roads the mapping vehicle drove. A query made on th
 metres of it (lane offsets, and the chords cutting a corner), its camera looking along it one way or the other.
 ``BevVerifier.align`` can gate its fits with it (``VerifyConfig.route_gate_m``): on a grid of similar streets
 the best bird's-eye fit of a window is often turned by 90 degrees or shifted onto a parallel street, and both
-land off the route or across it.
+land off the route or across it. Where drives cross (a loop, two sequences), a place near both roads may face
+along either: ``Route.within`` keeps every nearby link's direction, not only the nearest one's.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
 SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
+DIRECTION_BINS = 36  # Route.within's direction bits: 5 degrees each over [0, pi)
 RASTERS = 256       # raster pairs a Route keeps (Route.within): ~45 KB each at the verifier's 95 x 95 cells
 
 
@@ -81,8 +83,11 @@ class Route:
     def within(self, centre, half_cells: int, cell_m: float, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Two (2h+1, 2h+1) rasters, h = ``half_cells``, of the cells of ``cell_m`` around ``centre`` (x, y; row
         i, column j at offset ((i - h) cell, (j - h) cell)): whether each lies within ``distance_m`` of the
-        route, and the direction of its nearest link (``near``). The last ``RASTERS`` asked for are kept (a
-        verifier asks once per candidate and query); read-only."""
+        route, and (uint64) the directions of every link within ``distance_m`` of it, as bits of
+        ``DIRECTION_BINS`` bins over [0, pi) (bin b: directions in [b, b + 1) * pi / DIRECTION_BINS, either way
+        along the link; a lone key position sets every bit). Where two drives cross, a cell near both holds both
+        directions. The last ``RASTERS`` asked for are kept (a verifier asks once per candidate and query);
+        read-only."""
         key = (round(float(centre[0]), 3), round(float(centre[1]), 3), int(half_cells), float(cell_m),
                float(distance_m))
         with self._lock:
@@ -92,7 +97,8 @@ class Route:
                 return raster
         h, side = int(half_cells), 2 * int(half_cells) + 1
         origin = np.asarray(centre[:2], dtype=np.float64) - h * cell_m
-        dist, direction = np.full((side, side), np.inf), np.full((side, side), np.nan)
+        ok, bins = np.zeros((side, side), bool), np.zeros((side, side), np.uint64)
+        every = np.uint64((1 << DIRECTION_BINS) - 1)
         # each link only touches the cells of its own bounding box grown by distance_m: a few hundred
         lo_all = (np.minimum(self.starts, self.ends) - distance_m - origin) / cell_m
         hi_all = (np.maximum(self.starts, self.ends) + distance_m - origin) / cell_m
@@ -103,12 +109,13 @@ class Route:
             xy = origin + np.stack([ii, jj], axis=-1) * cell_m
             a, d = self.starts[k], self.ends[k] - self.starts[k]
             t = np.clip(((xy - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
-            gap = np.linalg.norm(xy - (a + t[..., None] * d), axis=-1)
-            window = dist[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
-            closer = gap < window
-            window[closer] = gap[closer]
-            direction[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1][closer] = self._direction[k]
-        raster = (dist <= distance_m, direction.astype(np.float32))
+            close = np.linalg.norm(xy - (a + t[..., None] * d), axis=-1) <= distance_m
+            direction = self._direction[k]
+            bit = every if np.isnan(direction) else np.uint64(1 << direction_bin(direction))
+            window = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1))
+            ok[window] |= close
+            bins[window][close] |= bit
+        raster = (ok, bins)
         for a in raster:
             a.setflags(write=False)
         with self._lock:
@@ -134,3 +141,20 @@ class Route:
         dist = np.linalg.norm(xy[:, None] - (a[None] + t[..., None] * d[None]), axis=2)
         nearest = dist.argmin(axis=1)
         return dist[np.arange(len(xy)), nearest], direction[nearest]
+
+
+def direction_bin(angle):
+    """The ``DIRECTION_BINS`` bin of a direction (radians), either way along it: [0, pi) in equal bins."""
+    return (np.floor(np.mod(angle, np.pi) / (np.pi / DIRECTION_BINS)).astype(np.int64) % DIRECTION_BINS)
+
+
+def direction_bits(angles, tolerance: float) -> np.ndarray:
+    """(len(angles),) uint64: for each direction (radians), the bits of every bin whose centre lies within
+    ``tolerance`` (radians) plus half a bin of it, either way (what ``Route.within``'s bits are tested
+    against)."""
+    width = np.pi / DIRECTION_BINS
+    centres = (np.arange(DIRECTION_BINS) + 0.5) * width
+    gap = np.abs((centres[None, :] - np.asarray(angles, dtype=np.float64).reshape(-1, 1) + np.pi / 2) % np.pi
+                 - np.pi / 2)
+    weights = np.left_shift(np.uint64(1), np.arange(DIRECTION_BINS, dtype=np.uint64))
+    return np.bitwise_or.reduce(np.where(gap <= tolerance + width / 2, weights[None, :], np.uint64(0)), axis=1)

@@ -62,6 +62,7 @@ class Transport:
         self._sleep = sleep
         self._own_session = session is None
         self.session = session or requests.Session()
+        self._plain_qpc = False   # True once a server refused the QPC request's heading and path (an older one)
         self.session.headers.setdefault("User-Agent", f"voloc/{__version__}")
         if api_key:
             self.session.headers["X-API-Key"] = api_key
@@ -94,7 +95,19 @@ class Transport:
         """``POST /v1/localize/qpc`` with the compressed query cloud ``points`` (M, 3 + F): the GPC encoder's
         xyz (metres, relative to the query box centre) and features, and the camera's ``heading`` (radians) and
         ``path`` ((K, 2) metres) in the box frame when known. Answer as ``localize_descriptor``."""
-        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step, heading=heading, path=path)
+        hint = {} if heading is None or self._plain_qpc else {"heading": heading, "path": path}
+        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step, **hint)
+        try:
+            return self._localize("/v1/localize/qpc", map_id, body, wire.QPC_MEDIA_TYPE)
+        except RequestRejectedError as exc:
+            if not hint or exc.status != 422 or "unknown flags" not in (exc.detail or ""):
+                raise
+        # a server older than the camera's heading and path (wire flag bit 2): ask again without them, and so
+        # from now on (its verifier then gates by the route's distance alone, or not at all)
+        log.info("%s: the server does not take the camera's heading and path; sending QPCs without them",
+                 self.base_url)
+        self._plain_qpc = True
+        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step)
         return self._localize("/v1/localize/qpc", map_id, body, wire.QPC_MEDIA_TYPE)
 
     def maps(self) -> list[dict]:

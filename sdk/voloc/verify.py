@@ -60,6 +60,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .route import direction_bits
 
 DEFAULT_TOP_K = 50   # candidates verified per query (session 9: at 10-degree yaws 50 cost what 25 did at 5)
 
@@ -143,10 +144,13 @@ class BevVerifier:
     def query(self, points, heading: float | None = None, path=None) -> QueryGrids:
         """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's, ``QPC.heading`` and
         ``QPC.path``) feed the route gate."""
+        if heading is not None and not np.isfinite(heading):
+            raise ValueError(f"the query's camera heading must be a finite angle in radians, got {heading!r}")
         if path is not None:
-            path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-            if not np.isfinite(path).all():
-                raise ValueError("the query's camera path must be finite (K, 2) positions in its box frame")
+            path = np.asarray(path, dtype=np.float64)
+            if path.ndim != 2 or path.shape[1] != 2 or not np.isfinite(path).all():
+                raise ValueError(f"the query's camera path must be finite (K, 2) positions in its box frame, got "
+                                 f"shape {path.shape}")
         xy = self._structure(points, "query")
         spectra = []
         for a in self.yaws:
@@ -202,20 +206,21 @@ class BevVerifier:
             return None
         # the route near the candidate, once per candidate (cached): wide enough for a box-sized path at any yaw
         reach = int(np.ceil(self.config.box_half_m * 1.25 / cfg.cell_m))
-        ok, direction = route.within(centre[:2], r + reach, cfg.cell_m, cfg.route_gate_m)
+        ok, bins = route.within(centre[:2], r + reach, cfg.cell_m, cfg.route_gate_m)
         inner = slice(reach, reach + 2 * r + 1)
-        near, direction = ok[inner, inner].ravel(), direction[inner, inner].ravel()
+        near, bins = ok[inner, inner].ravel(), bins[inner, inner].ravel()
         if path is not None and len(path):
             near = near[None] & self._path_near(ok, reach, path)
         else:
             near = np.broadcast_to(near, (len(self.yaws), near.size))
         if heading is None or cfg.route_heading_deg >= 90:
             return near
-        cells = np.flatnonzero(near.any(axis=0))   # the heading is checked where the distance allows
-        d = direction[cells]
-        across = np.abs((self.yaws[:, None] + heading - d[None] + np.pi / 2) % np.pi - np.pi / 2)
+        # the camera's heading at each yaw against the directions of every link near each cell (a crossing
+        # holds two), where the distance allows
+        cells = np.flatnonzero(near.any(axis=0))
+        along = direction_bits(self.yaws + heading, np.deg2rad(cfg.route_heading_deg))   # (yaws,)
         allowed = np.zeros((len(self.yaws), near.shape[1]), bool)
-        allowed[:, cells] = near[:, cells] & ((across <= np.deg2rad(cfg.route_heading_deg)) | np.isnan(d)[None])
+        allowed[:, cells] = near[:, cells] & ((bins[cells][None, :] & along[:, None]) != 0)
         return allowed
 
     def _path_near(self, ok: np.ndarray, reach: int, path: np.ndarray) -> np.ndarray:
@@ -440,11 +445,15 @@ class SequenceFilter:
     def rank(self, candidate_peaks, motion=None) -> tuple[np.ndarray, np.ndarray, list]:
         """One window's verified candidates through ``update``: ``candidate_peaks`` holds each candidate's fits
         (``Alignment.peaks``, ``Match.aligned_peaks``: (score, x, y, yaw) each); every fit is a hypothesis and a
-        candidate's value is its best fit's. Returns the candidates' order (best first, ties keep the given
-        order), their values and the winning fit of each."""
+        candidate's value is its best fit's. A fit of score 0 (no better than an arbitrary placement, or the one a
+        route gate left a candidate) is no hypothesis: it neither gains nor gives support, and its candidate goes
+        last (value -inf) with that fit as its winner. Returns the candidates' order (best first, ties keep the
+        given order), their values and the winning fit of each."""
         owner = np.array([i for i, fits in enumerate(candidate_peaks) for _ in fits], dtype=np.int64)
         peaks = np.array([pk for fits in candidate_peaks for pk in fits], dtype=np.float64).reshape(-1, 4)
-        values = self.update(peaks[:, 1:3], peaks[:, 3], peaks[:, 0], motion)
+        live = peaks[:, 0] > 0
+        values = np.full(len(peaks), -np.inf)
+        values[live] = self.update(peaks[live, 1:3], peaks[live, 3], peaks[live, 0], motion)
         best = np.full(len(candidate_peaks), -np.inf)
         winner = [None] * len(candidate_peaks)
         for h in np.argsort(-values, kind="stable"):

@@ -264,9 +264,11 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
     if heading is not None and not math.isfinite(heading):
         raise ValueError(f"heading must be a finite angle in radians, got {heading!r}")
     if path is not None:
-        path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-        if heading is None or len(path) > MAX_PATH_POINTS or not np.isfinite(path).all():
-            raise ValueError(f"path must be at most {MAX_PATH_POINTS} finite (x, y) positions, sent with a heading")
+        path = np.asarray(path, dtype=np.float64)
+        if (heading is None or path.ndim != 2 or path.shape[1] != 2 or len(path) > MAX_PATH_POINTS
+                or not np.all(np.abs(path) < 1e30)):
+            raise ValueError(f"path must be (K <= {MAX_PATH_POINTS}, 2) finite float32 (x, y) positions, sent with "
+                             f"a heading; got shape {path.shape}")
     lo, hi = pts[:, :3].min(axis=0), pts[:, :3].max(axis=0)
     step = np.maximum(np.float64(xyz_step), (hi - lo) / (XYZ_LEVELS - 2))
     # Origin and step travel as float32: quantize with the rounded values so both sides agree exactly.
