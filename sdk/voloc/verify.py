@@ -42,7 +42,7 @@ into a deeper shortlist: the top 50 at 10 degrees cost about what the top 25 did
 sequence 269.5).
 
 Session 10 (the same validation twins, all windows, maps of the shipped aggregator): the route gate took R@1
-after re-ranking 50 from 96.3 / 57.3 / 38.5 to 100 / 68.2 / 50.3 (in sequence 96.3 / 86.4 / 80.7 to 100 / 90.9 /
+after re-ranking 50 from 96.3 / 57.3 / 38.5 to 100 / 68.2 / 50.3 (in sequence 96.3 / 86.4 / 80.7 to 100 / 91.8 /
 83.9). Tighter gates scored higher on these twins, whose queries retrace the map's drive exactly (3 m: 72.7 on
 05, 54.7 on 08), but 3 m fell to 50.0 on 05 when the route was moved 3.5 m sideways (queries from the next lane)
 while 5 m kept 70.0; the centre and heading alone (no path) gave 60.9 on 05.
