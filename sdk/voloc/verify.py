@@ -137,13 +137,10 @@ class BevVerifier:
         self.n = _fft_size(reach + c.dilate_cells + self.radius + 2)
         self.yaws = np.deg2rad(np.arange(0.0, 360.0, c.yaw_step_deg))
         self._shifts = np.arange(-self.radius, self.radius + 1) % self.n   # grid rows of the shifts -r..r
-        i, j = np.meshgrid(np.arange(-self.radius, self.radius + 1), np.arange(-self.radius, self.radius + 1),
-                           indexing="ij")
-        self._offsets = np.stack([i.ravel(), j.ravel()], axis=1) * c.cell_m   # metres, in the volume's order
 
     def query(self, points, heading: float | None = None, path=None) -> QueryGrids:
-        """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's, ``QPC.heading`` and
-        ``QPC.path``) feed the route gate."""
+        """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's,
+        ``QPC.stats["heading_box_rad"]`` and ``QPC.path``) feed the route gate."""
         if heading is not None and not np.isfinite(heading):
             raise ValueError(f"the query's camera heading must be a finite angle in radians, got {heading!r}")
         if path is not None:
