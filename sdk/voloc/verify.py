@@ -206,33 +206,33 @@ class BevVerifier:
         ok, bins = route.within(centre[:2], r + reach, cfg.cell_m, cfg.route_gate_m)
         inner = slice(reach, reach + 2 * r + 1)
         near, bins = ok[inner, inner].ravel(), bins[inner, inner].ravel()
-        if path is not None and len(path):
-            near = near[None] & self._path_near(ok, reach, path)
-        else:
-            near = np.broadcast_to(near, (len(self.yaws), near.size))
         if heading is None or cfg.route_heading_deg >= 90:
-            return near
-        # the camera's heading at each yaw against the directions of every link near each cell (a crossing
-        # holds two), where the distance allows
-        cells = np.flatnonzero(near.any(axis=0))
-        along = direction_bits(self.yaws + heading, np.deg2rad(cfg.route_heading_deg))   # (yaws,)
-        allowed = np.zeros((len(self.yaws), near.shape[1]), bool)
-        allowed[:, cells] = near[:, cells] & ((bins[cells][None, :] & along[:, None]) != 0)
+            allowed = np.repeat(near[None], len(self.yaws), axis=0)
+        else:   # the camera's heading at each yaw against the directions of every link near each cell (a
+            #     crossing holds two), where the distance allows
+            cells = np.flatnonzero(near)
+            along = direction_bits(self.yaws + heading, np.deg2rad(cfg.route_heading_deg))   # (yaws,)
+            allowed = np.zeros((len(self.yaws), near.size), bool)
+            allowed[:, cells] = (bins[cells][None, :] & along[:, None]) != 0
+        if path is not None and len(path):   # the path last, and only at the yaws still open (a third or so)
+            open_yaws = np.flatnonzero(allowed.any(axis=1))
+            allowed[open_yaws] &= self._path_near(ok, reach, path, open_yaws)
         return allowed
 
-    def _path_near(self, ok: np.ndarray, reach: int, path: np.ndarray) -> np.ndarray:
-        """(yaws, shifts): every point of ``path`` on a cell of the raster ``ok`` (``Route.within`` around the
-        candidate, ``reach`` cells wider than the shifts on each side; points farther out are clipped to its
-        rim). Each (yaw, point) reads a shifted window of it, to the nearest cell."""
+    def _path_near(self, ok: np.ndarray, reach: int, path: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+        """(len(yaws), shifts): at the given yaw steps, every point of ``path`` on a cell of the raster ``ok``
+        (``Route.within`` around the candidate, ``reach`` cells wider than the shifts on each side; points
+        farther out are clipped to its rim). Each (yaw, point) reads a shifted window of it, to the nearest
+        cell."""
         cfg, r = self.config, self.radius
         n = 2 * r + 1
-        c, s = np.cos(self.yaws)[:, None], np.sin(self.yaws)[:, None]
+        c, s = np.cos(self.yaws[yaws])[:, None], np.sin(self.yaws[yaws])[:, None]
         di = np.clip(np.rint((c * path[:, 0] - s * path[:, 1]) / cfg.cell_m).astype(np.int64), -reach, reach) + reach
         dj = np.clip(np.rint((s * path[:, 0] + c * path[:, 1]) / cfg.cell_m).astype(np.int64), -reach, reach) + reach
-        out = np.empty((len(self.yaws), n, n), bool)
-        for y in range(len(self.yaws)):
+        out = np.empty((len(yaws), n, n), bool)
+        for y in range(len(yaws)):
             np.logical_and.reduce([ok[a:a + n, b:b + n] for a, b in zip(di[y], dj[y])], out=out[y])
-        return out.reshape(len(self.yaws), n * n)
+        return out.reshape(len(yaws), n * n)
 
     def _refined_yaw(self, y: int, e0: float, e1: float, e2: float) -> float:
         """The yaw between the grid's steps: the vertex of the parabola through step ``y``'s value ``e1`` and its
