@@ -107,9 +107,7 @@ class Route:
             hi = np.clip(np.ceil(hi_all[k]), 0, side - 1).astype(int)
             ii, jj = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
             xy = origin + np.stack([ii, jj], axis=-1) * cell_m
-            a, d = self.starts[k], self.ends[k] - self.starts[k]
-            t = np.clip(((xy - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
-            close = np.linalg.norm(xy - (a + t[..., None] * d), axis=-1) <= distance_m
+            close = _link_distance(xy, self.starts[k], self.ends[k] - self.starts[k]) <= distance_m
             direction = self._direction[k]
             bit = every if np.isnan(direction) else np.uint64(1 << direction_bin(direction))
             window = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1))
@@ -127,7 +125,7 @@ class Route:
     def near(self, xy, reach_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         """For points ``xy`` (P, 2): the distance to the nearest link and that link's direction (radians; NaN
         for a lone key position). Only links that come within ``reach_m`` of the points' bounding box are
-        searched (farther points get ``inf``): a verifier asks about one candidate's neighbourhood at a time."""
+        searched (farther points get ``inf``)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         a, b, direction = self.starts, self.ends, self._direction
         if np.isfinite(reach_m) and len(a):
@@ -136,11 +134,15 @@ class Route:
             a, b, direction = a[keep], b[keep], direction[keep]
         if not len(a):
             return np.full(len(xy), np.inf), np.full(len(xy), np.nan)
-        d = b - a
-        t = np.clip(np.einsum("pld,ld->pl", xy[:, None] - a[None], d) / np.maximum((d * d).sum(axis=1), 1e-12), 0, 1)
-        dist = np.linalg.norm(xy[:, None] - (a[None] + t[..., None] * d[None]), axis=2)
+        dist = _link_distance(xy[:, None], a[None], (b - a)[None])   # (P, L)
         nearest = dist.argmin(axis=1)
         return dist[np.arange(len(xy)), nearest], direction[nearest]
+
+
+def _link_distance(xy: np.ndarray, start: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Distance from points ``xy`` (..., 2) to the links from ``start`` along ``delta`` (broadcast with them)."""
+    t = np.clip(np.sum((xy - start) * delta, axis=-1) / np.maximum(np.sum(delta * delta, axis=-1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(xy - (start + t[..., None] * delta), axis=-1)
 
 
 def direction_bin(angle):

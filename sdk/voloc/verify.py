@@ -173,23 +173,22 @@ class BevVerifier:
         flat = flat - flat.mean(axis=1, keepdims=True)        # per yaw: each shift's overlap - the mean shift's
         c = np.asarray(centre, dtype=np.float64)
         allowed = None if route is None else self._route_gate(route, c, query.heading, query.path)
+        refused = allowed is not None and not allowed.any()   # no fit on the route: the best one, at score 0
+        if refused:
+            allowed = None
         pick = flat if allowed is None else np.where(allowed, flat, -np.inf)
-        if allowed is not None and not allowed.any():
-            pick, allowed, zero = flat, None, True
-        else:
-            zero = False
         peaks = pick.argmax(axis=1)
         excess = pick[np.arange(len(pick)), peaks]
         y = int(np.argmax(excess))
         i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
         shift = ((i - r) * cell, (j - r) * cell)
         norm = 1.0 / query.cells if query.cells else 0.0
-        score = 0.0 if zero else _score(excess[y], norm)
+        score = 0.0 if refused else _score(excess[y], norm)
         e = excess if allowed is None else np.where(np.isfinite(excess), excess, flat[:, peaks[y]])
         yaw = self._refined_yaw(y, e[y - 1], e[y], e[(y + 1) % len(e)])
         position = (float(c[0] + shift[0]), float(c[1] + shift[1]), float(c[2]))
         best = (score, position[0], position[1], yaw)
-        if zero:
+        if refused:
             return Alignment(score, yaw, shift, position, (best,))
         return Alignment(score, yaw, shift, position, (best,) + self._other_peaks(flat, best, c, norm, pick))
 
