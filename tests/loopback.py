@@ -42,7 +42,8 @@ class FaultyMapServer:
     - ``canned``: list of ``(status, headers, body)`` answered, in order, before any normal answer;
     - ``chunk_delay``: seconds to sleep between 64 KiB chunks of a file answer.
 
-    Counters: ``requests`` (list of (method, path, headers dict)), ``file_requests``, ``full_downloads``.
+    Counters: ``requests`` (list of (method, path, headers dict)), ``bodies`` (each request's body),
+    ``file_requests``, ``full_downloads``.
     """
 
     def __init__(self, map_path: Path):
@@ -52,6 +53,7 @@ class FaultyMapServer:
         self.canned: list[tuple[int, dict, bytes]] = []
         self.chunk_delay = 0.0
         self.requests: list[tuple[str, str, dict]] = []
+        self.bodies: list[bytes] = []
         self.file_requests = 0
         self.full_downloads = 0
         self._lock = threading.Lock()
@@ -112,10 +114,10 @@ class FaultyMapServer:
         path = h.path.split("?", 1)[0]
         headers = {k.lower(): v for k, v in h.headers.items()}
         length = int(headers.get("content-length") or 0)
-        if length:
-            h.rfile.read(length)
+        body = h.rfile.read(length) if length else b""
         with self._lock:
             self.requests.append((method, path, headers))
+            self.bodies.append(body)
             canned = self.canned.pop(0) if self.canned else None
         if canned is not None:
             status, extra, body = canned

@@ -597,3 +597,17 @@ def test_qpc_keeps_the_camera_path_of_its_window_in_its_box_frame():
     across = q.path @ np.array([-s, c])
     np.testing.assert_allclose(along, [-20, -10, 0, 10, 20], atol=1.01)   # frames every metre
     np.testing.assert_allclose(across, 0, atol=1e-6)
+
+
+def test_qpc_free_space_lies_between_the_walls_its_camera_saw():
+    """The straight run's camera sees walls 8 m to either side, 5-25 m ahead of each keyframe: the cells it saw
+    through are on the street between them, none beyond."""
+    from voloc.freespace import raster_centres
+
+    q = build_qpc(_straight_run(100.0), 20.0)
+    assert q.free.shape == (80, 80) and q.free.dtype == bool
+    centres = raster_centres(q.free)
+    c, s = np.cos(q.stats["heading_box_rad"]), np.sin(q.stats["heading_box_rad"])
+    across = centres @ np.array([-s, c])
+    assert len(centres) > 300 and np.abs(across).max() < 8.0
+    assert (across > 3).sum() > 50 and (across < -3).sum() > 50   # towards both walls

@@ -285,6 +285,32 @@ def test_qpc_answers_are_reranked_by_geometric_verification(tmp_path):
         create_app([tmp_path / "t.vlmap"], verify_k=-2)
 
 
+def test_qpc_free_space_reaches_the_servers_verifier(tmp_path):
+    """Two sub-maps: a look-alike street (all its houses, and trees down the road) that the descriptor ranks
+    first, and the true one (its map misses 10 m of houses). With the query's free space the server answers the
+    true one; without it, the look-alike (as the overlap alone would: tests/test_freespace.py)."""
+    from test_freespace import street
+
+    from voloc.mapfile import Segment, write_map
+
+    walls, free, trees = street()
+    clouds = [np.vstack([walls, trees]), walls[walls[:, 0] < 10]]
+    segments = [Segment(id=i, sequence=f"s{i}", frame=0, center=(500.0 * i, 0.0, 4.0)) for i in range(2)]
+    points = [np.column_stack([c, np.zeros((len(c), 3), np.float32)]) for c in clouds]
+    desc = np.array([[1.0, 0.0], [0.8, 0.6]], np.float32)
+    write_map(tmp_path / "s.vlmap", segments, points, desc, map_id="s")
+
+    class Fixed:
+        def describe(self, xyz, features):
+            return np.array([1.0, 0.0], np.float32)
+
+    query = np.column_stack([walls, np.zeros((len(walls), 3), np.float32)])
+    with uvicorn_server(create_app([tmp_path / "s.vlmap"], aggregator=Fixed(), verify_k=2)) as url, \
+            Transport(url) as t:
+        assert t.localize_qpc("s", query, top_k=2, free=free)["top_k"][0]["segment_id"] == 1
+        assert t.localize_qpc("s", query, top_k=2)["top_k"][0]["segment_id"] == 0
+
+
 def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
     import json
 

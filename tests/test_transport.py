@@ -14,6 +14,7 @@ import pytest
 
 from loopback import FaultyMapServer, dead_url, make_map
 from voloc.errors import AuthenticationError, MapNotFoundError, OfflineError, RequestRejectedError, ServerError
+from voloc import wire
 from voloc.transport import Transport
 
 
@@ -122,3 +123,26 @@ def test_qpc_heading_and_path_are_dropped_for_a_server_that_refuses_them(server)
     server.canned = [_error(422, "QPC request: 3 points is outside 1..", "invalid_request")]
     with Transport(server.url) as t, pytest.raises(RequestRejectedError, match="outside"):
         t.localize_qpc("t", points, heading=0.5, path=path)
+
+
+def test_qpc_free_space_is_dropped_first_for_a_server_that_refuses_it(server):
+    """A server that takes the heading and path but not the free space (wire flag bit 3) is asked again with the
+    heading and path only; one older still, then without them too."""
+    ok = (200, {}, json.dumps({"map_id": "t", "map_version": "1", "top_k": []}).encode())
+    points = np.column_stack([np.random.default_rng(1).uniform(-10, 10, (50, 3)), np.zeros((50, 3))])
+    path = np.column_stack([np.linspace(-20, 20, 5), np.zeros(5)])
+    free = np.zeros((80, 80), bool)
+    free[:, 38:42] = True
+    server.canned = [_error(422, "QPC request: unknown flags 0x0c", "invalid_request"), ok, ok]
+    with Transport(server.url) as t:
+        t.localize_qpc("t", points, heading=0.5, path=path, free=free)
+        t.localize_qpc("t", points, heading=0.5, path=path, free=free)
+    sent = [wire.decode_qpc_request(b) for b in server.bodies[-3:]]
+    assert sent[0].free is not None and sent[1].free is None and sent[2].free is None
+    assert sent[1].heading == pytest.approx(0.5) and sent[2].path is not None
+    refused = _error(422, "QPC request: unknown flags 0x0c", "invalid_request")
+    server.canned = [refused, _error(422, "QPC request: unknown flags 0x04", "invalid_request"), ok]
+    with Transport(server.url) as t:
+        t.localize_qpc("t", points, heading=0.5, path=path, free=free)
+    last = wire.decode_qpc_request(server.bodies[-1])
+    assert last.heading is None and last.free is None

@@ -85,7 +85,8 @@ def test_fft_overlap_equals_the_direct_count_at_every_shift(cell, shift, dilate)
 
     q, m = cloud(150), cloud(400)
     r, y = v.radius, int(np.argmin(np.abs(v.yaws - np.pi / 4)))      # at 45 degrees the corners reach 28.3 m
-    fft = v._crop(np.fft.irfft2(v.query(q).spectra[y:y + 1] * v.candidate(m)[None], s=(v.n, v.n)))[0]
+    dilated = v.candidate(m)[0]   # (with the free-space term) the dilated grid's, then the raw grid's
+    fft = v._crop(np.fft.irfft2(v.query(q).spectra[y:y + 1] * dilated[None], s=(v.n, v.n)))[0]
     c, s = np.cos(v.yaws[y]), np.sin(v.yaws[y])
     turned = q[:, :2] @ np.array([[c, s], [-s, c]], np.float32)
     qc = np.unique(np.floor(turned / cell).astype(int), axis=0)

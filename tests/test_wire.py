@@ -172,3 +172,30 @@ def test_qpc_heading_and_path_travel_with_a_prior_and_without():
         wire.decode_qpc_request(body[:at] + struct.pack("<f", float("inf")) + body[at + 4:])
     with pytest.raises(WireFormatError, match="path"):
         wire.decode_qpc_request(body[:at + 4] + bytes([200]) + body[at + 5:])
+
+
+def test_qpc_free_space_travels_exactly_and_bad_rasters_are_refused():
+    pts = _query_cloud(np.random.default_rng(6), 200)
+    free = np.zeros((80, 80), bool)
+    free[10:70, 35:45] = True            # a street's free band
+    free[3, 77] = True                   # and one odd cell
+    for heading in (None, 0.25):
+        body = wire.encode_qpc_request(pts, heading=heading, free=free)
+        req = wire.decode_qpc_request(body)
+        np.testing.assert_array_equal(req.free, free)
+        assert req.free_cell_m == 0.5 and (req.heading is None) == (heading is None)
+    assert len(body) - len(wire.encode_qpc_request(pts, heading=0.25)) < 100   # a band compresses to little
+    plain = wire.decode_qpc_request(wire.encode_qpc_request(pts))
+    assert plain.free is None and plain.free_cell_m is None
+    for bad in [np.zeros((80, 79), bool), np.zeros((80, 80), np.uint8), np.zeros((256, 256), bool)]:
+        with pytest.raises(ValueError, match="free"):
+            wire.encode_qpc_request(pts, free=bad)
+    body = wire.encode_qpc_request(pts, free=free)
+    head = wire._FREE.pack(80, 0.5, 0)[:5]
+    at = body.index(head)
+    with pytest.raises(WireFormatError, match="free-space"):   # a side that the bits do not fill
+        wire.decode_qpc_request(body[:at] + bytes([81]) + body[at + 1:])
+    with pytest.raises(WireFormatError, match="free-space"):   # a negative cell
+        wire.decode_qpc_request(body[:at + 1] + struct.pack("<f", -0.5) + body[at + 5:])
+    with pytest.raises(WireFormatError, match="free-space"):   # ends inside the raster
+        wire.decode_qpc_request(body[:at + 10])

@@ -249,7 +249,8 @@ class VOLocClient:
             depth = min(max(self.config.top_k, self.config.verify_k if hypotheses else 0), MAX_TOP_K)
             heading = qpc.stats.get("heading_box_rad")
             answer = self._transport.localize_qpc(self.map_id, compressed, depth, heading=heading,
-                                                  path=None if heading is None else qpc.path)
+                                                  path=None if heading is None else qpc.path,
+                                                  free=qpc.free)
             timings["request"] = 1e3 * (time.perf_counter() - t1)
             return self._result(answer, qpc, compressed, timings)
         descriptor = self.encoder.aggregator.describe(compressed[:, :3], compressed[:, 3:])
@@ -270,7 +271,7 @@ class VOLocClient:
         if k:
             ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points, spectra=self._spectra,
                                           route=self._route, heading=qpc.stats.get("heading_box_rad"),
-                                          path=qpc.path)
+                                          path=qpc.path, free=qpc.free)
             top = verified_answers(ranked, hits[k:])
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
         answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:max(self.config.top_k, k)]}

@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .freespace import free_raster
 from .neighbors import NeighborIndex, search_blocks
 from .refine_workspace import Workspace as _Workspace
 from .refine_workspace import release_workspace  # noqa: F401  (part of this module's API)
@@ -67,6 +68,7 @@ class QPC:
     refine_ms: float
     stats: dict = field(default_factory=dict)
     path: np.ndarray | None = None    # (PATH_SAMPLES, 2) camera positions along the window, box frame, metres
+    free: np.ndarray | None = None    # (80, 80) bool: the cells the camera saw through (voloc.freespace), box frame
 
     @property
     def centre_frame(self) -> int:
@@ -608,7 +610,11 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     sel = np.isin(pts.reference_keyframe, window_kf) if len(window_kf) else np.zeros(len(pts), bool)
     local = (pts.xyz[sel] - centre_world) @ R.T
     half = np.asarray(cfg.box_m, dtype=np.float64) / 2.0
-    local = local[np.all(np.abs(local) <= half, axis=1)]
+    inside = np.all(np.abs(local) <= half, axis=1)
+    # each point was seen from the keyframe that made it: the ray between crossed free space
+    made_by = result.positions[kf_frames[pts.reference_keyframe[sel][inside]]]
+    free = free_raster(local[inside], (made_by - centre_world) @ R.T, half_m=float(half[0]))
+    local = local[inside]
     if len(local) < cfg.min_points:
         log.debug("window at %.1f m: %d points, too few for a QPC", start_m, len(local))
         return None
@@ -625,7 +631,7 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
                  heading_box_rad=float(np.arctan2(forward[1], forward[0])),
                  vo_segments=int(result.info.get("segments", 1)))
     return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
-               stats["refine_ms"], stats, None if path is None else path[:, :2].copy())
+               stats["refine_ms"], stats, None if path is None else path[:, :2].copy(), free)
 
 
 def motion_between(previous: QPC, current: QPC, max_tilt_deg: float = 3.0) -> np.ndarray | None:

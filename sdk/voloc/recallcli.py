@@ -210,7 +210,8 @@ def _eval_recall(args) -> int:
     if verify_k:
         box_heading = np.array([q.stats["heading_box_rad"] for q in qpcs])   # the camera's, in each box frame
         ranking, alignments, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_config,
-                                                   headings=box_heading, paths=[q.path for q in qpcs])
+                                                   headings=box_heading, paths=[q.path for q in qpcs],
+                                                   frees=[q.free for q in qpcs])
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
         seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
@@ -280,10 +281,11 @@ def _eval_recall(args) -> int:
     return 0
 
 
-def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None):
+def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None,
+                     frees=None):
     """The descriptor ranking (Q, <= max_k) with its first ``config.top_k`` entries (a ``VerifyConfig``)
     re-ordered by ``voloc.verify`` (with the map's route and each query's camera heading and path in its box
-    frame, ``headings`` and ``paths``, when given), their alignments (per query, the ``k`` ``Alignment`` in the new order) and the
+    frame, ``headings`` and ``paths``, and free space, ``frees``, when given), their alignments (per query, the ``k`` ``Alignment`` in the new order) and the
     verification time per query (ms)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
@@ -293,15 +295,17 @@ def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, he
     verifier, k = BevVerifier(config), config.top_k
     headings = [None] * len(queries) if headings is None else headings
     paths = [None] * len(queries) if paths is None else paths
+    frees = [None] * len(queries) if frees is None else frees
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
         route = Route.from_segments(m.segments)
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
         ranking, alignments, ms = [], [], []
-        for q, d, heading, path in zip(queries, descriptors, headings, paths):
+        for q, d, heading, path, free in zip(queries, descriptors, headings, paths, frees):
             hits = index.search(d, depth)
             t = time.perf_counter()
-            ranked = verifier.rerank(q, hits[:k], m.segment_points, route=route, heading=heading, path=path)
+            ranked = verifier.rerank(q, hits[:k], m.segment_points, route=route, heading=heading, path=path,
+                                     free=free)
             ms.append(1e3 * (time.perf_counter() - t))
             ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
             alignments.append([a for _, a in ranked])
@@ -356,12 +360,14 @@ def _bench_query(args) -> int:
     if args.seq:
         _, _, qpcs, _ = query_windows(args.seq, vo_cache=args.vo_cache, refined=False)
         clouds = [q.points for q in qpcs]
-        hints = [(q.stats["heading_box_rad"], q.path) for q in qpcs]
+        hints = [(q.stats["heading_box_rad"], q.path, q.free) for q in qpcs]
     else:
         from .vo.cli import synthetic_street_cloud
 
         clouds = [synthetic_street_cloud(args.points, np.random.default_rng(0))]
-        hints = [(0.0, np.column_stack([np.linspace(-20, 20, 5), np.zeros(5)]))]
+        band = np.zeros((80, 80), bool)   # free space: the street's 10 m between its houses
+        band[:, 30:50] = True
+        hints = [(0.0, np.column_stack([np.linspace(-20, 20, 5), np.zeros(5)]), band)]
     # the route gate's work: a straight route through k candidates 20 m apart, each with its own raster of the
     # route (made on a candidate's first use and kept, like its spectrum)
     centres = np.column_stack([20.0 * np.arange(k), np.zeros(k), np.zeros(k)])
@@ -374,7 +380,7 @@ def _bench_query(args) -> int:
     stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": [], "verify_cached": []}
     sizes = []
     for _ in range(args.repeat):
-        for c, (heading, path) in zip(clouds, hints):
+        for c, (heading, path, free) in zip(clouds, hints):
             t0 = time.perf_counter()
             refined, _ = refine(c, one_core)
             refined = refined[np.all(np.abs(refined) <= [20.0, 20.0, 7.5], axis=1)]
@@ -385,7 +391,7 @@ def _bench_query(args) -> int:
             t3 = time.perf_counter()
             # verification of the top k: the query's grids, then each candidate's grid (read from the map's
             # compressed points, here the query's own, which costs the same) and its alignment
-            query, cold_route = verifier.query(compressed, heading, path), route()
+            query, cold_route = verifier.query(compressed, heading, path, free), route()
             for centre in centres:
                 verifier.align(query, verifier.candidate(compressed), centre, cold_route)
             t4 = time.perf_counter()
@@ -393,7 +399,7 @@ def _bench_query(args) -> int:
             # voloc.verify.CandidateSpectra)
             spectrum = verifier.candidate(compressed)
             t5 = time.perf_counter()
-            query = verifier.query(compressed, heading, path)
+            query = verifier.query(compressed, heading, path, free)
             for centre in centres:
                 verifier.align(query, spectrum, centre, kept_route)
             t6 = time.perf_counter()
@@ -408,7 +414,8 @@ def _bench_query(args) -> int:
            **{f"{k}_ms_p90": float(np.percentile(v, 90)) for k, v in stages.items()},
            "targets": {"aggregate_ms": 25, "total_ms": 80}, "verify_k": k,
            "verify_note": "geometric verification of the top verify_k (voloc.verify), after the total; not in it; "
-           "with the route gate (a straight route through the candidates, the window's heading and path); "
+           "with the route gate (a straight route through the candidates, the window's heading and path) and "
+           "the free-space term (the window's QPC.free); "
            "verify_cached: the same with the candidates' spectra and route rasters already made "
            "(voloc.verify.CandidateSpectra, voloc.route.Route.within)",
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,

@@ -57,6 +57,7 @@ import numpy as np
 
 from . import __version__
 from .errors import MapFormatError, VolocError, WireFormatError, require
+from .freespace import FREE_CELL_M
 from .index import DescriptorIndex
 from . import wire
 from .mapfile import MapFile
@@ -369,13 +370,15 @@ class _Localizer:
             raise _HTTPError(422, "invalid_request", f"the aggregator rejected the query cloud: {exc}") from None
         descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
         points = req.xyz if self.verifier is not None else None   # verification needs the geometry only
-        return await self.search(served, descriptor, req.top_k, req.prior, "qpc", points, req.heading, req.path)
+        return await self.search(served, descriptor, req.top_k, req.prior, "qpc", points, req.heading, req.path,
+                                 req.free, req.free_cell_m)
 
     async def search(self, served: ServedMap, descriptor: np.ndarray, top_k: int, prior, dtype: str,
-                     points: np.ndarray | None = None, heading: float | None = None, path=None) -> bytes:
+                     points: np.ndarray | None = None, heading: float | None = None, path=None, free=None,
+                     free_cell_m: float | None = None) -> bytes:
         """Search (batched where there is no prior); with the query's compressed ``points``, re-rank the top
         ``verify_k`` by geometric verification in a worker thread (with the map's route, and the camera's
-        ``heading`` and ``path`` when the request carried them) and answer them in that order."""
+        ``heading``, ``path`` and free space when the request carried them) and answer them in that order."""
         index = served.index
         if index.dim == 0:
             raise _HTTPError(409, "no_descriptors", f"map {served.map_id!r} has no descriptors (built before the "
@@ -399,7 +402,8 @@ class _Localizer:
             try:
                 ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k],
                                                  served.mapfile.segment_points, self.spectra[served.map_id],
-                                                 self.routes[served.map_id], heading, path)
+                                                 self.routes[served.map_id], heading, path, free,
+                                                 free_cell_m or FREE_CELL_M)
             except MapFormatError as exc:   # a candidate's points chunk is damaged on disk
                 raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
             except ValueError as exc:

@@ -62,7 +62,8 @@ class Transport:
         self._sleep = sleep
         self._own_session = session is None
         self.session = session or requests.Session()
-        self._plain_qpc = False   # True once a server refused the QPC request's heading and path (an older one)
+        self._qpc_hints = 2   # 2: QPCs carry heading, path and free space; 1: heading and path; 0: neither (what
+        #                       an older server refused, wire flag bits 3 and 2)
         self.session.headers.setdefault("User-Agent", f"voloc/{__version__}")
         if api_key:
             self.session.headers["X-API-Key"] = api_key
@@ -91,24 +92,29 @@ class Transport:
         return self._localize("/v1/localize", map_id, body, wire.DESCRIPTOR_MEDIA_TYPE)
 
     def localize_qpc(self, map_id: str | None, points, top_k: int = 5, prior=None, *,
-                     xyz_step: float = wire.DEFAULT_QPC_XYZ_STEP, heading: float | None = None, path=None) -> dict:
+                     xyz_step: float = wire.DEFAULT_QPC_XYZ_STEP, heading: float | None = None, path=None,
+                     free=None) -> dict:
         """``POST /v1/localize/qpc`` with the compressed query cloud ``points`` (M, 3 + F): the GPC encoder's
         xyz (metres, relative to the query box centre) and features, and the camera's ``heading`` (radians) and
-        ``path`` ((K, 2) metres) in the box frame when known. Answer as ``localize_descriptor``."""
-        hint = {} if heading is None or self._plain_qpc else {"heading": heading, "path": path}
-        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step, **hint)
-        try:
-            return self._localize("/v1/localize/qpc", map_id, body, wire.QPC_MEDIA_TYPE)
-        except RequestRejectedError as exc:
-            if not hint or exc.status != 422 or "unknown flags" not in (exc.detail or ""):
-                raise
-        # a server older than the camera's heading and path (wire flag bit 2): ask again without them, and so
-        # from now on (its verifier then gates by the route's distance alone, or not at all)
-        log.info("%s: the server does not take the camera's heading and path; sending QPCs without them",
-                 self.base_url)
-        self._plain_qpc = True
-        body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step)
-        return self._localize("/v1/localize/qpc", map_id, body, wire.QPC_MEDIA_TYPE)
+        ``path`` ((K, 2) metres) in the box frame and the query's free space (``QPC.free``) when known. Answer as
+        ``localize_descriptor``. A server older than these fields (a 422 "unknown flags") is asked again
+        without the free space, then without the heading and path, and so from then on."""
+        while True:
+            hint = {}
+            if heading is not None and self._qpc_hints >= 1:
+                hint.update(heading=heading, path=path)
+            if free is not None and self._qpc_hints >= 2:
+                hint["free"] = free
+            body = wire.encode_qpc_request(points, top_k, prior, xyz_step=xyz_step, **hint)
+            try:
+                return self._localize("/v1/localize/qpc", map_id, body, wire.QPC_MEDIA_TYPE)
+            except RequestRejectedError as exc:
+                if not hint or exc.status != 422 or "unknown flags" not in (exc.detail or ""):
+                    raise
+            # the server's verifier then gates by the route's distance alone, or not at all
+            self._qpc_hints = 1 if "free" in hint else 0
+            log.info("%s: the server does not take the query's %s; sending QPCs without", self.base_url,
+                     "free space" if self._qpc_hints else "camera heading and path")
 
     def maps(self) -> list[dict]:
         """Manifests of every map on the server."""

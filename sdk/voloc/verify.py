@@ -31,6 +31,12 @@ Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is de
    (``route_heading_deg``, 30 degrees). On a grid of similar streets a window's best fit is often turned by 90
    degrees, shifted onto a parallel street or laid across a corner: those leave the route. 5 m allows a query
    one lane (3.5 m) beside the mapping drive; a query without heading or path is gated by what it has.
+6. Free space: a VO point was seen from the keyframe that made it, so the cells between that camera and the
+   point are empty (``QPC.free``, ``voloc.freespace``). The map's structure on those cells costs
+   ``free_weight`` (0.2) a cell: the overlap becomes (query structure on the map's dilated structure) - 0.2 x
+   (query free space on the map's undilated structure), one FFT correlation as before (the two products are
+   summed before the inverse transform). On a road lined with look-alike trees and houses the wrong stretch
+   fits the query's structure as well as the right one, but puts its trees where the camera looked through.
 
 Chosen on validation twins (03, 05, 08; never the test twins 07 and 10) in session 8, R@1 after re-ranking the
 top 25, summed over the three (at min_z -4 m): the best overlap alone 122, peak-to-sidelobe ratio 127, peak
@@ -47,6 +53,14 @@ after re-ranking 50 from 96.3 / 57.3 / 38.5 to 100 / 68.2 / 50.3 (in sequence 96
 05, 54.7 on 08), but 3 m fell to 50.0 on 05 when the route was moved 3.5 m sideways (queries from the next lane)
 while 5 m kept 70.0; the centre and heading alone (no path) gave 60.9 on 05.
 
+Session 11 (the same twins and maps): the free-space term took R@1 after re-ranking 50 on 03 / 05 / 08 from
+100 / 68.2 / 50.3 to 100 / 80.0 / 60.2 and the whole-map verification from 100 / 66.4 / 49.1 to 100 / 82.7 / 54.0
+(in sequence 100 / 91.8 / 83.9 both). Weights 0.1 / 0.2 / 0.3 (a prototype): re-rank 50 summed 234.8 / 240.9 /
+243.1, whole map 234.1 / 236.1 / 222.9 (0.3 fell to 42.9 on 08), in sequence 275.7 / 276.6 / 272.6: 0.2 is
+the best over the three measures. The map's dilated grid instead of its raw one under the free space lost
+(05: 77.3 against 80.0), as did stopping rays 4 m short of their points (78.2) or tracing only rays to points
+below the box centre (79.1).
+
 Grids are small (N ~ 80 cells a side at 1 m), so a candidate costs 36 small FFTs (~1.5 ms here, one thread, with
 its 6 best fits) and the query's own grids are made once per query. Pure numpy.
 """
@@ -60,6 +74,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .freespace import FREE_CELL_M, raster_centres
 from .route import direction_bits
 
 DEFAULT_TOP_K = 50   # candidates verified per query (session 9: at 10-degree yaws 50 cost what 25 did at 5)
@@ -77,6 +92,7 @@ class VerifyConfig:
     peaks: int = 6               # distinct fits kept per candidate (Alignment.peaks) for the SequenceFilter
     route_gate_m: float = 5.0    # > 0: only fits within this of the map's route (voloc.route) when one is given
     route_heading_deg: float = 30.0   # ... whose camera heading is within this of the route's direction (either way)
+    free_weight: float = 0.2     # > 0: the map's structure where the query's camera saw through (QPC.free) costs this
 
     def __post_init__(self):
         for name in ("cell_m", "yaw_step_deg", "box_half_m"):
@@ -92,6 +108,8 @@ class VerifyConfig:
             raise ValueError(f"VerifyConfig.peaks must be an integer >= 1, got {self.peaks!r}")
         if not np.isfinite(self.route_gate_m) or self.route_gate_m < 0:
             raise ValueError(f"VerifyConfig.route_gate_m must be >= 0 (0: no gate), got {self.route_gate_m!r}")
+        if not np.isfinite(self.free_weight) or self.free_weight < 0:
+            raise ValueError(f"VerifyConfig.free_weight must be >= 0 (0: no free-space term), got {self.free_weight!r}")
         if not 0 < self.route_heading_deg <= 180:
             raise ValueError(f"VerifyConfig.route_heading_deg must be in (0, 180], got {self.route_heading_deg!r}")
 
@@ -120,11 +138,12 @@ PEAK_SEPARATION = (4.0, 15.0)   # metres, degrees: two fits closer than both are
 
 class QueryGrids:
     """A query cloud made ready for alignment (once per query): the conjugate FFTs of its grid at every yaw of
-    its verifier, its count of occupied cells, and where known the camera's heading (radians) and path ((K, 2)
-    positions, metres) in its box frame."""
+    its verifier, its count of occupied cells, where known the camera's heading (radians) and path ((K, 2)
+    positions, metres) in its box frame, and the conjugate FFTs of its free space (``free``, the cells its camera
+    saw through that its own structure does not occupy) at every yaw, or None."""
 
-    def __init__(self, spectra: np.ndarray, cells: int, heading: float | None = None, path=None):
-        self.spectra, self.cells, self.heading, self.path = spectra, cells, heading, path
+    def __init__(self, spectra: np.ndarray, cells: int, heading: float | None = None, path=None, free=None):
+        self.spectra, self.cells, self.heading, self.path, self.free = spectra, cells, heading, path, free
 
 
 class BevVerifier:
@@ -138,9 +157,11 @@ class BevVerifier:
         self.yaws = np.deg2rad(np.arange(0.0, 360.0, c.yaw_step_deg))
         self._shifts = np.arange(-self.radius, self.radius + 1) % self.n   # grid rows of the shifts -r..r
 
-    def query(self, points, heading: float | None = None, path=None) -> QueryGrids:
+    def query(self, points, heading: float | None = None, path=None, free=None,
+              free_cell_m: float = FREE_CELL_M) -> QueryGrids:
         """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's,
-        ``QPC.stats["heading_box_rad"]`` and ``QPC.path``) feed the route gate."""
+        ``QPC.stats["heading_box_rad"]`` and ``QPC.path``) feed the route gate; ``free`` (``QPC.free``, a square
+        bool raster of ``free_cell_m`` cells centred on the box) the free-space term (``free_weight``)."""
         if heading is not None and not np.isfinite(heading):
             raise ValueError(f"the query's camera heading must be a finite angle in radians, got {heading!r}")
         if path is not None:
@@ -149,18 +170,32 @@ class BevVerifier:
                 raise ValueError(f"the query's camera path must be finite (K, 2) positions in its box frame, got "
                                  f"shape {path.shape}")
         xy = self._structure(points, "query")
-        spectra = []
+        seen = None
+        if free is not None and self.config.free_weight > 0:
+            seen = raster_centres(free, free_cell_m)
+            half = self.config.box_half_m
+            seen = seen[(seen ** 2).sum(axis=1) <= 2.0 * half * half]
+        spectra, free_spectra = [], []
         for a in self.yaws:
             c, s = np.cos(a), np.sin(a)
-            spectra.append(np.fft.rfft2(self._grid(xy @ np.array([[c, s], [-s, c]], np.float32))))
+            turn = np.array([[c, s], [-s, c]], np.float32)
+            grid = self._grid(xy @ turn)
+            spectra.append(np.fft.rfft2(grid))
+            if seen is not None:   # seen through and not occupied by the query itself, at this yaw
+                free_spectra.append(np.fft.rfft2(self._grid(seen @ turn) * (1.0 - grid)))
         cells = len(np.unique(np.floor(xy / self.config.cell_m).astype(np.int64), axis=0)) if len(xy) else 0
-        return QueryGrids(np.conj(np.array(spectra)), cells, None if heading is None else float(heading), path)
+        return QueryGrids(np.conj(np.array(spectra)), cells, None if heading is None else float(heading), path,
+                          None if seen is None else np.conj(np.array(free_spectra)))
 
     def candidate(self, points) -> np.ndarray:
-        """The FFT of a candidate's dilated grid (cache it per segment when one map serves many queries)."""
-        g = self._grid(self._structure(points, "candidate"))
+        """The FFT of a candidate's dilated grid (cache it per segment when one map serves many queries); with
+        ``free_weight`` > 0, (2, ...): that and the FFT of its grid as it is (the free-space term's: a ray passing
+        one cell beside a tree has not seen through it)."""
+        raw = g = self._grid(self._structure(points, "candidate"))
         for _ in range(self.config.dilate_cells):   # grow by one cell: the max over the 3 x 3 neighbourhood
             g = np.maximum.reduce([np.roll(g, (i, j), axis=(0, 1)) for i in (-1, 0, 1) for j in (-1, 0, 1)])
+        if self.config.free_weight > 0:
+            return np.fft.rfft2(np.stack([g, raw]))
         return np.fft.rfft2(g)
 
     def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0), route=None) -> Alignment:
@@ -168,7 +203,10 @@ class BevVerifier:
         map's ``route`` (``voloc.route.Route``) and ``route_gate_m`` > 0, only fits the route allows count; a
         candidate on which it allows none keeps its best fit at score 0 (last among the verified)."""
         n, r, cell = self.n, self.radius, self.config.cell_m
-        match = self._crop(np.fft.irfft2(query.spectra * candidate[None], s=(n, n)))
+        spectrum = query.spectra * (candidate if candidate.ndim == 2 else candidate[0])[None]
+        if query.free is not None and candidate.ndim == 3:   # minus the map's structure where the camera saw through
+            spectrum -= self.config.free_weight * query.free * candidate[1][None]
+        match = self._crop(np.fft.irfft2(spectrum, s=(n, n)))
         flat = match.reshape(len(match), -1)
         flat = flat - flat.mean(axis=1, keepdims=True)        # per yaw: each shift's overlap - the mean shift's
         c = np.asarray(centre, dtype=np.float64)
@@ -273,13 +311,15 @@ class BevVerifier:
         return tuple(out)
 
     def rerank(self, points, candidates, candidate_points, spectra=None, route=None,
-               heading: float | None = None, path=None) -> list[tuple[object, Alignment]]:
+               heading: float | None = None, path=None, free=None,
+               free_cell_m: float = FREE_CELL_M) -> list[tuple[object, Alignment]]:
         """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
         descriptor, re-ordered by alignment score (ties keep the descriptor's order). ``candidate_points(row)``
         returns a candidate's compressed points (N, 3+F) in its box frame; ``spectra(row)``, when given (a
         ``CandidateSpectra`` of this verifier), its spectrum instead. ``route``, ``heading`` and ``path`` (the
-        camera's, in the query box frame): the route gate's (``align``)."""
-        q = self.query(points, heading, path)
+        camera's, in the query box frame): the route gate's (``align``); ``free``: the query's free space
+        (``QPC.free``, cells of ``free_cell_m``)."""
+        q = self.query(points, heading, path, free, free_cell_m)
         spectrum = spectra or (lambda row: self.candidate(candidate_points(row)))
         scored = [(c, self.align(q, spectrum(c.row), c.position, route)) for c in candidates]
         order = sorted(range(len(scored)), key=lambda k: (-scored[k][1].score, k))
@@ -315,8 +355,8 @@ class BevVerifier:
 class CandidateSpectra:
     """One map's candidate spectra (``BevVerifier.candidate`` of ``candidate_points(row)``), made on first use
     and kept for the ``size`` rows used last: the windows of a drive share most of their 50 candidates, and a
-    server's queries share its map (a spectrum is ~23 KB). Call it with a row; thread-safe (a server verifies in
-    worker threads)."""
+    server's queries share its map (a spectrum is ~23 KB, twice that with the free-space term). Call it with a
+    row; thread-safe (a server verifies in worker threads)."""
 
     def __init__(self, verifier: BevVerifier, candidate_points, size: int = 256):
         if int(size) != size or size < 1:

@@ -36,7 +36,7 @@ levels, ``voloc.aggregate.snap_to_map_grid``) arrive exactly as sent::
     2       1     version, 1
     3       1     flags: bit 0 = a position prior follows; bit 1 = features on the fixed grid
                   (value = code * 2/255 - 1), so the next two fields are left out; bit 2 = the camera's
-                  heading and path follow
+                  heading and path follow; bit 3 = the query's free space follows
     4       2     top_k, uint16
     6       1     F, number of features (0..16)
     7       1     coding, 1 = mapfile "sorted-delta-x"
@@ -50,6 +50,11 @@ levels, ``voloc.aggregate.snap_to_map_grid``) arrive exactly as sent::
     ..      1     K, path positions that follow (only with flag bit 2), uint8 0..MAX_PATH_POINTS
     ..      8K    the camera's path (only with flag bit 2): K (x, y) float32 metres in the query box frame
                   (the server's verifier checks its fits against the map's route with these: voloc.route)
+    ..      1     S, cells a side of the free-space raster (only with flag bit 3), uint8 1..255
+    ..      4     its cell, float32 metres (only with flag bit 3)
+    ..      2     L, uint16, then L bytes: one zstd frame of the S x S bits (numpy packbits, row-major), the
+                  cells the camera saw through in the query box frame, centred on the box (voloc.freespace);
+                  ~0.3 KB
     ..      ...   zstd frame (content size declared) of M * (6 + F) bytes
 
 Measured on the GPC-compressed sub-maps of the twin of 07 (2081 points on average, snapped as the map stores
@@ -71,6 +76,7 @@ import numpy as np
 import zstandard
 
 from .errors import WireFormatError
+from .freespace import FREE_CELL_M
 from .mapfile import XYZ_LEVELS, _decode_points, _encode_points
 
 DESCRIPTOR_MEDIA_TYPE = "application/vnd.voloc.descriptor"
@@ -88,12 +94,14 @@ _ITEM = {"int8": np.dtype("i1"), "float16": np.dtype("<f2"), "float32": np.dtype
 _FLAG_PRIOR = 1
 _FLAG_UNIT_FEATURES = 2
 _FLAG_HEADING = 4
+_FLAG_FREE = 8
 _CODING_SORTED = 1
 
 _DESC_HEAD = struct.Struct("<2sBBBBH")  # magic, version, dtype, flags, reserved, top_k
 _QPC_HEAD = struct.Struct("<2sBBHBBI3f3f")  # magic, version, flags, top_k, F, coding, M, origin, step
 _PRIOR = struct.Struct("<4f")
 _HEADING = struct.Struct("<fB")   # heading, path length
+_FREE = struct.Struct("<BfH")     # free-space raster side, cell, compressed length
 MAX_PATH_POINTS = 16
 _SCALE = struct.Struct("<f")
 
@@ -134,7 +142,8 @@ class DescriptorRequest:
 @dataclass(frozen=True)
 class QPCRequest:
     """A decoded compressed-QPC request: xyz (M, 3) and features (M, F) float32, top_k, prior, and the camera's
-    heading (radians) and path ((K, 2) metres) in the query box frame (None when not sent)."""
+    heading (radians) and path ((K, 2) metres) in the query box frame, and its free space (None when not
+    sent)."""
 
     xyz: np.ndarray
     features: np.ndarray
@@ -142,6 +151,8 @@ class QPCRequest:
     prior: Prior | None
     heading: float | None = None
     path: np.ndarray | None = None
+    free: np.ndarray | None = None       # (S, S) bool free-space raster of free_cell_m cells (voloc.freespace)
+    free_cell_m: float | None = None
 
 
 # ------------------------------------------------------------------------------------------------ descriptor
@@ -242,12 +253,13 @@ def descriptor_request_from_json(obj) -> DescriptorRequest:
 
 
 def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = DEFAULT_QPC_XYZ_STEP,
-                       level: int = DEFAULT_QPC_ZSTD_LEVEL, heading: float | None = None, path=None) -> bytes:
+                       level: int = DEFAULT_QPC_ZSTD_LEVEL, heading: float | None = None, path=None,
+                       free=None, free_cell_m: float = FREE_CELL_M) -> bytes:
     """The request body for compressed query points (M, 3 + F): xyz in metres (relative to the query box centre,
     as the GPC encoder outputs them) then F features; finite, M >= 1. The step grows where the extent of the
     points would not fit uint16 codes. ``heading`` (radians) and ``path`` ((K, 2) metres, K <= MAX_PATH_POINTS):
     the camera's in the box frame (``QPC.stats["heading_box_rad"]``, ``QPC.path``), when known; a path needs a
-    heading."""
+    heading. ``free``: the query's free space (``QPC.free``, (S, S) bool, S <= 255, cells of ``free_cell_m``)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] < 3 or len(pts) == 0:
         raise ValueError(f"points must be (M >= 1, 3 + F), got shape {pts.shape}")
@@ -269,6 +281,12 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
                 or not np.all(np.abs(path) < 1e30)):
             raise ValueError(f"path must be (K <= {MAX_PATH_POINTS}, 2) finite float32 (x, y) positions, sent with "
                              f"a heading; got shape {path.shape}")
+    if free is not None:
+        free = np.asarray(free)
+        if (free.ndim != 2 or free.shape[0] != free.shape[1] or not 1 <= len(free) <= 255 or free.dtype != bool
+                or not (free_cell_m > 0 and math.isfinite(free_cell_m))):
+            raise ValueError(f"free must be a square bool raster of 1..255 cells a side with a positive cell, got "
+                             f"shape {free.shape} dtype {free.dtype} cell {free_cell_m!r}")
     lo, hi = pts[:, :3].min(axis=0), pts[:, :3].max(axis=0)
     step = np.maximum(np.float64(xyz_step), (hi - lo) / (XYZ_LEVELS - 2))
     # Origin and step travel as float32: quantize with the rounded values so both sides agree exactly.
@@ -284,7 +302,7 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
         f_step = ((pts[:, 3:].max(axis=0) - f_offset) / 255).astype(np.float32).astype(np.float64)
     raw = _encode_points(pts, origin, step, f_offset, f_step, "sorted-delta-x")
     flags = ((_FLAG_PRIOR if prior else 0) | (_FLAG_UNIT_FEATURES if unit_features else 0)
-             | (_FLAG_HEADING if heading is not None else 0))
+             | (_FLAG_HEADING if heading is not None else 0) | (_FLAG_FREE if free is not None else 0))
     parts = [_QPC_HEAD.pack(b"VQ", WIRE_VERSION, flags, top_k, n_features, _CODING_SORTED, n, *origin, *step)]
     if not unit_features:
         parts += [f_offset.astype("<f4").tobytes(), f_step.astype("<f4").tobytes()]
@@ -295,6 +313,9 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
         parts.append(_HEADING.pack(math.remainder(heading, 2 * math.pi), k))
         if k:
             parts.append(path.astype("<f4").tobytes())
+    if free is not None:
+        bits = zstandard.ZstdCompressor(level=level, write_content_size=True).compress(np.packbits(free).tobytes())
+        parts += [_FREE.pack(len(free), free_cell_m, len(bits)), bits]
     parts.append(zstandard.ZstdCompressor(level=level, write_content_size=True).compress(raw))
     return b"".join(parts)
 
@@ -309,7 +330,7 @@ def decode_qpc_request(body: bytes) -> QPCRequest:
         raise WireFormatError(f"QPC request: magic {magic!r}, expected b'VQ'")
     if version != WIRE_VERSION:
         raise WireFormatError(f"QPC request: wire version {version}, this server speaks {WIRE_VERSION}")
-    if flags & ~(_FLAG_PRIOR | _FLAG_UNIT_FEATURES | _FLAG_HEADING):
+    if flags & ~(_FLAG_PRIOR | _FLAG_UNIT_FEATURES | _FLAG_HEADING | _FLAG_FREE):
         raise WireFormatError(f"QPC request: unknown flags 0x{flags:02x}")
     if coding != _CODING_SORTED:
         raise WireFormatError(f"QPC request: unknown point coding {coding}")
@@ -344,6 +365,7 @@ def decode_qpc_request(body: bytes) -> QPCRequest:
         pos += 8 * k
         if not math.isfinite(heading) or (path is not None and not np.isfinite(path).all()):
             raise WireFormatError(f"QPC request: heading {heading} or the camera path is not finite")
+    free, free_cell, pos = _read_free(body, pos, flags)
     raw_length = n * (6 + n_features)
     frame = body[pos:]
     try:
@@ -362,7 +384,8 @@ def decode_qpc_request(body: bytes) -> QPCRequest:
     if not np.all(np.isfinite(pts)):
         raise WireFormatError("QPC request: decoded points are not finite (quantization overflows float32)")
     return QPCRequest(xyz=np.ascontiguousarray(pts[:, :3]), features=np.ascontiguousarray(pts[:, 3:]),
-                      top_k=int(top_k), prior=prior, heading=None if heading is None else float(heading), path=path)
+                      top_k=int(top_k), prior=prior, heading=None if heading is None else float(heading), path=path,
+                      free=free, free_cell_m=free_cell)
 
 
 # --------------------------------------------------------------------------------------------------- helpers
@@ -395,6 +418,28 @@ def _check_top_k(top_k, error: type[Exception] = ValueError) -> int:
     if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or not 1 <= top_k <= MAX_TOP_K:
         raise error(f"top_k must be an integer in 1..{MAX_TOP_K}, got {top_k!r}")
     return int(top_k)
+
+
+def _read_free(body: bytes, pos: int, flags: int) -> tuple[np.ndarray | None, float | None, int]:
+    if not flags & _FLAG_FREE:
+        return None, None, pos
+    if len(body) < pos + _FREE.size:
+        raise WireFormatError("QPC request: body ends inside the free-space header")
+    side, cell, length = _FREE.unpack_from(body, pos)
+    pos += _FREE.size
+    if not side or not (math.isfinite(cell) and cell > 0) or len(body) < pos + length:
+        raise WireFormatError(f"QPC request: free-space raster of {side} cells of {cell} m in {length} bytes does "
+                              "not fit")
+    want = (side * side + 7) // 8
+    try:
+        bits = zstandard.ZstdDecompressor().decompress(body[pos:pos + length], max_output_size=want)
+    except zstandard.ZstdError as exc:
+        raise WireFormatError(f"QPC request: free-space raster is corrupted ({exc})") from None
+    if len(bits) != want:
+        raise WireFormatError(f"QPC request: free-space raster holds {len(bits)} bytes, {side} x {side} cells need "
+                              f"{want}")
+    free = np.unpackbits(np.frombuffer(bits, np.uint8), count=side * side).reshape(side, side).astype(bool)
+    return free, float(cell), pos + length
 
 
 def _read_prior(body: bytes, pos: int, flags: int, what: str) -> tuple[Prior | None, int]:

@@ -43,7 +43,7 @@ def score_matrix(verifier: BevVerifier, m: MapFile, clouds, qpcs, smooth: int = 
         route = Route(route.starts + offset_m * normal, route.ends + offset_m * normal)
     out, alignments = np.zeros((len(clouds), len(candidates))), []
     for r, (cloud, qpc) in enumerate(zip(clouds, qpcs)):
-        q = verifier.query(cloud, qpc.stats["heading_box_rad"], qpc.path if path else None)
+        q = verifier.query(cloud, qpc.stats["heading_box_rad"], qpc.path if path else None, qpc.free)
         alignments.append([verifier.align(q, c, centre, route) for c, centre in zip(candidates, m.centers)])
         out[r] = [a.score for a in alignments[-1]]
     return out, alignments
