@@ -191,13 +191,15 @@ def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
     assert {"n_database", "n_queries", "n_skipped", "recall_at_1", "recall_at_5", "recall_at_1pct",
             "lidar_query_recall_at_1", "scan_context_recall_at_1", "fp32_recall_at_1", "query_ms",
             "verified_recall_at_1", "verified_recall_at_5", "verify_k", "verify_ms",
-            "lidar_query_verified_recall_at_1", "sequence_recall_at_1", "sequence_recall_at_5"} <= set(r)
+            "lidar_query_verified_recall_at_1", "sequence_recall_at_1", "sequence_recall_at_5",
+            "fp32_verified_recall_at_1"} <= set(r)
     # complete windows only (the demo's client also answers the last, partial one)
     assert 4 <= r["n_queries"] + r["n_skipped"] <= report.summary["queries"] and r["verify_k"] == 25
     for k in ("recall_at_1", "verified_recall_at_1", "lidar_query_recall_at_1", "scan_context_recall_at_1"):
         assert 0.0 <= r[k] <= 100.0
     assert r["recall_at_1"] <= r["recall_at_5"] and r["verified_recall_at_1"] <= r["verified_recall_at_5"]
     assert r["verified_recall_at_1"] >= r["recall_at_1"]
+    assert abs(r["fp32_verified_recall_at_1"] - r["verified_recall_at_1"]) <= 100.0 / r["n_queries"]   # +- a query
     assert r["details"]["verified_position_error_m_median"] is None or \
         r["details"]["verified_position_error_m_median"] < r["details"]["verified_centre_error_m_median"] + 1.0
     heading = r["details"]["verified_heading_error_deg_median"]   # 0.3 degrees on the twins of 07 / 10

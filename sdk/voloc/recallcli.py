@@ -215,6 +215,10 @@ def _eval_recall(args) -> int:
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
         seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
+        fp32_ranking, *_ = verified_ranking(args.map, compressed_queries, np.array(q_fp32), verify_config,
+                                            headings=box_heading, paths=[q.path for q in qpcs],
+                                            frees=[q.free for q in qpcs])   # the fp32 model's shortlist, verified
+        fp32_verified = recall_at_k(db_pos, None, truth, None, ranking=fp32_ranking)
         sr = recall_at_k(db_pos, None, truth, None, ranking=seq_ranking)
         curves["ours + verification + sequence filter"] = sr["curve"]
         vr = recall_at_k(db_pos, None, truth, None, ranking=ranking)
@@ -234,6 +238,7 @@ def _eval_recall(args) -> int:
         seq_heading_err = heading_err(seq_fits[:, 3])
         out.update({"verified_recall_at_1": vr["recall_at_1"], "verified_recall_at_5": vr["recall_at_5"],
                     "verified_recall_at_1pct": vr["recall_at_1pct"], "verify_k": verify_k,
+                    "fp32_verified_recall_at_1": fp32_verified["recall_at_1"],
                     "verify_ms": float(np.median(ms)),
                     "sequence_recall_at_1": sr["recall_at_1"], "sequence_recall_at_5": sr["recall_at_5"]})
         if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
