@@ -8,8 +8,8 @@ overlap; on a street lined with look-alike trees that is what tells the right st
 
 The raster is in the query box frame (x, y metres from the box centre), ``FREE_CELL_M`` cells over the box,
 ``side`` cells a side: cell (i, j) covers x in [i * cell - side * cell / 2, ...). Only rays to structure points
-(above ``min_z_m`` in the box frame, the verifier's structure height) are traced, and each stops ``margin_m``
-short of its point (the point's own cell and the VO's depth noise are not free).
+(above ``min_z_m`` in the box frame, ~2.15 m above the road: walls and trees, not cars) are traced, and each
+stops ``margin_m`` short of its point (the point's own cell and the VO's depth noise are not free).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 
 FREE_CELL_M = 0.5      # raster cell
 FREE_MARGIN_M = 2.0    # a ray stops this far short of its point
-FREE_MIN_Z_M = -3.5    # rays to points above this height in the box frame (the verifier's min_z_m)
+FREE_MIN_Z_M = -3.5    # rays to points above this height in the box frame (the box centre is camera + 4 m)
 RAY_STEP_M = 0.25      # samples along a ray (half a cell: no cell it crosses is skipped)
 
 

@@ -10,7 +10,8 @@ Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is de
 
 1. Both clouds keep the points above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor,
    so the default -3.5 m is ~2 m above a KITTI road): walls, poles and trees; the road (and the cars on it)
-   would match everywhere. The candidate keeps what is inside its box, the query what is within
+   would match everywhere. (A LiDAR whose beams rise at most 2 degrees sees a wall 8 m beside the road only up
+   to ~2 m, so the map holds little of the nearest houses above this height; the camera sees them whole.) The candidate keeps what is inside its box, the query what is within
    ``box_half_m * sqrt(2)`` of its centre (its box may lie at any yaw to its axes); the grid holds that much.
 2. Each becomes a bird's-eye occupancy grid of ``cell_m`` cells; the map's is dilated by ``dilate_cells`` to
    absorb VO noise and the compressor's 1 m grid.
@@ -60,6 +61,12 @@ Session 11 (the same twins and maps): the free-space term took R@1 after re-rank
 the best over the three measures. The map's dilated grid instead of its raw one under the free space lost
 (05: 77.3 against 80.0), as did stopping rays 4 m short of their points (78.2) or tracing only rays to points
 below the box centre (79.1).
+Then the structure height, with the free-space term (sums over 03 / 05 / 08 of R@1 after re-ranking 50, over
+the whole map, in sequence): min_z -3.0 m 237.6 / 229.7 / 270.4; -3.5 (session 8's) 240.2 / 236.7 / 275.7;
+-4.0 244.7 / 252.0 / 273.8; -4.25 248.2 / 254.5 / 273.8; -4.5 242.9 / 250.6 / 275.0; the map's structure
+alone lowered to -4 m 240.8 / 242.5 / 273.8. Not taken: on real KITTI 04 (its camera against its own LiDAR
+map, the one real check) the third window's aligned position moved from 0.6 m off its road to 4.0 m at -4.0
+and -4.25 m (1.2 m at -3.75). Real streets hold parked cars and clutter 1.4-2 m up that the twins lack.
 
 Grids are small (N ~ 80 cells a side at 1 m), so a candidate costs 36 small FFTs (~1.5 ms here, one thread, with
 its 6 best fits) and the query's own grids are made once per query. Pure numpy.
