@@ -25,3 +25,12 @@ def test_library_errors_become_exit_status_1_with_the_file_named(tmp_path, capsy
     err = capsys.readouterr().err
     assert "voloc: error:" in err and str(missing) in err
     assert not (tmp_path / "o").exists()
+
+
+def test_eval_recall_refuses_bad_verifier_settings_by_name(tmp_path, capsys):
+    for flag, value, field in (("--free-weight", "-1", "free_weight"), ("--route-gate", "nan", "route_gate_m")):
+        argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
+                str(tmp_path / "r.json"), flag, value]
+        assert main(argv) == 1
+        assert field in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()

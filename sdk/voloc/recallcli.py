@@ -40,6 +40,9 @@ def register(subparsers) -> None:
     p.add_argument("--route-gate", type=float, default=None, metavar="M",
                    help="verification keeps only fits within M metres of the map's route, the camera along it "
                    "(voloc.route; default: VerifyConfig's; 0: off)")
+    p.add_argument("--free-weight", type=float, default=None, metavar="W",
+                   help="verification charges W a cell for the map's structure where the query's camera saw through "
+                   "(voloc.freespace; default: VerifyConfig's; 0: off)")
     p.set_defaults(func=_eval_recall)
 
     from .benchcli import bench_subparsers
@@ -147,10 +150,10 @@ def _eval_recall(args) -> int:
         print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
         return 1
     try:
-        verify_config = VerifyConfig(top_k=verify_k, **({} if args.route_gate is None else
-                                                         {"route_gate_m": args.route_gate}))
+        chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight}
+        verify_config = VerifyConfig(top_k=verify_k, **{k: v for k, v in chosen.items() if v is not None})
     except ValueError as exc:
-        print(f"voloc: error: --route-gate: {exc}", file=sys.stderr)
+        print(f"voloc: error: --route-gate / --free-weight: {exc}", file=sys.stderr)
         return 1
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
