@@ -6,6 +6,7 @@ import struct
 
 import numpy as np
 import pytest
+import zstandard
 
 from voloc import wire
 from voloc.errors import WireFormatError
@@ -199,3 +200,11 @@ def test_qpc_free_space_travels_exactly_and_bad_rasters_are_refused():
         wire.decode_qpc_request(body[:at + 1] + struct.pack("<f", -0.5) + body[at + 5:])
     with pytest.raises(WireFormatError, match="free-space"):   # ends inside the raster
         wire.decode_qpc_request(body[:at + 10])
+    bomb = zstandard.ZstdCompressor(write_content_size=True).compress(bytes(1 << 20))   # claims 1 MB, not 800 B
+    _, _, length = wire._FREE.unpack_from(body, at)
+    forged = body[:at] + wire._FREE.pack(80, 0.5, len(bomb)) + bomb + body[at + wire._FREE.size + length:]
+    with pytest.raises(WireFormatError, match="declares 1048576"):
+        wire.decode_qpc_request(forged)
+    for cell in (1e-50, 1e39, float("nan")):   # zero, inf or nan once it is a float32
+        with pytest.raises(ValueError, match="free"):
+            wire.encode_qpc_request(pts, free=free, free_cell_m=cell)

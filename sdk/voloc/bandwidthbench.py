@@ -5,7 +5,7 @@ For every query window of a camera drive (40 m of travel every 20 m, as the clie
 - ``descriptor_int8_bytes`` / ``descriptor_f32_bytes``: the descriptor request body as ``VOLocClient`` sends it
   (``voloc.wire.encode_descriptor_request``, top_k 5, no prior);
 - ``qpc_bytes``: the compressed query-cloud request body (``voloc.wire.encode_qpc_request`` of the GPC-encoded,
-  map-grid-snapped QPC);
+  map-grid-snapped QPC, with the camera's heading and path and the free-space raster, as ``VOLocClient`` sends it);
 - ``jpeg_window_bytes``: the alternative of sending the pictures: the window's camera frames as JPEG, quality 90;
 - ``lidar_query_bytes``: the window's LiDAR cut like a sub-map (``voloc.mapbuild.window_cloud``, 0.1 m voxels)
   as float32 xyz, the Retriever-style LiDAR query;
@@ -102,7 +102,9 @@ def run_bandwidth(seq_dir=None, map_path=None, *, lidar_dir=None, poses=None, vo
         cloud = window_cloud(lidar.scan, lidar.map_from_velo, frames, centre)
         rows["descriptor_int8_bytes"].append(len(wire.encode_descriptor_request(descriptor, TOP_K, dtype="int8")))
         rows["descriptor_f32_bytes"].append(len(wire.encode_descriptor_request(descriptor, TOP_K, dtype="float32")))
-        rows["qpc_bytes"].append(len(wire.encode_qpc_request(compressed, TOP_K)))
+        heading = q.stats.get("heading_box_rad")   # as the client sends it: with heading, path and free space
+        rows["qpc_bytes"].append(len(wire.encode_qpc_request(compressed, TOP_K, heading=heading, free=q.free,
+                                                             path=None if heading is None else q.path)))
         rows["jpeg_window_bytes"].append(sum(frame_jpeg[i] for i in frames))
         rows["lidar_query_bytes"].append(12 * len(cloud))  # float32 x, y, z
         if progress:

@@ -313,7 +313,8 @@ class _Localizer:
             from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
             self.verifier = BevVerifier(VerifyConfig(top_k=verify_k))
-            # every query of a map draws its candidates from it: their spectra are kept (~23 KB each)
+            # every query of a map draws its candidates from it: their spectra are kept (~52 KB each with the
+            # free-space term's raw grid, ~26 KB without)
             self.spectra = {map_id: CandidateSpectra(self.verifier, served.mapfile.segment_points)
                             for map_id, served in maps.items()}
             self.routes = {map_id: Route.from_segments(served.mapfile.segments) for map_id, served in maps.items()}

@@ -362,7 +362,7 @@ class BevVerifier:
 class CandidateSpectra:
     """One map's candidate spectra (``BevVerifier.candidate`` of ``candidate_points(row)``), made on first use
     and kept for the ``size`` rows used last: the windows of a drive share most of their 50 candidates, and a
-    server's queries share its map (a spectrum is ~23 KB, twice that with the free-space term). Call it with a
+    server's queries share its map (a spectrum is ~26 KB, ~52 KB with the free-space term's raw grid). Call it with a
     row; thread-safe (a server verifies in worker threads)."""
 
     def __init__(self, verifier: BevVerifier, candidate_points, size: int = 256):

@@ -58,7 +58,8 @@ levels, ``voloc.aggregate.snap_to_map_grid``) arrive exactly as sent::
     ..      ...   zstd frame (content size declared) of M * (6 + F) bytes
 
 Measured on the GPC-compressed sub-maps of the twin of 07 (2081 points on average, snapped as the map stores
-them): 5.9 KB per body on average, 7.9 KB at most; on real KITTI 04 (3111 points, 8-bit features) 16.2 KB, at
+them): 5.9 KB per body on average, 7.9 KB at most (the points alone; a query's heading, path and free space
+add ~0.4 KB: the twin of 07's query bodies are 5.4 KB, median, with them); on real KITTI 04 (3111 points, 8-bit features) 16.2 KB, at
 most 19.0 KB. Encoding takes about 5 ms (zstd level 19), decoding 0.4 ms. The error added is at most step/2 per
 coordinate and half a code per feature.
 
@@ -283,8 +284,9 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
                              f"a heading; got shape {path.shape}")
     if free is not None:
         free = np.asarray(free)
+        cell32 = float(np.float32(free_cell_m)) if abs(free_cell_m) < 3e38 else math.inf   # as it travels
         if (free.ndim != 2 or free.shape[0] != free.shape[1] or not 1 <= len(free) <= 255 or free.dtype != bool
-                or not (free_cell_m > 0 and math.isfinite(free_cell_m))):
+                or not (cell32 > 0 and math.isfinite(cell32))):
             raise ValueError(f"free must be a square bool raster of 1..255 cells a side with a positive cell, got "
                              f"shape {free.shape} dtype {free.dtype} cell {free_cell_m!r}")
     lo, hi = pts[:, :3].min(axis=0), pts[:, :3].max(axis=0)
@@ -430,9 +432,13 @@ def _read_free(body: bytes, pos: int, flags: int) -> tuple[np.ndarray | None, fl
     if not side or not (math.isfinite(cell) and cell > 0) or len(body) < pos + length:
         raise WireFormatError(f"QPC request: free-space raster of {side} cells of {cell} m in {length} bytes does "
                               "not fit")
-    want = (side * side + 7) // 8
-    try:
-        bits = zstandard.ZstdDecompressor().decompress(body[pos:pos + length], max_output_size=want)
+    want, frame = (side * side + 7) // 8, body[pos:pos + length]
+    try:   # the declared size first: a frame that claims more would be decompressed in full before any check
+        declared = zstandard.frame_content_size(frame)
+        if declared != want:
+            raise WireFormatError(f"QPC request: free-space raster declares {declared} bytes, {side} x {side} cells "
+                                  f"need {want}")
+        bits = zstandard.ZstdDecompressor().decompress(frame, max_output_size=want)
     except zstandard.ZstdError as exc:
         raise WireFormatError(f"QPC request: free-space raster is corrupted ({exc})") from None
     if len(bits) != want:
