@@ -293,8 +293,8 @@ def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, he
                      frees=None):
     """The descriptor ranking (Q, <= max_k) with its first ``config.top_k`` entries (a ``VerifyConfig``)
     re-ordered by ``voloc.verify`` (with the map's route and each query's camera heading and path in its box
-    frame, ``headings`` and ``paths``, and free space, ``frees``, when given), their alignments (per query, the ``k`` ``Alignment`` in the new order) and the
-    verification time per query (ms)."""
+    frame, ``headings`` and ``paths``, and free space, ``frees``, when given), their alignments (per query, the
+    ``k`` ``Alignment`` in the new order) and the verification time per query (ms)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
     from .route import Route

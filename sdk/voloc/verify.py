@@ -11,8 +11,9 @@ Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is de
 1. Both clouds keep the points above ``min_z_m`` in the box frame (the box centre sits 4 m above the sensor,
    so the default -3.5 m is ~2 m above a KITTI road): walls, poles and trees; the road (and the cars on it)
    would match everywhere. (A LiDAR whose beams rise at most 2 degrees sees a wall 8 m beside the road only up
-   to ~2 m, so the map holds little of the nearest houses above this height; the camera sees them whole.) The candidate keeps what is inside its box, the query what is within
-   ``box_half_m * sqrt(2)`` of its centre (its box may lie at any yaw to its axes); the grid holds that much.
+   to ~2 m, so the map holds little of the nearest houses above this height; the camera sees them whole.)
+   The candidate keeps what is inside its box, the query what is within ``box_half_m * sqrt(2)`` of its
+   centre (its box may lie at any yaw to its axes); the grid holds that much.
 2. Each becomes a bird's-eye occupancy grid of ``cell_m`` cells; the map's is dilated by ``dilate_cells`` to
    absorb VO noise and the compressor's 1 m grid.
 3. The query grid is turned through ``360 / yaw_step_deg`` yaws (the yaw between a VO cloud and the map is
