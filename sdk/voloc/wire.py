@@ -54,12 +54,12 @@ levels, ``voloc.aggregate.snap_to_map_grid``) arrive exactly as sent::
     ..      4     its cell, float32 metres (only with flag bit 3)
     ..      2     L, uint16, then L bytes: one zstd frame of the S x S bits (numpy packbits, row-major), the
                   cells the camera saw through in the query box frame, centred on the box (voloc.freespace);
-                  ~0.3 KB
+                  ~0.3 KB (median 305 bytes on the twin of 07, at most 406)
     ..      ...   zstd frame (content size declared) of M * (6 + F) bytes
 
 Measured on the GPC-compressed sub-maps of the twin of 07 (2081 points on average, snapped as the map stores
 them): 5.9 KB per body on average, 7.9 KB at most (the points alone; a query's heading, path and free space
-add ~0.4 KB: the twin of 07's query bodies are 5.4 KB, median, with them); on real KITTI 04 (3111 points,
+add ~0.35 KB: the twin of 07's query bodies are 5.4 KB, median, with them); on real KITTI 04 (3111 points,
 8-bit features) 16.2 KB, at most 19.0 KB. Encoding takes about 5 ms (zstd level 19), decoding 0.4 ms. The
 error added is at most step/2 per coordinate and half a code per feature.
 
