@@ -611,13 +611,13 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     local = (pts.xyz[sel] - centre_world) @ R.T
     half = np.asarray(cfg.box_m, dtype=np.float64) / 2.0
     inside = np.all(np.abs(local) <= half, axis=1)
-    # each point was seen from the keyframe that made it: the ray between crossed free space
-    made_by = result.positions[kf_frames[pts.reference_keyframe[sel][inside]]]
-    free = free_raster(local[inside], (made_by - centre_world) @ R.T, half_m=float(half[0]))
     local = local[inside]
     if len(local) < cfg.min_points:
         log.debug("window at %.1f m: %d points, too few for a QPC", start_m, len(local))
         return None
+    # each point was seen from the keyframe that made it: the ray between crossed free space
+    made_by = result.positions[kf_frames[pts.reference_keyframe[sel][inside]]]
+    free = free_raster(local, (made_by - centre_world) @ R.T, half_m=float(half[0]))
     if refined:
         out, stats = refine(local, cfg)
         out = out[np.all(np.abs(out) <= half, axis=1)]

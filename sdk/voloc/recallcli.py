@@ -143,6 +143,7 @@ def _eval_recall(args) -> int:
     from .errors import MapFormatError
     from .mapfile import MapFile
     from .recall import plot_recall_curves, recall_at_k
+    from .route import Route
     from .verify import VerifyConfig, wrap_angle
 
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
@@ -158,6 +159,7 @@ def _eval_recall(args) -> int:
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
         db_pos = np.array([s.center for s in m.segments], np.float64)
+        route = Route.from_segments(m.segments)   # one for every verified ranking below: its rasters are kept
     if db_desc.shape[1] == 0:
         raise MapFormatError(f"{args.map}: the map has no descriptors; build it with `voloc build-map` and the "
                              "shipped aggregator")
@@ -212,15 +214,15 @@ def _eval_recall(args) -> int:
         details["scan_context_database"] = sc["n_database"]
     if verify_k:
         box_heading = np.array([q.stats["heading_box_rad"] for q in qpcs])   # the camera's, in each box frame
+        hints = {"headings": box_heading, "paths": [q.path for q in qpcs], "frees": [q.free for q in qpcs],
+                 "route": route}
         ranking, alignments, ms = verified_ranking(args.map, compressed_queries, np.array(q_int8), verify_config,
-                                                   headings=box_heading, paths=[q.path for q in qpcs],
-                                                   frees=[q.free for q in qpcs])
+                                                   **hints)
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
         seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
         fp32_ranking, *_ = verified_ranking(args.map, compressed_queries, np.array(q_fp32), verify_config,
-                                            headings=box_heading, paths=[q.path for q in qpcs],
-                                            frees=[q.free for q in qpcs])   # the fp32 model's shortlist, verified
+                                            **hints)   # the fp32 model's shortlist, verified the same way
         fp32_verified = recall_at_k(db_pos, None, truth, None, ranking=fp32_ranking)
         sr = recall_at_k(db_pos, None, truth, None, ranking=seq_ranking)
         curves["ours + verification + sequence filter"] = sr["curve"]
@@ -247,7 +249,7 @@ def _eval_recall(args) -> int:
         if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
             lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_config,   # cut along the
                                             headings=np.zeros(len(lq)),              # vehicle: box x forward
-                                            paths=lidar_paths)
+                                            paths=lidar_paths, route=route)
             lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
@@ -290,11 +292,12 @@ def _eval_recall(args) -> int:
 
 
 def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None,
-                     frees=None):
+                     frees=None, route=None):
     """The descriptor ranking (Q, <= max_k) with its first ``config.top_k`` entries (a ``VerifyConfig``)
     re-ordered by ``voloc.verify`` (with the map's route and each query's camera heading and path in its box
     frame, ``headings`` and ``paths``, and free space, ``frees``, when given), their alignments (per query, the
-    ``k`` ``Alignment`` in the new order) and the verification time per query (ms)."""
+    ``k`` ``Alignment`` in the new order) and the verification time per query (ms). ``route``: the map's
+    ``voloc.route.Route`` when the caller has it already (its rasters are kept for the next call)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
     from .route import Route
@@ -306,7 +309,7 @@ def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, he
     frees = [None] * len(queries) if frees is None else frees
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
-        route = Route.from_segments(m.segments)
+        route = Route.from_segments(m.segments) if route is None else route
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
         ranking, alignments, ms = [], [], []
         for q, d, heading, path, free in zip(queries, descriptors, headings, paths, frees):
