@@ -34,3 +34,12 @@ def test_eval_recall_refuses_bad_verifier_settings_by_name(tmp_path, capsys):
         assert main(argv) == 1
         assert field in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_build_map_refuses_a_bad_max_range_by_name(tmp_path, capsys):
+    seq = tmp_path / "sequences" / "00"
+    for extra in (["--max-range", "nan"], ["--max-range", "2"], ["--submaps", str(tmp_path), "--max-range", "80"]):
+        argv = ["build-map", *([] if "--submaps" in extra else [str(seq)]), "--out", str(tmp_path / "m.vlmap"), *extra]
+        assert main(argv) == 2
+        assert "--max-range" in capsys.readouterr().err
+    assert not (tmp_path / "m.vlmap").exists()

@@ -3,10 +3,11 @@ encoder, describe them with the aggregator and write the map file (:func:`voloc.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
-from .mapbuild import DEFAULT_FEATURE_LEVELS, DEFAULT_XYZ_STEP, snap_features  # noqa: F401  (re-exported)
+from .mapbuild import DEFAULT_FEATURE_LEVELS, DEFAULT_XYZ_STEP, SubmapConfig, snap_features  # noqa: F401
 
 DEFAULT_ENCODER = "gpc_encoder.int8.onnx"
 
@@ -26,6 +27,10 @@ def register(subparsers) -> None:
     parser.add_argument("--encoder", metavar="PATH", help=f"GPC encoder ONNX file (default: {DEFAULT_ENCODER} from "
                                                           f"$VOLOC_MODELS or the shipped models)")
     parser.add_argument("--map-id", help="map id stored in the header (default: the sequence name)")
+    parser.add_argument("--max-range", type=float, metavar="M",
+                        help=f"with SEQ_DIR: drop LiDAR points farther than M from their scanner (default "
+                             f"{SubmapConfig.max_range:g}, the HDL-64E's reach; the shipped models were trained "
+                             "on sub-maps cut at 50)")
     parser.add_argument("--xyz-step", type=float, default=DEFAULT_XYZ_STEP, metavar="M",
                         help=f"coordinate quantization step in metres (default {DEFAULT_XYZ_STEP} = 1/32 m; "
                              "0 for box / 65535 = 0.6 mm)")
@@ -75,10 +80,19 @@ def _build_map(args) -> int:
     from .errors import ModelError, OutputExistsError
     from .gpc import GPCEncoder
     from .kitti import load_sequence
-    from .mapbuild import SubmapConfig, build_map, submaps
+    from .mapbuild import build_map, submaps
 
     if (args.seq_dir is None) == (args.submaps is None):
         print("voloc: error: build-map needs exactly one of SEQ_DIR and --submaps DIR", file=sys.stderr)
+        return 2
+    if args.max_range is not None and args.submaps is not None:
+        print("voloc: error: --max-range applies to SEQ_DIR (the sub-maps in --submaps DIR are cut already)",
+              file=sys.stderr)
+        return 2
+    max_range = SubmapConfig.max_range if args.max_range is None else args.max_range
+    if not (math.isfinite(max_range) and max_range > SubmapConfig.min_range):
+        print(f"voloc: error: --max-range must be a finite number of metres above {SubmapConfig.min_range:g} "
+              f"(the minimum range), got {args.max_range!r}", file=sys.stderr)
         return 2
     out = Path(args.out)
     if out.exists() and not args.force:
@@ -93,7 +107,7 @@ def _build_map(args) -> int:
         from .aggregate import Aggregator, default_aggregator_path
 
         aggregator = Aggregator(args.aggregator or default_aggregator_path(int8=False))
-    config = SubmapConfig()
+    config = SubmapConfig(max_range=max_range)
     if args.submaps is not None:
         from .storagebench import submap_folder
 

@@ -20,8 +20,13 @@ facades in query clouds and for hills).
 box, which scans can reach it (sensor within ``max_range`` of the box), so a box is open only from its first to
 its last reaching scan, and is yielded (and forgotten) as soon as no later scan can add to it. Each open box holds
 a sparse voxel hash at ``voxel`` m (sum of coordinates and count per voxel); each point is the barycentre of its
-voxel. Points farther than ``max_range`` from their scanner (sparse, noisy) and nearer than ``min_range`` (the
-car itself) are dropped. With ``revisits=True`` a box also takes the scans of a later pass through it (loops),
+voxel. Points farther than ``max_range`` from their scanner and nearer than ``min_range`` (the car itself) are
+dropped. ``max_range`` is 120 m, the HDL-64E's own reach, so a box holds every point of the whole map inside it
+(the paper builds the whole map first and cuts it): a wall beside the road is seen to ~2 m above the road from
+close by (the beams rise 2 degrees at most) and only from farther away to its upper parts. Cutting at 50 m, as
+sub-maps were cut until 2026-12-17 (the shipped GPC and aggregator were trained on those), lost them: on the
+validation twins 03 / 05 / 08 the verified R@1 is 100 / 86.4 / 63.4 with 120 m and 100 / 80.0 / 60.2 with 50 m
+(``tools/export/README.md``). With ``revisits=True`` a box also takes the scans of a later pass through it (loops),
 which keeps the box open until then; ``revisits=False`` uses only the pass that contains the key frame.
 
 Segments are yielded in the order they are completed (by their last reaching scan, which is key order on a
@@ -52,7 +57,7 @@ class SubmapConfig:
     box_size: tuple[float, float, float] = (40.0, 40.0, 15.0)
     key_spacing: float = 20.0  # m of travelled distance between key positions
     voxel: float = 0.1  # m
-    max_range: float = 50.0  # m, points farther from their scanner are dropped
+    max_range: float = 120.0  # m, points farther from their scanner are dropped (HDL-64E: 120 m)
     min_range: float = 3.0  # m, the car and its roof rack
     sensor_height: float = KITTI_SENSOR_HEIGHT
     ground_margin: float = 1.85  # m of box below the road
@@ -224,7 +229,7 @@ def window_cloud(scan: Callable[[int], np.ndarray], map_from_velo: np.ndarray, f
 
 def submaps(seq, config: SubmapConfig | None = None,
             progress: ProgressFn | None = None) -> Iterator[tuple[Segment, np.ndarray]]:
-    """Sub-maps of a :class:`voloc.kitti.KittiSequence` (velodyne scans + poses + Tr); see :func:`submaps_from_scans`."""
+    """Sub-maps of a :class:`voloc.kitti.KittiSequence` (velodyne scans + poses + Tr): :func:`submaps_from_scans`."""
     if not seq.velodyne_paths:
         from .errors import DatasetError
 

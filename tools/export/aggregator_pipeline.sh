@@ -4,9 +4,10 @@
 #   tools/export/aggregator_pipeline.sh DATA        # DATA: a scratch folder with room for ~10 GB
 #
 # Needs the export extra (pip install -e ".[export,sim,bench]") and the LiDAR sub-maps of the training twins in
-# DATA/submaps (tools/export/make_submaps.py, see README.md in this folder). Every step skips finished work, so
-# the script can be re-run after an interruption. On a 2-core machine: ~1 h of camera rendering, ~15 min of VO,
-# ~30 min of GPC caching, then the training runs (see PRETRAIN_STEPS / FINETUNE_STEPS).
+# DATA/submaps (tools/export/make_submaps.py --max-range 50 for the shipped models; see README.md in this folder).
+# Every step skips finished work, so the script can be re-run after an interruption. On a 2-core machine: ~1 h of
+# camera rendering, ~15 min of VO, ~30 min of GPC caching, then the training runs (see PRETRAIN_STEPS /
+# FINETUNE_STEPS).
 set -euo pipefail
 DATA=${1:?usage: aggregator_pipeline.sh DATA}
 HERE=$(cd "$(dirname "$0")" && pwd)

@@ -45,7 +45,12 @@ def _scan(i: int) -> np.ndarray:
 def cut_sequence(pose_file: Path, seq: str, out: Path, seed: int, workers: int, config: SubmapConfig) -> dict:
     folder = out / seq
     if (folder / "DONE").is_file():
-        return json.loads((folder / "DONE").read_text())
+        done = json.loads((folder / "DONE").read_text())
+        cut_with, asked = done["config"], json.loads(json.dumps(config.to_dict()))
+        if cut_with != asked:
+            changed = {k: (cut_with.get(k), v) for k, v in asked.items() if cut_with.get(k) != v}
+            raise SystemExit(f"{folder} was cut with other settings (was, asked): {changed}; use another --out")
+        return done
     tmp = out / f".{seq}.incomplete"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -89,9 +94,14 @@ def main(argv=None) -> int:
     ap.add_argument("--sequences", nargs="+", default=["00", "01", "02", "03", "04", "05", "06", "08", "09"])
     ap.add_argument("--seed", type=int, default=0, help="world seed (the twins' default is 0)")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
+    ap.add_argument("--max-range", type=float, default=SubmapConfig.max_range, metavar="M",
+                    help=f"drop points farther than M from their scanner (default {SubmapConfig.max_range:g}; the "
+                         "shipped GPC and aggregator were trained on sub-maps cut with 50)")
     args = ap.parse_args(argv)
+    if not args.max_range > SubmapConfig.min_range:
+        ap.error(f"--max-range must be above the minimum range {SubmapConfig.min_range:g} m, got {args.max_range}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    config = SubmapConfig()
+    config = SubmapConfig(max_range=args.max_range)
     for seq in args.sequences:
         info = cut_sequence(args.poses / f"{seq}.txt", seq, args.out, args.seed, args.workers, config)
         log.info("%s: %d sub-maps from %d scans in %.0f s", seq, info["submaps"], info["scans"], info["seconds"])
