@@ -110,12 +110,12 @@ def test_range_limits_and_bad_points_are_dropped():
 
 
 def test_max_range_keeps_what_the_sensor_reaches():
-    """The default keeps every point within the HDL-64E's 120 m that falls in a box; a shorter range drops the
+    """The default keeps every point within 80 m of its scanner that falls in a box; a shorter range drops the
     far ones (here: a point of box 0 seen from the second key position, 60 m away, which 50 m lost)."""
     poses = np.stack([yaw_pose(0, 0, 0), yaw_pose(72, 0, 0)])
     scans = {0: np.array([[15.0, 1.0, 0.5, 0]], np.float32),     # 15 m from its scanner
              1: np.array([[-60.0, 3.0, 0.5, 0]], np.float32)}    # (12, 3) in the map, 60 m from its scanner
-    assert SubmapConfig().max_range == 120.0
+    assert SubmapConfig().max_range == 80.0
 
     def box0(config=None):
         out = {s.id: s.center[0] + p[:, 0] for s, p in submaps_from_scans(scans.__getitem__, poses, "r", config)}

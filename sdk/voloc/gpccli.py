@@ -29,8 +29,7 @@ def register(subparsers) -> None:
     parser.add_argument("--map-id", help="map id stored in the header (default: the sequence name)")
     parser.add_argument("--max-range", type=float, metavar="M",
                         help=f"with SEQ_DIR: drop LiDAR points farther than M from their scanner (default "
-                             f"{SubmapConfig.max_range:g}, the HDL-64E's reach; the shipped models were trained "
-                             "on sub-maps cut at 50)")
+                             f"{SubmapConfig.max_range:g}; the shipped models were trained on sub-maps cut at 50)")
     parser.add_argument("--xyz-step", type=float, default=DEFAULT_XYZ_STEP, metavar="M",
                         help=f"coordinate quantization step in metres (default {DEFAULT_XYZ_STEP} = 1/32 m; "
                              "0 for box / 65535 = 0.6 mm)")

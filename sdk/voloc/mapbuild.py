@@ -21,13 +21,14 @@ box, which scans can reach it (sensor within ``max_range`` of the box), so a box
 its last reaching scan, and is yielded (and forgotten) as soon as no later scan can add to it. Each open box holds
 a sparse voxel hash at ``voxel`` m (sum of coordinates and count per voxel); each point is the barycentre of its
 voxel. Points farther than ``max_range`` from their scanner and nearer than ``min_range`` (the car itself) are
-dropped. ``max_range`` is 120 m, the HDL-64E's own reach, so a box holds every point of the whole map inside it
-(the paper builds the whole map first and cuts it): a wall beside the road is seen to ~2 m above the road from
-close by (the beams rise 2 degrees at most) and only from farther away to its upper parts. Cutting at 50 m, as
-sub-maps were cut until 2026-12-17 (the shipped GPC and aggregator were trained on those), lost them: on the
-validation twins 03 / 05 / 08 the verified R@1 is 100 / 86.4 / 63.4 with 120 m and 100 / 80.0 / 60.2 with 50 m
-(``tools/export/README.md``). With ``revisits=True`` a box also takes the scans of a later pass through it (loops),
-which keeps the box open until then; ``revisits=False`` uses only the pass that contains the key frame.
+dropped. ``max_range`` is 80 m: a wall beside the road is seen to ~2 m above the road from close by (the beams rise
+2 degrees at most) and to its upper parts only from farther away, which a 50 m cut (the default until 2026-12-17;
+the shipped GPC and aggregator were trained on such sub-maps) lost. On the validation twins 03 / 05 / 08 the
+verified R@1 (re-rank 50) is 100 / 80.0 / 60.2 at 50 m, 100 / 87.3 / 65.2 at 80 m and 100 / 86.4 / 63.4 at 120 m
+(the HDL-64E's reach); 80 m also makes smaller maps than 120 m (``tools/export/README.md``, "The whole map").
+
+With ``revisits=True`` a box also takes the scans of a later pass through it (loops), which keeps the box open
+until then; ``revisits=False`` uses only the pass that contains the key frame.
 
 Segments are yielded in the order they are completed (by their last reaching scan, which is key order on a
 drive without loops); ``Segment.id`` is the key index, so ``sorted(..., key=lambda s: s[0].id)`` restores it.
@@ -57,7 +58,7 @@ class SubmapConfig:
     box_size: tuple[float, float, float] = (40.0, 40.0, 15.0)
     key_spacing: float = 20.0  # m of travelled distance between key positions
     voxel: float = 0.1  # m
-    max_range: float = 120.0  # m, points farther from their scanner are dropped (HDL-64E: 120 m)
+    max_range: float = 80.0  # m, points farther from their scanner are dropped (HDL-64E: up to 120 m)
     min_range: float = 3.0  # m, the car and its roof rack
     sensor_height: float = KITTI_SENSOR_HEIGHT
     ground_margin: float = 1.85  # m of box below the road
