@@ -38,8 +38,19 @@ def test_eval_recall_refuses_bad_verifier_settings_by_name(tmp_path, capsys):
 
 def test_build_map_refuses_a_bad_max_range_by_name(tmp_path, capsys):
     seq = tmp_path / "sequences" / "00"
-    for extra in (["--max-range", "nan"], ["--max-range", "2"], ["--submaps", str(tmp_path), "--max-range", "80"]):
+    for extra in (["--max-range", "nan"], ["--max-range", "inf"], ["--max-range", "2"],
+                  ["--submaps", str(tmp_path), "--max-range", "80"]):
         argv = ["build-map", *([] if "--submaps" in extra else [str(seq)]), "--out", str(tmp_path / "m.vlmap"), *extra]
         assert main(argv) == 2
         assert "--max-range" in capsys.readouterr().err
     assert not (tmp_path / "m.vlmap").exists()
+
+
+def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
+    from voloc.gpccli import _folder_config
+
+    assert _folder_config(tmp_path) is None                              # no DONE file
+    (tmp_path / "DONE").write_text('{"config": {"max_range": 50.0, "voxel": 0.1}}')
+    assert _folder_config(tmp_path) == {"max_range": 50.0, "voxel": 0.1}
+    (tmp_path / "DONE").write_text("not json")
+    assert _folder_config(tmp_path) is None

@@ -94,14 +94,14 @@ def test_synthetic_street_submaps():
         assert np.mean(on_road | on_facade) > 0.99
         # the road sits 1.85 m above the floor of the box
         assert np.median(points[on_road, 2]) == pytest.approx(-7.5 + 1.85, abs=0.05)
-        # the box is full across its 40 m (the scanner sees 50 m): road points near both x faces
+        # the box is full across its 40 m (the synthetic scans reach 49 m): road points near both x faces
         assert points[on_road, 0].min() < -19.0 and points[on_road, 0].max() > 19.0 or segment.id in (0, 3)
 
 
 def test_range_limits_and_bad_points_are_dropped():
     poses = np.stack([np.eye(4)])
     scan = np.array([[1.0, 0, 0, 0],        # nearer than min_range (the car)
-                     [60.0, 0, 0, 0],       # beyond max_range
+                     [60.0, 0, 0, 0],       # outside the box (ranges: test_max_range_keeps_what_the_sensor_reaches)
                      [np.nan, 0, 0, 0],     # not finite
                      [10.0, 2.0, 0.5, 0]], dtype=np.float32)
     ((segment, points),) = list(submaps_from_scans(lambda i: scan, poses, "r"))
@@ -111,18 +111,21 @@ def test_range_limits_and_bad_points_are_dropped():
 
 def test_max_range_keeps_what_the_sensor_reaches():
     """The default keeps every point within 80 m of its scanner that falls in a box; a shorter range drops the
-    far ones (here: a point of box 0 seen from the second key position, 60 m away, which 50 m lost)."""
-    poses = np.stack([yaw_pose(0, 0, 0), yaw_pose(72, 0, 0)])
+    farther ones point by point (here: points of box 0 seen from the second key position, 65 m away, whose
+    range sphere still meets box 0 at 50 m)."""
+    poses = np.stack([yaw_pose(0, 0, 0), yaw_pose(65, 0, 0)])
     scans = {0: np.array([[15.0, 1.0, 0.5, 0]], np.float32),     # 15 m from its scanner
-             1: np.array([[-60.0, 3.0, 0.5, 0]], np.float32)}    # (12, 3) in the map, 60 m from its scanner
+             1: np.array([[-55.0, 3.0, 0.5, 0],                  # (10, 3) in the map, 55 m from its scanner
+                          [-47.0, 3.0, 0.5, 0]], np.float32)}    # (18, 3), 47 m
     assert SubmapConfig().max_range == 80.0
 
     def box0(config=None):
         out = {s.id: s.center[0] + p[:, 0] for s, p in submaps_from_scans(scans.__getitem__, poses, "r", config)}
         return sorted(np.round(out[0], 1).tolist())
 
-    assert box0() == [12.0, 15.0]
-    assert box0(SubmapConfig(max_range=50.0)) == [15.0]
+    assert box0() == [10.0, 15.0, 18.0]
+    assert box0(SubmapConfig(max_range=50.0)) == [15.0, 18.0]
+    assert box0(SubmapConfig(max_range=40.0)) == [15.0]        # scan 1 no longer reaches box 0 at all
 
 
 def test_empty_boxes_are_skipped_with_a_warning(caplog):

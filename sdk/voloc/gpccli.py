@@ -75,6 +75,18 @@ def _progress_bar(total: int, enabled: bool, unit: str = "scan"):
     return (lambda done, total: None), (lambda: None), (lambda **kw: None)
 
 
+def _folder_config(folder: Path) -> dict | None:
+    """How a sub-map folder was cut, from the DONE file that ``tools/export/make_submaps.py`` writes (None when
+    there is none or it cannot be read), so that the map records it as a map cut from a sequence does."""
+    import json
+
+    try:
+        config = json.loads((folder / "DONE").read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return config if isinstance(config, dict) else None
+
+
 def _build_map(args) -> int:
     from .errors import ModelError, OutputExistsError
     from .gpc import GPCEncoder
@@ -120,7 +132,7 @@ def _build_map(args) -> int:
         items = submaps(seq, config, progress=update)
     meta = {"source": str(args.seq_dir) if args.seq_dir else None, "poses": str(args.poses) if args.poses else None,
             "submaps": str(Path(args.submaps).resolve()) if args.submaps else None,
-            "submap_config": config.to_dict() if args.seq_dir else None}
+            "submap_config": config.to_dict() if args.seq_dir else _folder_config(Path(args.submaps))}
 
     def on_submap(count: int) -> None:
         postfix(submaps=count)

@@ -46,7 +46,8 @@ def cut_sequence(pose_file: Path, seq: str, out: Path, seed: int, workers: int, 
     folder = out / seq
     if (folder / "DONE").is_file():
         done = json.loads((folder / "DONE").read_text())
-        cut_with, asked = done["config"], json.loads(json.dumps(config.to_dict()))
+        cut_with = {**done["config"], "seed": done["seed"]}
+        asked = {**json.loads(json.dumps(config.to_dict())), "seed": seed}
         if cut_with != asked:
             changed = {k: (cut_with.get(k), v) for k, v in asked.items() if cut_with.get(k) != v}
             raise SystemExit(f"{folder} was cut with other settings (was, asked): {changed}; use another --out")
@@ -98,8 +99,9 @@ def main(argv=None) -> int:
                     help=f"drop points farther than M from their scanner (default {SubmapConfig.max_range:g}; the "
                          "shipped GPC and aggregator were trained on sub-maps cut with 50)")
     args = ap.parse_args(argv)
-    if not args.max_range > SubmapConfig.min_range:
-        ap.error(f"--max-range must be above the minimum range {SubmapConfig.min_range:g} m, got {args.max_range}")
+    if not (np.isfinite(args.max_range) and args.max_range > SubmapConfig.min_range):
+        ap.error(f"--max-range must be a finite number of metres above the minimum range {SubmapConfig.min_range:g}, "
+                 f"got {args.max_range}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     config = SubmapConfig(max_range=args.max_range)
     for seq in args.sequences:

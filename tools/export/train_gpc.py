@@ -195,6 +195,9 @@ def main(argv=None) -> int:
     ap.add_argument("--save-every", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-range", type=float, default=50.0, metavar="M",
+                    help="cut raw sequences with LiDAR points within M of their scanner (default 50, as the shipped "
+                         "GPC was trained; make_submaps.py folders are used as they were cut, see their DONE)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
@@ -207,11 +210,11 @@ def main(argv=None) -> int:
                     "children": args.children}
     config = {"argv": sys.argv if argv is None else argv, "model": model_config,
               "data": [str(p) for p in args.data], "val": [str(p) for p in args.val],
-              "submap_config": SubmapConfig().to_dict(), **{k: v for k, v in vars(args).items()
+              "submap_config": SubmapConfig(max_range=args.max_range).to_dict(), **{k: v for k, v in vars(args).items()
                                                               if k not in ("data", "val", "out", "cache")}}
     (out / "config.json").write_text(json.dumps(config, indent=2, default=str))
 
-    submap_config = SubmapConfig()
+    submap_config = SubmapConfig(max_range=args.max_range)
     train_files = [f for seq in args.data for f in cache_submaps(seq, cache, submap_config)]
     val_files = [f for seq in args.val for f in cache_submaps(seq, cache, submap_config)]
     if not train_files:
