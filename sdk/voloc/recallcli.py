@@ -221,8 +221,9 @@ def _eval_recall(args) -> int:
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
         seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
+        kept = {}   # candidate spectra for the untimed rankings below (the timed one above makes its own)
         fp32_ranking, *_ = verified_ranking(args.map, compressed_queries, np.array(q_fp32), verify_config,
-                                            **hints)   # the fp32 model's shortlist, verified the same way
+                                            spectra=kept, **hints)   # the fp32 model's shortlist, the same way
         fp32_verified = recall_at_k(db_pos, None, truth, None, ranking=fp32_ranking)
         sr = recall_at_k(db_pos, None, truth, None, ranking=seq_ranking)
         curves["ours + verification + sequence filter"] = sr["curve"]
@@ -249,7 +250,7 @@ def _eval_recall(args) -> int:
         if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
             lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_config,   # cut along the
                                             headings=np.zeros(len(lq)),              # vehicle: box x forward
-                                            paths=lidar_paths, route=route)
+                                            paths=lidar_paths, route=route, spectra=kept)
             lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
@@ -292,12 +293,14 @@ def _eval_recall(args) -> int:
 
 
 def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None,
-                     frees=None, route=None):
+                     frees=None, route=None, spectra: dict | None = None):
     """The descriptor ranking (Q, <= max_k) with its first ``config.top_k`` entries (a ``VerifyConfig``)
     re-ordered by ``voloc.verify`` (with the map's route and each query's camera heading and path in its box
     frame, ``headings`` and ``paths``, and free space, ``frees``, when given), their alignments (per query, the
     ``k`` ``Alignment`` in the new order) and the verification time per query (ms). ``route``: the map's
-    ``voloc.route.Route`` when the caller has it already (its rasters are kept for the next call)."""
+    ``voloc.route.Route`` when the caller has it already (its rasters are kept for the next call). ``spectra``:
+    a dict (row -> candidate spectrum) kept by the caller across calls with the same ``config``, filled here;
+    without it every query makes its candidates' spectra from their points (what ``verify_ms`` times)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
     from .route import Route
@@ -312,11 +315,17 @@ def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, he
         route = Route.from_segments(m.segments) if route is None else route
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
         ranking, alignments, ms = [], [], []
+
+        def kept(row: int):
+            if row not in spectra:
+                spectra[row] = verifier.candidate(m.segment_points(row))
+            return spectra[row]
+
         for q, d, heading, path, free in zip(queries, descriptors, headings, paths, frees):
             hits = index.search(d, depth)
             t = time.perf_counter()
-            ranked = verifier.rerank(q, hits[:k], m.segment_points, route=route, heading=heading, path=path,
-                                     free=free)
+            ranked = verifier.rerank(q, hits[:k], m.segment_points, None if spectra is None else kept,
+                                     route=route, heading=heading, path=path, free=free)
             ms.append(1e3 * (time.perf_counter() - t))
             ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
             alignments.append([a for _, a in ranked])
