@@ -54,3 +54,10 @@ def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
     assert _folder_config(tmp_path) == {"max_range": 50.0, "voxel": 0.1}
     (tmp_path / "DONE").write_text("not json")
     assert _folder_config(tmp_path) is None
+
+
+def test_eval_recall_client_refuses_verifier_settings_it_cannot_pass_on(tmp_path, capsys):
+    argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
+            str(tmp_path / "r.json"), "--client", "--free-weight", "0.3"]
+    assert main(argv) == 1
+    assert "--client" in capsys.readouterr().err and not (tmp_path / "r.json").exists()

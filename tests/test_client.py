@@ -150,3 +150,18 @@ def test_window_sequence_chains_answers_without_peaks():
     second = result((0.7, 500.0, 0.0), (0.55, 20.0, 0.0))
     seq.apply(second, qpc(20.0))
     assert second.segment_id == 1 and second.position[:2] == (20.0, 0.0) and second.sequence_support > 0.4
+
+
+def test_client_recall_counts_what_a_session_answers(kitti_root, real04_map):
+    """``voloc eval-recall --client``: the client's windows on real 04 (three, as a session makes them), each
+    scored against the camera halfway along its true travel; all three are on their own stretch of road."""
+    from voloc.kitti import load_sequence
+    from voloc.recallcli import client_recall, map_from_cam
+
+    seq = kitti_root / "sequences" / "04"
+    out = client_recall(real04_map, seq, map_from_cam(load_sequence(seq)))
+    assert out["client_windows"] == 3
+    frames = out["details"]["client_windows_frames"]
+    assert all(a < b for a, b in frames) and [a for a, _ in frames] == sorted(a for a, _ in frames)
+    assert out["client_recall_at_1"] == out["client_session_recall_at_1"] == 100.0
+    assert out["client_recall_at_5"] == out["client_session_recall_at_5"] == 100.0

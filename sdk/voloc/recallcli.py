@@ -43,6 +43,10 @@ def register(subparsers) -> None:
     p.add_argument("--free-weight", type=float, default=None, metavar="W",
                    help="verification charges W a cell for the map's structure where the query's camera saw through "
                    "(voloc.freespace; default: VerifyConfig's; 0: off)")
+    p.add_argument("--client", action="store_true",
+                   help="also run what an app gets: VOLocClient offline on the map, the frames streamed through a "
+                   "session (each window's cloud holds only what the VO had when it closed), with and without the "
+                   "session's sequence filter (client defaults; not with --route-gate / --free-weight)")
     p.set_defaults(func=_eval_recall)
 
     from .benchcli import bench_subparsers
@@ -149,6 +153,10 @@ def _eval_recall(args) -> int:
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
     if verify_k < 0:
         print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
+        return 1
+    if args.client and (args.route_gate is not None or args.free_weight is not None or args.verify_k is not None):
+        print("voloc: error: --client runs the client with its own defaults; leave out --route-gate, --free-weight "
+              "and --verify-k", file=sys.stderr)
         return 1
     try:
         chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight}
@@ -271,6 +279,11 @@ def _eval_recall(args) -> int:
                         if hit.any() else None,
                         "verify_ms_note": "median per query, one thread: query grids + candidate grids from the "
                         "map's compressed points + alignment of each of the top K"})
+    if args.client:
+        t = time.perf_counter()
+        client = client_recall(args.map, args.queries, map_from_cam(seq))
+        out.update({k: v for k, v in client.items() if k != "details"})
+        details.update(client["details"], client_seconds=round(time.perf_counter() - t, 1))
     out["details"] = details
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
@@ -289,7 +302,44 @@ def _eval_recall(args) -> int:
           f"R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
           f"LiDAR R@1 {pct(out['lidar_query_recall_at_1'])}  Scan Context R@1 {pct(out['scan_context_recall_at_1'])}  "
           f"query {out['query_ms']:.1f} ms{verified}")
+    if args.client:
+        print(f"client ({out['client_windows']} windows as a session makes them): R@1 {pct(out['client_recall_at_1'])}"
+              f" R@5 {pct(out['client_recall_at_5'])}, with the sequence filter R@1 "
+              f"{pct(out['client_session_recall_at_1'])} R@5 {pct(out['client_session_recall_at_5'])}")
     return 0
+
+
+def client_recall(map_path, seq_dir, cams: np.ndarray) -> dict:
+    """Recall@1/5 of what an app gets from ``VOLocClient(map_path, mode="offline")``: the camera frames of
+    ``seq_dir`` streamed through a session, so each window's cloud holds only the points the VO had when the
+    window closed (the benchmark above builds every window from one finished VO run), answered with the client's
+    defaults, once without and once with the session's sequence filter. The truth of a window is the camera
+    (``cams``: (n, 4, 4) in the map frame) halfway along the window's true travel; a match counts within 25 m."""
+    from .client import ClientConfig, VOLocClient
+    from .mapfile import MapFile
+    from .recall import TRUE_POSITIVE_RADIUS_M
+
+    with MapFile.open(map_path) as m:
+        centres = {s.id: np.asarray(s.center, np.float64) for s in m.segments}
+    positions = cams[:, :3, 3]
+    travel = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))]
+    out, windows = {}, []
+    for key, sequence_filter in (("client", False), ("client_session", True)):
+        with VOLocClient(map_path, mode="offline", config=ClientConfig(sequence_filter=sequence_filter)) as client:
+            results = client.localize_all(seq_dir)
+        hits = np.zeros((len(results), 2), dtype=bool)
+        for i, r in enumerate(results):
+            f0, f1 = r.frames if r.frames is not None else (0, 0)
+            middle = min(int(np.searchsorted(travel, (travel[f0] + travel[f1]) / 2)), len(positions) - 1)
+            d = [np.linalg.norm(centres[m.segment_id][:2] - positions[middle, :2]) for m in r.top_k]
+            hits[i] = [any(x <= TRUE_POSITIVE_RADIUS_M for x in d[:k]) for k in (1, 5)]
+        out[f"{key}_recall_at_1"] = float(100 * hits[:, 0].mean()) if len(hits) else None
+        out[f"{key}_recall_at_5"] = float(100 * hits[:, 1].mean()) if len(hits) else None
+        windows.append([r.frames for r in results])
+    out["client_windows"] = len(windows[0])
+    out["details"] = {"client_windows_frames": windows[0], "client_note": "VOLocClient offline, its defaults; "
+                      "client_session_*: with the session's sequence filter, as VOLocClient.localize answers"}
+    return out
 
 
 def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None,
