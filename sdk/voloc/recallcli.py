@@ -148,7 +148,7 @@ def _eval_recall(args) -> int:
     from .mapfile import MapFile
     from .recall import plot_recall_curves, recall_at_k
     from .route import Route
-    from .verify import VerifyConfig, wrap_angle
+    from .verify import BevVerifier, CandidateSpectra, VerifyConfig, wrap_angle
 
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
     if verify_k < 0:
@@ -229,9 +229,13 @@ def _eval_recall(args) -> int:
         aligned = np.array([a[0].position for a in alignments])
         yaws = np.array([a[0].yaw_rad for a in alignments])
         seq_ranking, seq_fits = sequence_ranking(ranking, alignments, qpcs)
-        kept = {}   # candidate spectra for the untimed rankings below (the timed one above makes its own)
-        fp32_ranking, *_ = verified_ranking(args.map, compressed_queries, np.array(q_fp32), verify_config,
-                                            spectra=kept, **hints)   # the fp32 model's shortlist, the same way
+        with MapFile.open(args.map) as shared:   # the untimed rankings share the candidates' spectra
+            kept = CandidateSpectra(BevVerifier(verify_config), shared.segment_points, size=len(shared.segments))
+            fp32_ranking, *_ = verified_ranking(args.map, compressed_queries, np.array(q_fp32), verify_config,
+                                                spectra=kept, **hints)   # the fp32 model's shortlist, the same way
+            lranking = None if not args.lidar else verified_ranking(   # the LiDAR query's, cut along the vehicle
+                args.map, lidar_compressed, lq, verify_config, headings=np.zeros(len(lq)), paths=lidar_paths,
+                route=route, spectra=kept)[0]
         fp32_verified = recall_at_k(db_pos, None, truth, None, ranking=fp32_ranking)
         sr = recall_at_k(db_pos, None, truth, None, ranking=seq_ranking)
         curves["ours + verification + sequence filter"] = sr["curve"]
@@ -255,10 +259,7 @@ def _eval_recall(args) -> int:
                     "fp32_verified_recall_at_1": fp32_verified["recall_at_1"],
                     "verify_ms": float(np.median(ms)),
                     "sequence_recall_at_1": sr["recall_at_1"], "sequence_recall_at_5": sr["recall_at_5"]})
-        if args.lidar:   # the same verification of the LiDAR query's shortlist: what better clouds would give
-            lranking, *_ = verified_ranking(args.map, lidar_compressed, lq, verify_config,   # cut along the
-                                            headings=np.zeros(len(lq)),              # vehicle: box x forward
-                                            paths=lidar_paths, route=route, spectra=kept)
+        if lranking is not None:   # the same verification of the LiDAR query's shortlist: what better clouds give
             lvr = recall_at_k(db_pos, None, truth, None, ranking=lranking)
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
@@ -323,7 +324,7 @@ def client_recall(map_path, seq_dir, cams: np.ndarray) -> dict:
         centres = {s.id: np.asarray(s.center, np.float64) for s in m.segments}
     positions = cams[:, :3, 3]
     travel = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))]
-    out, windows = {}, []
+    out = {}
     for key, sequence_filter in (("client", False), ("client_session", True)):
         with VOLocClient(map_path, mode="offline", config=ClientConfig(sequence_filter=sequence_filter)) as client:
             results = client.localize_all(seq_dir)
@@ -335,22 +336,23 @@ def client_recall(map_path, seq_dir, cams: np.ndarray) -> dict:
             hits[i] = [any(x <= TRUE_POSITIVE_RADIUS_M for x in d[:k]) for k in (1, 5)]
         out[f"{key}_recall_at_1"] = float(100 * hits[:, 0].mean()) if len(hits) else None
         out[f"{key}_recall_at_5"] = float(100 * hits[:, 1].mean()) if len(hits) else None
-        windows.append([r.frames for r in results])
-    out["client_windows"] = len(windows[0])
-    out["details"] = {"client_windows_frames": windows[0], "client_note": "VOLocClient offline, its defaults; "
+        if not sequence_filter:   # the filter re-orders answers, not windows: the same windows both times
+            frames = [r.frames for r in results]
+    out["client_windows"] = len(frames)
+    out["details"] = {"client_windows_frames": frames, "client_note": "VOLocClient offline, its defaults; "
                       "client_session_*: with the session's sequence filter, as VOLocClient.localize answers"}
     return out
 
 
 def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, headings=None, paths=None,
-                     frees=None, route=None, spectra: dict | None = None):
+                     frees=None, route=None, spectra=None):
     """The descriptor ranking (Q, <= max_k) with its first ``config.top_k`` entries (a ``VerifyConfig``)
     re-ordered by ``voloc.verify`` (with the map's route and each query's camera heading and path in its box
     frame, ``headings`` and ``paths``, and free space, ``frees``, when given), their alignments (per query, the
     ``k`` ``Alignment`` in the new order) and the verification time per query (ms). ``route``: the map's
     ``voloc.route.Route`` when the caller has it already (its rasters are kept for the next call). ``spectra``:
-    a dict (row -> candidate spectrum) kept by the caller across calls with the same ``config``, filled here;
-    without it every query makes its candidates' spectra from their points (what ``verify_ms`` times)."""
+    a ``voloc.verify.CandidateSpectra`` of this map and ``config`` that the caller keeps across calls; without it
+    every query makes its candidates' spectra from their points (what ``verify_ms`` times)."""
     from .index import DescriptorIndex
     from .mapfile import MapFile
     from .route import Route
@@ -365,17 +367,11 @@ def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, he
         route = Route.from_segments(m.segments) if route is None else route
         depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
         ranking, alignments, ms = [], [], []
-
-        def kept(row: int):
-            if row not in spectra:
-                spectra[row] = verifier.candidate(m.segment_points(row))
-            return spectra[row]
-
         for q, d, heading, path, free in zip(queries, descriptors, headings, paths, frees):
             hits = index.search(d, depth)
             t = time.perf_counter()
-            ranked = verifier.rerank(q, hits[:k], m.segment_points, None if spectra is None else kept,
-                                     route=route, heading=heading, path=path, free=free)
+            ranked = verifier.rerank(q, hits[:k], m.segment_points, spectra, route=route, heading=heading,
+                                     path=path, free=free)
             ms.append(1e3 * (time.perf_counter() - t))
             ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
             alignments.append([a for _, a in ranked])
