@@ -126,6 +126,9 @@ def test_max_range_keeps_what_the_sensor_reaches():
     assert box0() == [10.0, 15.0, 18.0]
     assert box0(SubmapConfig(max_range=50.0)) == [15.0, 18.0]
     assert box0(SubmapConfig(max_range=40.0)) == [15.0]        # scan 1 no longer reaches box 0 at all
+    for bad in (float("nan"), float("inf"), 2.0):
+        with pytest.raises(ValueError, match="max_range"):
+            SubmapConfig(max_range=bad)
 
 
 def test_empty_boxes_are_skipped_with_a_warning(caplog):

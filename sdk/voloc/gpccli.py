@@ -3,7 +3,6 @@ encoder, describe them with the aggregator and write the map file (:func:`voloc.
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -100,10 +99,10 @@ def _build_map(args) -> int:
         print("voloc: error: --max-range applies to SEQ_DIR (the sub-maps in --submaps DIR are cut already)",
               file=sys.stderr)
         return 2
-    max_range = SubmapConfig.max_range if args.max_range is None else args.max_range
-    if not (math.isfinite(max_range) and max_range > SubmapConfig.min_range):
-        print(f"voloc: error: --max-range must be a finite number of metres above {SubmapConfig.min_range:g} "
-              f"(the minimum range), got {args.max_range!r}", file=sys.stderr)
+    try:
+        config = SubmapConfig() if args.max_range is None else SubmapConfig(max_range=args.max_range)
+    except ValueError as exc:
+        print(f"voloc: error: --max-range: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     if out.exists() and not args.force:
@@ -118,7 +117,6 @@ def _build_map(args) -> int:
         from .aggregate import Aggregator, default_aggregator_path
 
         aggregator = Aggregator(args.aggregator or default_aggregator_path(int8=False))
-    config = SubmapConfig(max_range=max_range)
     if args.submaps is not None:
         from .storagebench import submap_folder
 

@@ -37,6 +37,7 @@ drive without loops); ``Segment.id`` is the key index, so ``sorted(..., key=lamb
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 
@@ -64,6 +65,11 @@ class SubmapConfig:
     ground_margin: float = 1.85  # m of box below the road
     revisits: bool = True
     min_points: int = 1  # boxes with fewer voxels are skipped (with a warning naming them)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.max_range) and self.max_range > self.min_range):
+            raise ValueError(f"max_range must be a finite number of metres above min_range ({self.min_range:g}), "
+                             f"got {self.max_range!r}")
 
     @property
     def z_offset(self) -> float:

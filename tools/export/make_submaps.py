@@ -99,11 +99,11 @@ def main(argv=None) -> int:
                     help=f"drop points farther than M from their scanner (default {SubmapConfig.max_range:g}; the "
                          "shipped GPC and aggregator were trained on sub-maps cut with 50)")
     args = ap.parse_args(argv)
-    if not (np.isfinite(args.max_range) and args.max_range > SubmapConfig.min_range):
-        ap.error(f"--max-range must be a finite number of metres above the minimum range {SubmapConfig.min_range:g}, "
-                 f"got {args.max_range}")
+    try:
+        config = SubmapConfig(max_range=args.max_range)
+    except ValueError as exc:
+        ap.error(f"--max-range: {exc}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    config = SubmapConfig(max_range=args.max_range)
     for seq in args.sequences:
         info = cut_sequence(args.poses / f"{seq}.txt", seq, args.out, args.seed, args.workers, config)
         log.info("%s: %d sub-maps from %d scans in %.0f s", seq, info["submaps"], info["scans"], info["seconds"])
