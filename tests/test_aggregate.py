@@ -253,7 +253,7 @@ def test_int8_and_fp32_models_agree_on_real_like_clouds():
     int8 = Aggregator(default_aggregator_path(int8=True))
     for n, seed in ((200, 1), (2500, 2)):
         xyz, feat = golden_input(n, seed)
-        assert float(fp32.describe(xyz, feat) @ int8.describe(xyz, feat)) > 0.99
+        assert float(fp32.describe(xyz, feat) @ int8.describe(xyz, feat)) > 0.9999
     with pytest.raises(ValueError, match="empty"):
         int8.describe(np.zeros((0, 3)), np.zeros((0, 3)))
     with pytest.raises(ValueError, match="NaN"):
@@ -283,3 +283,29 @@ def test_shipped_model_is_blind_to_the_query_yaw(int8):
         assert float(d0 @ agg.describe(turned, feat)) > 0.9999
     narrow = _street(rng, 3.0)
     assert float(d0 @ agg.describe(narrow, rng.uniform(-1, 1, (len(narrow), 3)).astype(np.float32))) < 0.99
+
+
+def test_requantize_remakes_the_shipped_int8_file_from_the_fp32_graph(tmp_path):
+    """The shipped int8 aggregator is reproducible from the shipped fp32 one (export_aggregator --requantize),
+    and the re-quantization rewrites only the int8 lines of the model card's aggregator section."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import shutil
+
+    import export_aggregator   # tools/export is on sys.path (above)
+
+    for name in ("aggregator.onnx", "MODEL_CARD.md"):
+        shutil.copy(MODELS / name, tmp_path / name)
+    card = (tmp_path / "MODEL_CARD.md").read_text()
+    report = export_aggregator.requantize(tmp_path, [])
+    assert report["clouds"] == 3 and report["cosine_fp32_int8_min"] > 0.9999
+    made = Aggregator(tmp_path / "aggregator.int8.onnx")
+    assert made.sha256 == golden()["aggregator.int8.onnx"]["sha256"]
+    assert json.loads((tmp_path / "aggregator_golden.json").read_text()) == golden()
+    after = (tmp_path / "MODEL_CARD.md").read_text()
+    aggregator_at = card.index("## Aggregator")
+    assert after[:aggregator_at] == card[:aggregator_at]   # the GPC's section untouched
+    assert f"| `aggregator.int8.onnx` | {made.path.stat().st_size} | `{made.sha256}` |" in after
+    assert after.count("\n") == card.count("\n")
+    with pytest.raises(SystemExit, match="aggregator.onnx"):
+        export_aggregator.requantize(tmp_path / "nothing", [])

@@ -3,13 +3,24 @@
     python tools/export/export_aggregator.py --checkpoint RUNS/full/last.pt --out models [--cache CACHE]
 
 Writes ``OUT/aggregator.onnx`` (fp32; input ``points`` (1, N, 6) with a dynamic N, output ``descriptor``
-(1, 256)), ``OUT/aggregator.int8.onnx`` (onnxruntime ``quantize_dynamic``: QInt8 weights with
-``reduce_range=True``, i.e. 7-bit weights, which keeps AVX2 CPUs without VNNI from saturating their int16
-accumulators; the attention matmuls between two activations stay float), ``OUT/aggregator_golden.json`` (the
+(1, 256)), ``OUT/aggregator.int8.onnx`` (onnxruntime ``quantize_dynamic``: QUInt8 weights, one scale per output
+channel; the attention matmuls between two activations stay float), ``OUT/aggregator_golden.json`` (the
 descriptors of both files on a fixed seeded input, pinned by the tests) and the ``## Aggregator`` section of
 ``OUT/MODEL_CARD.md`` (files, bytes, SHA-256, parameters, training record, parity). With ``--cache``, parity is
 measured on real compressed clouds (sub-maps and query clouds of 07 and 10): the cosine between torch, fp32 and
 int8 descriptors.
+
+    python tools/export/export_aggregator.py --requantize --out models --parity-maps M/03.vlmap M/05.vlmap
+
+re-quantizes the fp32 graph already in ``OUT`` (no checkpoint, no torch model): a new int8 file, its golden
+descriptor, ``aggregator_parity.json`` (fp32 vs int8, on the compressed sub-maps of the given maps, or on the
+seeded clouds) and the int8 lines of the model card's section.
+
+Weights (session 13; int8 queries against fp32 descriptors of the same clouds, query windows of 03 / 05 / 08):
+QInt8 with ``reduce_range`` (7-bit weights, per tensor; shipped until then) gave cosines >= 0.9987 and a
+different first answer than fp32 for 1 / 24 / 21 queries of 27 / 110 / 161; QInt8 per channel >= 0.9993, 1 / 20
+/ 23; **QUInt8 per channel >= 0.99987, 0 / 9 / 4**; QUInt8 per tensor 1 / 18 / 26. (The brief's warning is about
+QInt8 weights without ``reduce_range`` on CPUs without VNNI.)
 """
 
 from __future__ import annotations
@@ -62,11 +73,17 @@ def activation_matmuls(model_path: Path) -> list[str]:
     return [n.name for n in graph.node if n.op_type == "MatMul" and not any(i in constants for i in n.input)]
 
 
+QUANTIZATION = "`quantize_dynamic`, QUInt8 weights per output channel, activation-activation matmuls in float"
+
+
 def quantize(fp32_path: Path, int8_path: Path) -> Path:
+    """Dynamic int8 (see QUANTIZATION), written to a temporary file and renamed into place."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    quantize_dynamic(str(fp32_path), str(int8_path), weight_type=QuantType.QInt8, reduce_range=True,
+    tmp = int8_path.with_name(int8_path.name + ".tmp")
+    quantize_dynamic(str(fp32_path), str(tmp), weight_type=QuantType.QUInt8, per_channel=True,
                      nodes_to_exclude=activation_matmuls(fp32_path))
+    tmp.replace(int8_path)
     return int8_path
 
 
@@ -82,6 +99,61 @@ def parity_clouds(cache: Path | None) -> list[np.ndarray]:
             cs = CloudSet(path)
             clouds += [cs.cloud(i) for i in range(0, len(cs), max(len(cs) // 6, 1))]
     return clouds
+
+
+def map_clouds(maps, per_map: int = 12) -> list[np.ndarray]:
+    """Up to ``per_map`` compressed sub-maps of each map file, evenly spread: real clouds for the parity check."""
+    from voloc.mapfile import MapFile
+
+    clouds = []
+    for path in maps:
+        with MapFile.open(path) as m:
+            rows = np.unique(np.linspace(0, len(m.segments) - 1, per_map).round().astype(int))
+            clouds += [m.segment_points(int(i)) for i in rows]
+    return clouds
+
+
+def int8_parity(fp32: OnnxAggregator, int8: OnnxAggregator, clouds) -> dict:
+    cos = [float(fp32.describe(c[:, :3], c[:, 3:]) @ int8.describe(c[:, :3], c[:, 3:])) for c in clouds]
+    return {"clouds": len(clouds), "cosine_fp32_int8_min": min(cos), "cosine_fp32_int8_mean": float(np.mean(cos))}
+
+
+def golden_record(fp32: OnnxAggregator, int8: OnnxAggregator) -> dict:
+    xyz, features = golden_input()
+    return {"input": {"function": "voloc.aggregate.reference_cloud", "n": 700, "seed": 1234},
+            "aggregator.onnx": {"sha256": fp32.sha256, "descriptor": fp32.describe(xyz, features).tolist()},
+            "aggregator.int8.onnx": {"sha256": int8.sha256, "descriptor": int8.describe(xyz, features).tolist()}}
+
+
+def requantize(out: Path, maps) -> dict:
+    """A new int8 file from ``out``'s fp32 graph; its golden descriptor, parity and the card's int8 lines."""
+    fp32_path = out / "aggregator.onnx"
+    if not fp32_path.is_file():
+        raise SystemExit(f"export_aggregator: --requantize needs {fp32_path} (the fp32 graph to quantize)")
+    int8_path = quantize(fp32_path, out / "aggregator.int8.onnx")
+    fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
+    clouds = map_clouds(maps) if maps else parity_clouds(None)
+    report = dict(int8_parity(fp32, int8, clouds), clouds_from=[Path(m).name for m in maps] or "seeded clouds")
+    (out / "aggregator_golden.json").write_text(json.dumps(golden_record(fp32, int8), indent=1) + "\n")
+    (out / "aggregator_parity.json").write_text(json.dumps(report, indent=2) + "\n")
+    card = out / "MODEL_CARD.md"
+    if card.is_file():
+        lines = card.read_text().splitlines()
+        start = next((k for k, line in enumerate(lines) if line.startswith("## Aggregator")), len(lines))
+        end = next((k for k in range(start + 1, len(lines)) if lines[k].startswith("## ")), len(lines))
+        for k in range(start, end):
+            line = lines[k]
+            if line.startswith("| `aggregator.int8.onnx` |"):
+                lines[k] = f"| `aggregator.int8.onnx` | {int8_path.stat().st_size} | `{file_sha256(int8_path)}` |"
+            elif line.startswith("Parameters: ") and "int8 = onnxruntime" in line:
+                lines[k] = line[:line.index("int8 = onnxruntime")] + f"int8 = onnxruntime {QUANTIZATION}."
+            elif line.startswith("Parity on ") and "torch vs int8" in line:
+                lines[k] = (line[:line.index("torch vs int8")] + f"and, re-quantized "
+                            f"{dt.date.today().isoformat()}, fp32 vs int8 on {report['clouds']} compressed "
+                            f"sub-maps >= {report['cosine_fp32_int8_min']:.5f} (mean "
+                            f"{report['cosine_fp32_int8_mean']:.6f}).")
+        card.write_text("\n".join(lines) + "\n")
+    return report
 
 
 def parity(model: Aggregator, fp32: OnnxAggregator, int8: OnnxAggregator, clouds) -> dict:
@@ -107,11 +179,20 @@ def write_card_section(card: Path, section: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, help="the training checkpoint (RUNS/<row>/last.pt)")
+    ap.add_argument("--requantize", action="store_true",
+                    help="only re-quantize OUT/aggregator.onnx (no checkpoint): int8 file, golden, parity, card")
+    ap.add_argument("--parity-maps", type=Path, nargs="*", default=[],
+                    help="with --requantize: .vlmap files whose compressed sub-maps are the parity clouds")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--cache", type=Path, help="aggregator_data.py cache for the parity clouds")
     ap.add_argument("--notes", default="", help="a paragraph for the model card (training summary, results)")
     args = ap.parse_args(argv)
+    if args.requantize:
+        print(json.dumps(requantize(args.out, args.parity_maps), indent=2))
+        return 0
+    if args.checkpoint is None:
+        ap.error("--checkpoint is required (or --requantize)")
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     state = torch.load(args.checkpoint, weights_only=False, map_location="cpu")
@@ -122,10 +203,7 @@ def main(argv=None) -> int:
     int8_path = quantize(fp32_path, args.out / "aggregator.int8.onnx")
     fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
     report = parity(model, fp32, int8, parity_clouds(args.cache))
-    xyz, features = golden_input()
-    golden = {"input": {"function": "voloc.aggregate.reference_cloud", "n": 700, "seed": 1234},
-              "aggregator.onnx": {"sha256": fp32.sha256, "descriptor": fp32.describe(xyz, features).tolist()},
-              "aggregator.int8.onnx": {"sha256": int8.sha256, "descriptor": int8.describe(xyz, features).tolist()}}
+    golden = golden_record(fp32, int8)
     (args.out / "aggregator_golden.json").write_text(json.dumps(golden, indent=1) + "\n")
     (args.out / "aggregator_parity.json").write_text(json.dumps(report, indent=2) + "\n")
     training = {"checkpoint": str(args.checkpoint), "step": state["step"], "args": state["args"]}
@@ -142,8 +220,7 @@ def main(argv=None) -> int:
              "| file | bytes | SHA-256 |", "|---|---|---|"]
     for path in (fp32_path, int8_path):
         lines.append(f"| `{path.name}` | {path.stat().st_size} | `{file_sha256(path)}` |")
-    lines += ["", f"Parameters: {count_parameters(model)}. ONNX opset {OPSET}; int8 = onnxruntime "
-              "`quantize_dynamic`, QInt8 weights, `reduce_range=True`, activation-activation matmuls in float.", "",
+    lines += ["", f"Parameters: {count_parameters(model)}. ONNX opset {OPSET}; int8 = onnxruntime {QUANTIZATION}.", "",
               f"Parity on {report['clouds']} clouds: cosine torch vs fp32 >= {report['cosine_torch_fp32_min']:.6f}, "
               f"torch vs int8 >= {report['cosine_torch_int8_min']:.4f} (mean {report['cosine_torch_int8_mean']:.4f}).",
               ""]

@@ -2,9 +2,9 @@
 
 For each case (a camera twin, its map built with the aggregator under test, and its VO run) the image queries are
 made as ``voloc eval-recall`` makes them, and for each settings variant this reports Recall@1 of the descriptor
-alone, of verification over the whole map, and after re-ranking the descriptor's top K. Session 8 chose the
-shipped defaults with it on 03, 05 and 08 (every second query); the sum over the three of R@1 after re-ranking
-25 picks.
+alone, of verification over the whole map, and after re-ranking the descriptor's top K (and Recall@5 there).
+Session 8 chose the shipped defaults with it on 03, 05 and 08 (every second query); the sum over the three of R@1
+after re-ranking 25 picks.
 
     python tools/export/validate_verify.py --aggregator E/aggregator.int8.onnx --case T/sequences/03 M/03.vlmap V/03/vo.npz \
         --case T/sequences/05 M/05.vlmap V/05/vo.npz --every 2 \
@@ -82,7 +82,10 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
             by_descriptor = np.argsort(-sim, axis=1)
             for k in ks:
                 top = by_descriptor[:, :k]
-                row[f"rerank{k}_r1"] = r1(top[ar, s[ar[:, None], top].argmax(1)])
+                reranked = np.take_along_axis(top, np.argsort(-s[ar[:, None], top], axis=1, kind="stable"), 1)
+                row[f"rerank{k}_r1"] = r1(reranked[:, 0])
+                row[f"rerank{k}_r5"] = recall_at_k(centres, None, truth, None, max_k=5,
+                                                   ranking=reranked[:, :5])["recall_at_5"]
                 if sequence:   # the session's filter over the verified top k, the windows in drive order
                     order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's
                     ranked, _ = sequence_ranking(np.array(order),
