@@ -307,5 +307,7 @@ def test_requantize_remakes_the_shipped_int8_file_from_the_fp32_graph(tmp_path):
     assert after[:aggregator_at] == card[:aggregator_at]   # the GPC's section untouched
     assert f"| `aggregator.int8.onnx` | {made.path.stat().st_size} | `{made.sha256}` |" in after
     assert after.count("\n") == card.count("\n")
+    export_aggregator.requantize(tmp_path, [])   # again: the same file, the same card
+    assert (tmp_path / "MODEL_CARD.md").read_text() == after
     with pytest.raises(SystemExit, match="aggregator.onnx"):
         export_aggregator.requantize(tmp_path / "nothing", [])

@@ -19,8 +19,8 @@ seeded clouds) and the int8 lines of the model card's section.
 Weights (session 13; int8 queries against fp32 descriptors of the same clouds, query windows of 03 / 05 / 08):
 QInt8 with ``reduce_range`` (7-bit weights, per tensor; shipped until then) gave cosines >= 0.9987 and a
 different first answer than fp32 for 1 / 24 / 21 queries of 27 / 110 / 161; QInt8 per channel >= 0.9993, 1 / 20
-/ 23; **QUInt8 per channel >= 0.99987, 0 / 9 / 4**; QUInt8 per tensor 1 / 18 / 26. (The brief's warning is about
-QInt8 weights without ``reduce_range`` on CPUs without VNNI.)
+/ 23; **QUInt8 per channel >= 0.99987, 0 / 9 / 4**; QUInt8 per tensor 1 / 18 / 26. (Plain QInt8 weights, without
+``reduce_range``, saturate the int16 accumulators of AVX2 CPUs without VNNI; QUInt8 weights do not.)
 """
 
 from __future__ import annotations
@@ -134,8 +134,8 @@ def requantize(out: Path, maps) -> dict:
     fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
     clouds = map_clouds(maps) if maps else parity_clouds(None)
     report = dict(int8_parity(fp32, int8, clouds), clouds_from=[Path(m).name for m in maps] or "seeded clouds")
-    (out / "aggregator_golden.json").write_text(json.dumps(golden_record(fp32, int8), indent=1) + "\n")
-    (out / "aggregator_parity.json").write_text(json.dumps(report, indent=2) + "\n")
+    _write(out / "aggregator_golden.json", json.dumps(golden_record(fp32, int8), indent=1) + "\n")
+    _write(out / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
     card = out / "MODEL_CARD.md"
     if card.is_file():
         lines = card.read_text().splitlines()
@@ -147,13 +147,21 @@ def requantize(out: Path, maps) -> dict:
                 lines[k] = f"| `aggregator.int8.onnx` | {int8_path.stat().st_size} | `{file_sha256(int8_path)}` |"
             elif line.startswith("Parameters: ") and "int8 = onnxruntime" in line:
                 lines[k] = line[:line.index("int8 = onnxruntime")] + f"int8 = onnxruntime {QUANTIZATION}."
-            elif line.startswith("Parity on ") and "torch vs int8" in line:
-                lines[k] = (line[:line.index("torch vs int8")] + f"and, re-quantized "
+            elif line.startswith("Parity on ") and ("torch vs int8" in line or "and, re-quantized" in line):
+                cut = line.index("torch vs int8" if "torch vs int8" in line else "and, re-quantized")
+                lines[k] = (line[:cut] + f"and, re-quantized "
                             f"{dt.date.today().isoformat()}, fp32 vs int8 on {report['clouds']} compressed "
                             f"sub-maps >= {report['cosine_fp32_int8_min']:.5f} (mean "
                             f"{report['cosine_fp32_int8_mean']:.6f}).")
-        card.write_text("\n".join(lines) + "\n")
+        _write(card, "\n".join(lines) + "\n")
     return report
+
+
+def _write(path: Path, text: str) -> None:
+    """Write through a temporary file and a rename: a reader never sees half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def parity(model: Aggregator, fp32: OnnxAggregator, int8: OnnxAggregator, clouds) -> dict:
