@@ -137,12 +137,11 @@ def requantize(out: Path, maps) -> dict:
     _write(out / "aggregator_golden.json", json.dumps(golden_record(fp32, int8), indent=1) + "\n")
     _write(out / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
     card = out / "MODEL_CARD.md"
-    if card.is_file():
-        lines = card.read_text().splitlines()
-        start = next((k for k, line in enumerate(lines) if line.startswith("## Aggregator")), len(lines))
-        end = next((k for k in range(start + 1, len(lines)) if lines[k].startswith("## ")), len(lines))
-        for k in range(start, end):
-            line = lines[k]
+    text = card.read_text() if card.is_file() else ""
+    start, end = _aggregator_span(text)
+    if start < end:
+        lines = text[start:end].splitlines()
+        for k, line in enumerate(lines):
             if line.startswith("| `aggregator.int8.onnx` |"):
                 lines[k] = f"| `aggregator.int8.onnx` | {int8_path.stat().st_size} | `{file_sha256(int8_path)}` |"
             elif line.startswith("Parameters: ") and "int8 = onnxruntime" in line:
@@ -153,7 +152,7 @@ def requantize(out: Path, maps) -> dict:
                             f"{dt.date.today().isoformat()}, fp32 vs int8 on {report['clouds']} compressed "
                             f"sub-maps >= {report['cosine_fp32_int8_min']:.5f} (mean "
                             f"{report['cosine_fp32_int8_mean']:.6f}).")
-        _write(card, "\n".join(lines) + "\n")
+        _write(card, text[:start] + "\n".join(lines) + "\n" + text[end:])
     return report
 
 
@@ -175,14 +174,20 @@ def parity(model: Aggregator, fp32: OnnxAggregator, int8: OnnxAggregator, clouds
             "cosine_torch_int8_mean": float(np.mean(cos_int8))}
 
 
+def _aggregator_span(text: str) -> tuple[int, int]:
+    """Where the model card's ``## Aggregator`` section lies in ``text``: (start, end), empty when it has none."""
+    start = text.find("## Aggregator")
+    if start < 0:
+        return len(text), len(text)
+    end = text.find("\n## ", start + 1)
+    return start, len(text) if end < 0 else end + 1
+
+
 def write_card_section(card: Path, section: str) -> None:
     """Replace (or append) the ``## Aggregator`` section of the model card, keeping the other sections."""
     text = card.read_text() if card.is_file() else "# voloc models\n"
-    start = text.find("## Aggregator")
-    if start >= 0:
-        end = text.find("\n## ", start + 1)
-        text = text[:start] + text[end + 1:] if end >= 0 else text[:start]
-    card.write_text(text.rstrip("\n") + "\n\n" + section)
+    start, end = _aggregator_span(text)
+    _write(card, (text[:start] + text[end:]).rstrip("\n") + "\n\n" + section)
 
 
 def main(argv=None) -> int:
@@ -212,8 +217,8 @@ def main(argv=None) -> int:
     fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
     report = parity(model, fp32, int8, parity_clouds(args.cache))
     golden = golden_record(fp32, int8)
-    (args.out / "aggregator_golden.json").write_text(json.dumps(golden, indent=1) + "\n")
-    (args.out / "aggregator_parity.json").write_text(json.dumps(report, indent=2) + "\n")
+    _write(args.out / "aggregator_golden.json", json.dumps(golden, indent=1) + "\n")
+    _write(args.out / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
     training = {"checkpoint": str(args.checkpoint), "step": state["step"], "args": state["args"]}
     cfg = {"blocks": 2, "latents": 64, "dim": 128, "self_layers": 4, "heads": 4, **state["config"]}
     lines = ["## Aggregator (place descriptor)", "",

@@ -87,9 +87,8 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
                 row[f"rerank{k}_r5"] = recall_at_k(centres, None, truth, None, max_k=5,
                                                    ranking=reranked[:, :5])["recall_at_5"]
                 if sequence:   # the session's filter over the verified top k, the windows in drive order
-                    order = [sorted(t, key=lambda j: -s[r, j]) for r, t in enumerate(top)]   # stable: ties keep t's
-                    ranked, _ = sequence_ranking(np.array(order),
-                                                 [[alignments[r][j] for j in o] for r, o in enumerate(order)], qpcs)
+                    ranked, _ = sequence_ranking(reranked, [[alignments[r][j] for j in o]
+                                                            for r, o in enumerate(reranked)], qpcs)
                     row[f"sequence{k}_r1"] = r1(ranked[:, 0])
             rows.append(row)
             print(json.dumps(row), flush=True)
