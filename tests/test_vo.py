@@ -52,6 +52,28 @@ def test_vo_recovers_kitti04_trajectory_and_metric_scale(seq04, frames04):
 
 
 @needs_kitti
+def test_result_points_reproject_onto_their_reference_keyframes_observations(seq04, frames04):
+    """The metric cloud of ``result()`` against the tracker's own measurements: each point, taken through its
+    reference keyframe's metric pose and the camera matrix, lands on the pixel that keyframe observed it at."""
+    cv2.setNumThreads(1)
+    vo = VisualOdometry(seq04.calib.K)
+    for f in frames04[:20]:
+        vo.track(f)
+    result = vo.result()
+    pts = result.points
+    pids = list(vo._xyz)   # the order result() keeps
+    assert len(pids) == len(pts) > 500
+    px = []
+    for p, xyz, ref in zip(pids, pts.xyz, pts.reference_keyframe):
+        kf = vo.keyframes[ref]
+        uv = next(uv for k, uv in vo._obs[p] if k == kf.id)
+        cam_from_world = np.linalg.inv(result.world_from_cam[kf.frame])
+        x = seq04.calib.K @ (cam_from_world[:3, :3] @ xyz + cam_from_world[:3, 3])
+        px.append(np.linalg.norm(x[:2] / x[2] - uv))
+    assert np.median(px) < 1.0 and np.percentile(px, 90) < 3.0
+
+
+@needs_kitti
 def test_black_and_blurred_frames_give_statuses_and_tracking_recovers(seq04, frames04):
     frames = [f.copy() for f in frames04[:16]]
     frames[8] = np.zeros_like(frames[8])

@@ -642,6 +642,26 @@ class VisualOdometry:
         current = self._scale.scale or 1.0
         return float(sum(d * (s if s is not None else current) for d, s in self._steps))
 
+    def _metric_points(self, kf_world: dict, kf_scale: dict) -> MapPoints:
+        """The map points in the metric world: each through its reference keyframe (VO units -> that keyframe's
+        camera, times its scale, -> its metric world pose), one affine map per keyframe applied to all at once."""
+        pids = [p for p in self._xyz if self._ref_kf[p] in kf_world]
+        if not pids:
+            return MapPoints.empty()
+        row = {k.id: j for j, k in enumerate(self.keyframes)}
+        affine = np.zeros((len(self.keyframes), 3, 4))   # s R_w R_c | s R_w t_c + t_w
+        for k in self.keyframes:
+            if k.id in kf_world:
+                w, c, s = kf_world[k.id], k.cam_from_world, kf_scale[k.id]
+                affine[row[k.id], :, :3] = s * w[:3, :3] @ c[:3, :3]
+                affine[row[k.id], :, 3] = s * w[:3, :3] @ c[:3, 3] + w[:3, 3]
+        ref = np.fromiter((row[self._ref_kf[p]] for p in pids), np.int64, len(pids))
+        A = affine[ref]
+        xyz = np.einsum("nij,nj->ni", A[:, :, :3], np.array([self._xyz[p] for p in pids])) + A[:, :, 3]
+        nobs = np.fromiter((len(self._obs[p]) for p in pids), np.int64, len(pids))
+        err = np.fromiter((self._err.get(p, np.nan) for p in pids), np.float64, len(pids))
+        return MapPoints(xyz, nobs, err, ref)
+
     def result(self) -> VOResult:
         """The run so far, metric: keyframes chained with their smoothed scales."""
         n = len(self.frames)
@@ -682,20 +702,7 @@ class VisualOdometry:
             if status[i].has_pose and not np.isfinite(world_from_cam[i]).all():
                 status[i] = FrameStatus.LOST
 
-        kf_index = {k.id: j for j, k in enumerate(self.keyframes)}
-        kf_by_id = {k.id: k for k in self.keyframes}
-        xyz, nobs, err, ref = [], [], [], []
-        for p, X in self._xyz.items():
-            r = self._ref_kf[p]
-            if r not in kf_world:
-                continue
-            k = kf_by_id[r]
-            Xc = (k.cam_from_world[:3, :3] @ X + k.cam_from_world[:3, 3]) * kf_scale[r]
-            xyz.append(kf_world[r][:3, :3] @ Xc + kf_world[r][:3, 3])
-            nobs.append(len(self._obs[p]))
-            err.append(self._err.get(p, np.nan))
-            ref.append(kf_index[r])
-        points = MapPoints(np.array(xyz).reshape(-1, 3), nobs, err, ref) if xyz else MapPoints.empty()
+        points = self._metric_points(kf_world, kf_scale)
 
         ups = [kf_world[k.id][:3, :3] @ k.plane_normal for k in self.keyframes
                if k.plane_normal is not None and k.id in kf_world]
