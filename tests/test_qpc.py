@@ -521,19 +521,21 @@ def test_chunking_by_travelled_distance_into_gravity_aligned_boxes():
 
 
 class _FakeVO:
-    """Replays a finished run frame by frame, as the tracker would grow it."""
+    """Replays a finished run frame by frame, as the tracker would grow it; its running distance is the result's
+    times ``running_ahead`` (the real tracker's runs ahead of its result late in long drives)."""
 
-    def __init__(self, full: VOResult):
-        self.full, self.n = full, 0
+    def __init__(self, full: VOResult, running_ahead: float = 1.0):
+        self.full, self.n, self.ahead, self.results = full, 0, running_ahead, 0
 
     def track(self, frame):
         self.n += 1
 
     @property
     def travelled_m(self):
-        return float(self.full.positions[self.n - 1, 2])
+        return self.ahead * float(self.full.positions[self.n - 1, 2])
 
     def result(self):
+        self.results += 1
         n = self.n
         keep = self.full.keyframes[self.full.keyframes < n]
         pts = self.full.points
@@ -551,6 +553,17 @@ def test_stream_yields_a_qpc_whenever_a_window_completes():
     assert got[0][1].frames == (0, 40)
     reference = build_qpc(full, 0.0)
     assert len(got[0][1].points) == len(reference.points)
+    assert stream.flush().frames == (60, 85)   # the last window, 25 of its 40 m
+    assert stream.flush() is None
+
+
+def test_stream_closes_windows_on_the_results_distance_not_the_trackers_running_one():
+    full = _straight_run(85.0)
+    vo = _FakeVO(full, running_ahead=1.1)
+    stream = QPCStream(vo)
+    got = [(i, q.frames) for i in range(len(full)) if (q := stream.add(None)) is not None]
+    assert got == [(40, (0, 40)), (60, (20, 60)), (80, (40, 80))]   # whole windows, not cut at 36, 55, 73 m
+    assert vo.results < 12   # the result is built to look a few times per window, not at every frame
 
 
 def test_bench_qpc_command(tmp_path):

@@ -73,6 +73,26 @@ def test_result_points_reproject_onto_their_reference_keyframes_observations(seq
     assert np.median(px) < 1.0 and np.percentile(px, 90) < 3.0
 
 
+def test_up_world_leaves_out_road_planes_tilted_away_from_the_camera_horizontal():
+    """Twenty keyframes on a level road (normal -y in the camera, the world = the camera) and ten on a warped
+    stretch whose planes tilt 13 degrees: the up vector is the level ones' mean; with only warped ones, theirs."""
+    from voloc.vo.tracker import _Keyframe
+
+    vo = VisualOdometry(np.array([[700.0, 0, 600], [0, 700.0, 180], [0, 0, 1]]))
+    t = np.deg2rad(13.0)
+    warped = np.array([np.sin(t), -np.cos(t), 0.0])
+    level = np.array([0.0, -1.0, 0.0])
+    vo.keyframes = [_Keyframe(i, i, 0, np.eye(4), plane_normal=level if i < 20 else warped) for i in range(30)]
+    world = {i: np.eye(4) for i in range(30)}
+    np.testing.assert_allclose(vo._up_world(world), level, atol=1e-12)
+    plain_mean = (20 * level + 10 * warped) / np.linalg.norm(20 * level + 10 * warped)
+    assert np.degrees(np.arccos(plain_mean @ level)) > 4.0   # what the mean of all planes would have been
+    vo.keyframes = vo.keyframes[20:]
+    np.testing.assert_allclose(vo._up_world(world), warped, atol=1e-12)
+    vo.keyframes = []
+    assert vo._up_world(world) is None
+
+
 @needs_kitti
 def test_black_and_blurred_frames_give_statuses_and_tracking_recovers(seq04, frames04):
     frames = [f.copy() for f in frames04[:16]]

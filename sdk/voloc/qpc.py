@@ -665,38 +665,42 @@ def chunk(result: VOResult, config: QPCConfig | None = None) -> list[QPC]:
 class QPCStream:
     """Feed frames one by one; ``add`` returns a QPC whenever a window of travel completes (else None).
 
-    ``vo`` is a :class:`voloc.vo.VisualOdometry` (or anything with ``track(image)`` and ``result()``).
-    A window completes once the camera has travelled past its end; its QPC uses the map as it stands then.
+    ``vo`` is a :class:`voloc.vo.VisualOdometry` (or anything with ``track(image)`` and ``result()``). A window
+    [s, s + window_m] completes once the VO's metric result has travelled past its end; its QPC uses the map as it
+    stands then. The tracker's running distance (``vo.travelled_m``, cheap) only says when to build the result
+    and look; the window closes on the result's own distance, the one ``build_qpc`` cuts windows by, so no window
+    misses its last frames where the two differ (late in 08 the running one is ahead by up to 40 frames).
     """
 
     def __init__(self, vo, config: QPCConfig | None = None):
         self.vo = vo
         self.config = config or QPCConfig()
         self._next_start = 0.0
-        self._last_pos: np.ndarray | None = None
-        self._travelled = 0.0
+        self._look_at = 0.0   # running distance before which the result is not built again
 
     def add(self, frame: np.ndarray) -> QPC | None:
         self.vo.track(frame)
-        # The tracker's running distance is cheap; the full metric result is built only when a window is done.
-        travelled = getattr(self.vo, "travelled_m", None)
-        result = None
-        if travelled is None:
-            result = self.vo.result()
-            travelled = float(travelled_distance(result)[-1])
-        if travelled < self._next_start + self.config.window_m:
+        cfg = self.config
+        due = self._next_start + cfg.window_m
+        running = getattr(self.vo, "travelled_m", None)
+        if running is not None and running < max(due, self._look_at):
             return None
-        result = result or self.vo.result()
-        qpc = build_qpc(result, self._next_start, self.config)
-        self._next_start += self.config.step_m
+        result = self.vo.result()
+        dist = travelled_distance(result)
+        if dist[-1] < due:
+            if running is not None:   # the result lags the running distance: look again once it may have caught up
+                self._look_at = running + (due - dist[-1])
+            return None
+        qpc = build_qpc(result, self._next_start, cfg, dist)
+        self._next_start += cfg.step_m
         return qpc
 
     def flush(self) -> QPC | None:
         """At the end of a run: the QPC of the last, incomplete window if it is at least half full."""
         result = self.vo.result()
-        total = float(travelled_distance(result)[-1]) if len(result) else 0.0
-        if total - self._next_start < 0.5 * self.config.window_m:
+        dist = travelled_distance(result) if len(result) else np.zeros(1)
+        if dist[-1] - self._next_start < 0.5 * self.config.window_m:
             return None
-        qpc = build_qpc(result, self._next_start, self.config)
+        qpc = build_qpc(result, self._next_start, self.config, dist)
         self._next_start += self.config.step_m
         return qpc

@@ -70,6 +70,7 @@ class VOConfig:
     ba_every: int = 2                    # adjust at every n-th keyframe (the others only triangulate)
     scale_window: int = 9
     plane_keyframes: int = 4             # keyframes whose points feed a road-plane fit
+    up_max_tilt_deg: float = 8.0         # road planes tilted more from the camera's horizontal: not in up_world
     min_brightness: float = 8.0          # mean grey below this: black frame
     min_contrast: float = 4.0            # grey std below this: featureless frame
     blur_ratio: float = 0.3              # sharpness below this fraction of the recent median: blurred
@@ -642,6 +643,20 @@ class VisualOdometry:
         current = self._scale.scale or 1.0
         return float(sum(d * (s if s is not None else current) for d, s in self._steps))
 
+    def _up_world(self, kf_world: dict) -> np.ndarray | None:
+        """The mean road normal of the keyframes, in the world. Planes tilted more than ``up_max_tilt_deg`` from
+        the camera's horizontal are left out: the car stands on the road, so a true road plane keeps nearly the
+        camera's mounting attitude, while a warped stretch of reconstruction gives consistently tilted ones (on
+        08, 13 degrees for 120 frames, which pulled a streaming session's up 10 degrees off for its first windows
+        and 2 degrees for 40 more). All planes count where none is level enough."""
+        fits = [(kf_world[k.id][:3, :3] @ k.plane_normal, -k.plane_normal[1]) for k in self.keyframes
+                if k.plane_normal is not None and k.id in kf_world]
+        if not fits:
+            return None
+        level = [u for u, cos_tilt in fits if cos_tilt >= np.cos(np.deg2rad(self.config.up_max_tilt_deg))]
+        up = np.mean(level or [u for u, _ in fits], axis=0)
+        return up / np.linalg.norm(up)
+
     def _metric_points(self, kf_world: dict, kf_scale: dict) -> MapPoints:
         """The map points in the metric world: each through its reference keyframe (VO units -> that keyframe's
         camera, times its scale, -> its metric world pose), one affine map per keyframe applied to all at once."""
@@ -704,12 +719,7 @@ class VisualOdometry:
 
         points = self._metric_points(kf_world, kf_scale)
 
-        ups = [kf_world[k.id][:3, :3] @ k.plane_normal for k in self.keyframes
-               if k.plane_normal is not None and k.id in kf_world]
-        up = None
-        if ups:
-            up = np.mean(ups, axis=0)
-            up /= np.linalg.norm(up)
+        up = self._up_world(kf_world)
         fps = self._timing["frames"] / self._timing["seconds"] if self._timing["seconds"] > 0 else None
         return VOResult(world_from_cam, status, points, np.array([k.frame for k in self.keyframes]), up_world=up,
                         scale=self._scale.scale, info={"config": self.config.to_dict(), "fps": fps,
