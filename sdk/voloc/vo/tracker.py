@@ -70,7 +70,7 @@ class VOConfig:
     ba_every: int = 2                    # adjust at every n-th keyframe (the others only triangulate)
     scale_window: int = 9
     plane_keyframes: int = 4             # keyframes whose points feed a road-plane fit
-    up_max_tilt_deg: float = 8.0         # road planes tilted more from the camera's horizontal: not in up_world
+    up_max_tilt_deg: float = 10.0        # road planes tilted more from the camera's horizontal: not in up_world
     min_brightness: float = 8.0          # mean grey below this: black frame
     min_contrast: float = 4.0            # grey std below this: featureless frame
     blur_ratio: float = 0.3              # sharpness below this fraction of the recent median: blurred
@@ -647,8 +647,9 @@ class VisualOdometry:
         """The mean road normal of the keyframes, in the world. Planes tilted more than ``up_max_tilt_deg`` from
         the camera's horizontal are left out: the car stands on the road, so a true road plane keeps nearly the
         camera's mounting attitude, while a warped stretch of reconstruction gives consistently tilted ones (on
-        08, 13 degrees for 120 frames, which pulled a streaming session's up 10 degrees off for its first windows
-        and 2 degrees for 40 more). All planes count where none is level enough."""
+        the twin of 08 the planes of frames 90-250 tilt 10-15 degrees, the rest at most 5; their running mean put a
+        streaming session's up 10 degrees off for its first windows and 2 for 40 more). All planes count where
+        none is level enough."""
         fits = [(kf_world[k.id][:3, :3] @ k.plane_normal, -k.plane_normal[1]) for k in self.keyframes
                 if k.plane_normal is not None and k.id in kf_world]
         if not fits:
