@@ -562,7 +562,7 @@ def test_stream_closes_windows_on_the_results_distance_not_the_trackers_running_
     vo = _FakeVO(full, running_ahead=1.1)
     stream = QPCStream(vo)
     got = [(i, q.frames) for i in range(len(full)) if (q := stream.add(None)) is not None]
-    assert got == [(40, (0, 40)), (60, (20, 60)), (80, (40, 80))]   # whole windows, not cut at 36, 55, 73 m
+    assert got == [(40, (0, 40)), (60, (20, 60)), (80, (40, 80))]   # whole windows, not cut at 37, 55, 73 m
     assert vo.results < 12   # the result is built to look a few times per window, not at every frame
 
 
