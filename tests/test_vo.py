@@ -109,6 +109,26 @@ def test_black_and_blurred_frames_give_statuses_and_tracking_recovers(seq04, fra
 
 
 @needs_kitti
+def test_a_restarted_segment_measures_its_own_scale(seq04):
+    """A jump of 12 frames (16 m) loses the track; the VO starts a new segment in new units (its first baseline).
+    The scale filter starts over with it: with the first segment's measurements kept, the second segment's path
+    came out 30% long (29.7 m for 22.8)."""
+    cv2.setNumThreads(1)
+    idx = list(range(0, 20)) + list(range(32, 51))
+    vo = VisualOdometry(seq04.calib.K)
+    statuses = [vo.track(seq04.image(i)) for i in idx]
+    assert FrameStatus.LOST in statuses[20:23] and all(s.has_pose for s in statuses[25:])
+    result = vo.result()
+    assert result.info["segments"] == 2
+    truth = np.array([seq04.poses[i][:3, 3] for i in idx])
+    for part in (slice(2, 20), slice(23, None)):
+        ok = result.valid[part]
+        assert ok.sum() >= 15
+        length = np.linalg.norm(np.diff(result.positions[part][ok], axis=0), axis=1).sum()
+        assert length == pytest.approx(np.linalg.norm(np.diff(truth[part][ok], axis=0), axis=1).sum(), rel=0.1)
+
+
+@needs_kitti
 def test_static_camera_waits_then_initialises(seq04, frames04):
     frames = [frames04[0]] * 5 + frames04[1:12]
     vo = VisualOdometry(seq04.calib.K)

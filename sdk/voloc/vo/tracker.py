@@ -383,6 +383,7 @@ class VisualOdometry:
                 self._track_obs[int(t_)] = [(kf1.id, uv.astype(np.float64))]
         self._commit(grey, pts, tid, pid)
         self._init_ref, self._init_history = None, []
+        self._scale = ScaleFilter(cfg.camera_height_m, cfg.scale_window)   # a new segment has its own VO units
         self._measure_scale(kf1)
         log.info("initialised at frame %d from frame %d: %d points, parallax %.2f deg", index, ref_index,
                  int(good.sum()), median_angle)
