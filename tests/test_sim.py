@@ -147,3 +147,31 @@ def test_twin_of_04_is_as_textured_and_trackable_as_the_real_excerpt(tmp_path, k
                                kitti.load_sequence(kitti_root / "sequences" / "04"))
     for key in ("orb_keypoints_ratio", "orb_track_ratio", "lidar_points_ratio", "far_returns_ratio"):
         assert 0.7 <= ratios[key] <= 1.4, (key, ratios[key])
+
+
+def _ground_below(renderer, pose, frame: int) -> float:
+    """Height of the sensor above the road 3-20 m ahead (least-squares plane of the returns there)."""
+    p = renderer.lidar(pose, frame=frame)[:, :3]
+    near = (p[:, 0] > 3) & (p[:, 0] < 20) & (np.abs(p[:, 1]) < 6) & (p[:, 2] < -1.0)
+    A = np.c_[p[near, 0], p[near, 1], np.ones(int(near.sum()))]
+    return -float(np.linalg.lstsq(A, p[near, 2], rcond=None)[0][2])
+
+
+def test_a_drifting_revisit_keeps_the_sensor_on_its_road(loop):
+    """A ground truth whose height drifts (KITTI 08: 6.5 m between the passes of one road) put the second pass
+    above or below the one road surface the world lays there; levelled, the sensor rides 1.73 m above it."""
+    from voloc.sim.trajectory import Trajectory, VELODYNE_HEIGHT, level_revisits
+
+    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(loop.positions, axis=0), axis=1))]
+    poses = loop.map_from_velo.copy()
+    poses[:, 2, 3] += 0.005 * along                            # 2 m higher when the loop comes round
+    drifted = Trajectory("drift", poses, loop.cam_from_velo.copy())
+    levelled = level_revisits(drifted)
+    assert levelled.levelled_m > 1.0
+    frames = [30, 60, 440, 470]                                # both passes of the same stretch
+    heights = {}
+    for name, traj in (("drifted", drifted), ("levelled", levelled)):
+        renderer = Renderer(build_world(3, traj), threads=1)
+        heights[name] = [_ground_below(renderer, traj.map_from_velo[f], f) for f in frames]
+    assert np.abs(np.array(heights["levelled"]) - VELODYNE_HEIGHT).max() < 0.15, heights
+    assert np.abs(np.array(heights["drifted"]) - VELODYNE_HEIGHT).max() > 0.5, heights

@@ -108,7 +108,7 @@ def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float
 
 
 def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
-    traj = kitti_twin_trajectory(pose_file, seq)
+    traj = kitti_twin_trajectory(pose_file, seq, level=not args.recorded_heights)
     world = build_world(args.seed, traj)
     rng = np.random.default_rng([args.seed, int(seq) if seq.isdigit() else 0, 0x95E0])
     options = {k: getattr(args, k) for k in ("step", "keyframe_every", "grid_px", "max_range", "depth_noise")}
@@ -152,6 +152,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seed", type=int, default=0, help="world seed (the twins' default is 0)")
     ap.add_argument("--step", type=float, default=5.0, help="m of travel between window starts (default 5)")
+    ap.add_argument("--recorded-heights", action="store_true",
+                    help="the twins' worlds with the pose files' heights kept, as `voloc sim twin --recorded-heights`")
     ap.add_argument("--keyframe-every", type=int, default=3, help="cast from every N-th frame of a window")
     ap.add_argument("--grid-px", type=int, default=34, help="pixel spacing of the cast rays")
     ap.add_argument("--max-range", type=float, default=40.0, help="m; farther hits are not triangulated")

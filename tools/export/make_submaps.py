@@ -42,12 +42,14 @@ def _scan(i: int) -> np.ndarray:
     return _WORKER["renderer"].lidar(_WORKER["traj"].map_from_velo[i], frame=i)
 
 
-def cut_sequence(pose_file: Path, seq: str, out: Path, seed: int, workers: int, config: SubmapConfig) -> dict:
+def cut_sequence(pose_file: Path, seq: str, out: Path, seed: int, workers: int, config: SubmapConfig,
+                 recorded_heights: bool = False) -> dict:
     folder = out / seq
     if (folder / "DONE").is_file():
         done = json.loads((folder / "DONE").read_text())
-        cut_with = {**done["config"], "seed": done["seed"]}
-        asked = {**json.loads(json.dumps(config.to_dict())), "seed": seed}
+        # folders cut before the revisits were levelled (2026-12-17, session 15) say nothing: recorded heights
+        cut_with = {**done["config"], "seed": done["seed"], "recorded_heights": done.get("recorded_heights", True)}
+        asked = {**json.loads(json.dumps(config.to_dict())), "seed": seed, "recorded_heights": recorded_heights}
         if cut_with != asked:
             changed = {k: (cut_with.get(k), v) for k, v in asked.items() if cut_with.get(k) != v}
             raise SystemExit(f"{folder} was cut with other settings (was, asked): {changed}; use another --out")
@@ -56,7 +58,7 @@ def cut_sequence(pose_file: Path, seq: str, out: Path, seed: int, workers: int, 
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     t0 = time.time()
-    traj = kitti_twin_trajectory(pose_file, seq)
+    traj = kitti_twin_trajectory(pose_file, seq, level=not recorded_heights)
     world = build_world(seed, traj)
     ctx = mp.get_context("fork")
     with ctx.Pool(workers, initializer=_init, initargs=(world, traj)) as pool:
@@ -80,7 +82,8 @@ def cut_sequence(pose_file: Path, seq: str, out: Path, seed: int, workers: int, 
             n += 1
         for _ in range(served["next"], len(traj)):  # drain scans nobody asked for (none reach a box)
             next(scans)
-    info = {"sequence": seq, "seed": seed, "scans": len(traj), "submaps": n, "seconds": time.time() - t0,
+    info = {"sequence": seq, "seed": seed, "recorded_heights": recorded_heights, "scans": len(traj), "submaps": n,
+            "seconds": time.time() - t0,
             "world": world.counts, "config": config.to_dict()}
     (tmp / "DONE").write_text(json.dumps(info, indent=2) + "\n")
     shutil.rmtree(folder, ignore_errors=True)
@@ -98,6 +101,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-range", type=float, default=SubmapConfig.max_range, metavar="M",
                     help=f"drop points farther than M from their scanner (default {SubmapConfig.max_range:g}; the "
                          "shipped GPC and aggregator were trained on sub-maps cut with 50)")
+    ap.add_argument("--recorded-heights", action="store_true",
+                    help="keep the pose files' heights where a drive revisits a road at another height, as "
+                         "`voloc sim twin --recorded-heights` (the shipped models' training data)")
     args = ap.parse_args(argv)
     try:
         config = SubmapConfig(max_range=args.max_range)
@@ -105,7 +111,8 @@ def main(argv=None) -> int:
         ap.error(f"--max-range: {exc}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     for seq in args.sequences:
-        info = cut_sequence(args.poses / f"{seq}.txt", seq, args.out, args.seed, args.workers, config)
+        info = cut_sequence(args.poses / f"{seq}.txt", seq, args.out, args.seed, args.workers, config,
+                            args.recorded_heights)
         log.info("%s: %d sub-maps from %d scans in %.0f s", seq, info["submaps"], info["scans"], info["seconds"])
     return 0
 

@@ -17,6 +17,9 @@ def register(subparsers) -> None:
     twin = sub.add_parser("twin", help="a city laid along a KITTI ground-truth trajectory, in the KITTI layout")
     twin.add_argument("sequence", help="KITTI sequence number, e.g. 07 (its poses/XX.txt gives the trajectory)")
     twin.add_argument("--poses", type=Path, help="pose file to use (default: poses/XX.txt of the KITTI data folder)")
+    twin.add_argument("--recorded-heights", action="store_true",
+                      help="keep the pose file's heights where the drive revisits a road at another height (the "
+                      "twins made before 2026-12-17 session 15); default: bring the passes to one height")
     _common(twin)
     twin.set_defaults(func=_twin)
 
@@ -96,7 +99,7 @@ def _twin(args) -> int:
         if root is None:
             raise DatasetError("no KITTI data folder found: pass --poses FILE or set VOLOC_KITTI_ROOT")
         pose_file = root / "poses" / f"{seq}.txt"
-    traj = kitti_twin_trajectory(pose_file, seq)
+    traj = kitti_twin_trajectory(pose_file, seq, level=not args.recorded_heights)
     return _run(_spec_from_args(args, traj), args, seq)
 
 

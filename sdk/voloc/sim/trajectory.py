@@ -48,6 +48,7 @@ class Trajectory:
     name: str
     map_from_velo: np.ndarray  # (N, 4, 4)
     cam_from_velo: np.ndarray  # Tr (4, 4)
+    levelled_m: float = 0.0    # the largest height change ``level_revisits`` made (0: heights as recorded)
 
     @property
     def kitti_poses(self) -> np.ndarray:
@@ -69,14 +70,103 @@ def from_kitti_poses(poses: np.ndarray, name: str, cam_from_velo: np.ndarray = K
     return Trajectory(name, Tr_inv @ poses @ cam_from_velo, cam_from_velo.copy())
 
 
-def kitti_twin_trajectory(pose_file: str | Path, name: str | None = None) -> Trajectory:
-    """The trajectory of a KITTI ground-truth pose file (e.g. ``poses/07.txt``)."""
+def kitti_twin_trajectory(pose_file: str | Path, name: str | None = None, level: bool = True) -> Trajectory:
+    """The trajectory of a KITTI ground-truth pose file (e.g. ``poses/07.txt``), its revisits brought to one
+    height (``level_revisits``) unless ``level`` is false."""
     from ..kitti import read_poses
 
     pose_file = Path(pose_file)
     if not pose_file.is_file():
         raise DatasetError("pose file not found", pose_file)
-    return from_kitti_poses(read_poses(pose_file), name or pose_file.stem)
+    traj = from_kitti_poses(read_poses(pose_file), name or pose_file.stem)
+    return level_revisits(traj) if level else traj
+
+
+REVISIT_RADIUS_M = 4.0      # two passes this close (xy) drive the same road ...
+REVISIT_GAP_M = 60.0        # ... when they are this far apart along the drive
+REVISIT_TOLERANCE_M = 0.25  # height disagreements up to this are left as recorded (07's loop: 0.12 m)
+LEVEL_KNOT_M = 10.0         # the height correction is linear between knots this far apart along the drive
+
+
+def revisit_pairs(traj: Trajectory, radius_m: float = REVISIT_RADIUS_M, gap_m: float = REVISIT_GAP_M) -> np.ndarray:
+    """(P, 2) frame pairs of a drive that pass the same place (within ``radius_m`` in xy) on different visits
+    (more than ``gap_m`` apart along the drive)."""
+    from scipy.spatial import cKDTree
+
+    p = traj.positions
+    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    pairs = cKDTree(p[:, :2]).query_pairs(radius_m, output_type="ndarray").reshape(-1, 2)
+    return pairs[np.abs(along[pairs[:, 0]] - along[pairs[:, 1]]) > gap_m]
+
+
+def revisit_conflicts(traj: Trajectory, pairs: np.ndarray, along: np.ndarray | None = None) -> np.ndarray:
+    """(P,) how much higher frame i of each revisit pair (i, j) is than the pass of frame j at i's place: j's
+    height carried along its road's slope to the foot of i on j's heading (two frames 4 m apart on a 5% hill
+    differ by 0.2 m without any disagreement)."""
+    p = traj.positions
+    if along is None:
+        along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    grid = np.arange(0.0, along[-1] + 1.0, 1.0)           # the height profile z(s) on a 1 m grid, its slope
+    first = np.r_[True, np.diff(along) > 0]
+    slope = np.interp(along, grid, np.gradient(np.interp(grid, along[first], p[first, 2]), grid))
+    heading = traj.map_from_velo[:, :2, 0]
+    heading = heading / np.maximum(np.linalg.norm(heading, axis=1, keepdims=True), 1e-12)
+    i, j = pairs[:, 0], pairs[:, 1]
+    ahead = np.einsum("ij,ij->i", p[i, :2] - p[j, :2], heading[j])
+    return p[i, 2] - (p[j, 2] + slope[j] * ahead)
+
+
+def level_revisits(traj: Trajectory, tolerance_m: float = REVISIT_TOLERANCE_M, smoothness: float = 10.0) -> Trajectory:
+    """The drive with its heights made to agree where it passes the same place twice.
+
+    A twin lays one road surface under the recorded heights, so where a KITTI ground truth returns to a road at
+    another height (its z drifts: 6.5 m between the passes of 08, 4.5 on 02, 3.3 on 09, 0.7 on 05) the terrain
+    under both passes is a blend, tilted up to 20 degrees across and 0.7-5 m under the sensor, where a camera's
+    road plane then gives a wrong scale. This adds a height correction c(s), linear between knots every
+    ``LEVEL_KNOT_M`` along the drive, that makes the passes agree in the least-squares sense, with its second
+    differences held small (``smoothness``), and pitches each pose by the slope it adds (so the vehicle stays
+    parallel to its road). A drive whose revisits agree within ``tolerance_m`` (or that has none) is returned as it is.
+    """
+    pairs = revisit_pairs(traj)
+    if not len(pairs):
+        return traj
+    p = traj.positions
+    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    conflict = revisit_conflicts(traj, pairs, along)
+    if np.abs(conflict).max() <= tolerance_m:
+        return traj
+    knots = np.arange(0.0, along[-1] + LEVEL_KNOT_M, LEVEL_KNOT_M)
+    k = np.minimum((along // LEVEL_KNOT_M).astype(int), len(knots) - 2)
+    w = (along - knots[k]) / LEVEL_KNOT_M
+    A = np.zeros((len(p), len(knots)))
+    A[np.arange(len(p)), k], A[np.arange(len(p)), k + 1] = 1.0 - w, w      # c = A @ v
+    rows = [A[pairs[:, 0]] - A[pairs[:, 1]]]                                  # c_i - c_j = -conflict
+    rhs = [-conflict]
+    second = np.zeros((len(knots) - 2, len(knots)))
+    idx = np.arange(len(knots) - 2)
+    second[idx, idx], second[idx, idx + 1], second[idx, idx + 2] = 1.0, -2.0, 1.0
+    rows += [smoothness * second, 1e-3 * np.eye(len(knots))]                 # smooth, and zero where free
+    rhs += [np.zeros(len(second)), np.zeros(len(knots))]
+    v, *_ = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)
+    c = A @ v
+    slope = A @ np.gradient(v, LEVEL_KNOT_M)   # dc/ds, central differences at the knots, linear between them
+    out = traj.map_from_velo.copy()
+    out[:, 2, 3] += c
+    for i, pose in enumerate(out):
+        forward = pose[:3, 0].copy()
+        forward[2] = 0.0
+        if np.linalg.norm(forward) < 1e-9:
+            continue
+        forward /= np.linalg.norm(forward)
+        left = np.array([-forward[1], forward[0], 0.0])
+        pose[:3, :3] = _rotation(left, -np.arctan(slope[i])) @ pose[:3, :3]   # nose up where c climbs
+    return Trajectory(traj.name, out, traj.cam_from_velo.copy(), levelled_m=float(np.abs(c).max()))
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: the rotation by ``angle`` (radians, right-handed) about the unit ``axis``."""
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
 
 
 def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_m: float = 1.0) -> Trajectory:

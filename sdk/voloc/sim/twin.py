@@ -150,7 +150,9 @@ def write_sequence(
             "source_frames": [indices[0], indices[-1] + 1] if indices else [0, 0],
             "frames": len(indices),
             "world": world.counts,
-            "note": "poses are those of the source trajectory's frames, in its map frame (not re-based)",
+            "levelled_revisits_m": round(spec.trajectory.levelled_m, 3),
+            "note": "poses are those of the source trajectory's frames, in its map frame (not re-based); "
+                    "levelled_revisits_m: the largest height change that brought its revisits to one height",
         }
         (tmp_root / "sequences" / name / "sim.json").write_text(json.dumps(meta, indent=2) + "\n")
         if previews and indices:
