@@ -4,7 +4,8 @@
 #   tools/export/aggregator_pipeline.sh DATA        # DATA: a scratch folder with room for ~10 GB
 #
 # Needs the export extra (pip install -e ".[export,sim,bench]") and the LiDAR sub-maps of the training twins in
-# DATA/submaps (tools/export/make_submaps.py --max-range 50 for the shipped models; see README.md in this folder).
+# DATA/submaps (tools/export/make_submaps.py --max-range 50 --recorded-heights for the shipped models; see README.md
+# in this folder).
 # Every step skips finished work, so the script can be re-run after an interruption. On a 2-core machine: ~1 h of
 # camera rendering, ~15 min of VO, ~30 min of GPC caching, then the training runs (see PRETRAIN_STEPS /
 # FINETUNE_STEPS).
@@ -16,13 +17,14 @@ PRETRAIN_STEPS=${PRETRAIN_STEPS:-700}
 FINETUNE_STEPS=${FINETUNE_STEPS:-500}
 ALL_MAPS="00 01 02 03 04 05 06 07 08 09 10"
 
-# 1. camera twins (same worlds as the LiDAR twins: seed 0) and the test twins' camera and LiDAR
+# 1. camera twins (same worlds as the LiDAR twins: seed 0) and the test twins' camera and LiDAR; the shipped models
+#    were trained on twins with the pose files' heights kept (--recorded-heights; 07 and 10 are the same either way)
 for s in $TRAIN_CAMERA; do
-  [ -d "$DATA/twins_cam/sequences/$s" ] || voloc sim twin "$s" --no-lidar --seed 0 --out "$DATA/twins_cam"
+  [ -d "$DATA/twins_cam/sequences/$s" ] || voloc sim twin "$s" --no-lidar --seed 0 --recorded-heights --out "$DATA/twins_cam"
 done
 for s in 07 10; do
-  [ -d "$DATA/twins_test/sequences/$s" ] || voloc sim twin "$s" --no-lidar --seed 0 --out "$DATA/twins_test"
-  [ -d "$DATA/twins_lidar/sequences/$s" ] || voloc sim twin "$s" --no-camera --seed 0 --out "$DATA/twins_lidar"
+  [ -d "$DATA/twins_test/sequences/$s" ] || voloc sim twin "$s" --no-lidar --seed 0 --recorded-heights --out "$DATA/twins_test"
+  [ -d "$DATA/twins_lidar/sequences/$s" ] || voloc sim twin "$s" --no-camera --seed 0 --recorded-heights --out "$DATA/twins_lidar"
 done
 
 # 2. our VO on them, cut into query clouds (5 m apart for training, the benchmark's 20 m for 07 and 10)
