@@ -120,7 +120,7 @@ def level_revisits(traj: Trajectory, tolerance_m: float = REVISIT_TOLERANCE_M, s
     """The drive with its heights made to agree where it passes the same place twice.
 
     A twin lays one road surface under the recorded heights, so where a KITTI ground truth returns to a road at
-    another height (its z drifts: 6.5 m between the passes of 08, 4.5 on 02, 3.3 on 09, 0.7 on 05) the terrain
+    another height (its z drifts: up to 6.4 m between the passes of 08, 4.6 on 02, 3.3 on 09, 0.6 on 05) the terrain
     under both passes is a blend, tilted up to 20 degrees across and 0.7-5 m under the sensor, where a camera's
     road plane then gives a wrong scale. This adds a height correction c(s), linear between knots every
     ``LEVEL_KNOT_M`` along the drive, that makes the passes agree in the least-squares sense, with its second
