@@ -162,9 +162,8 @@ def test_a_drifting_revisit_keeps_the_sensor_on_its_road(loop):
     above or below the one road surface the world lays there; levelled, the sensor rides 1.73 m above it."""
     from voloc.sim.trajectory import Trajectory, VELODYNE_HEIGHT, level_revisits
 
-    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(loop.positions, axis=0), axis=1))]
     poses = loop.map_from_velo.copy()
-    poses[:, 2, 3] += 0.005 * along                            # 2 m higher when the loop comes round
+    poses[:, 2, 3] += 0.005 * loop.along_m                     # 2 m higher when the loop comes round
     drifted = Trajectory("drift", poses, loop.cam_from_velo.copy())
     levelled = level_revisits(drifted)
     assert levelled.levelled_m > 1.0

@@ -13,10 +13,8 @@ from voloc.sim.trajectory import (Trajectory, kitti_twin_trajectory, level_revis
 
 def _drifted(traj: Trajectory, metres_per_metre: float) -> Trajectory:
     """The drive with a height error growing along it, as a ground truth's z drifts (attitudes untouched)."""
-    p = traj.positions
-    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
     poses = traj.map_from_velo.copy()
-    poses[:, 2, 3] += metres_per_metre * along
+    poses[:, 2, 3] += metres_per_metre * traj.along_m
     return Trajectory(traj.name, poses, traj.cam_from_velo.copy())
 
 
@@ -40,7 +38,7 @@ def test_drifting_passes_are_brought_to_one_height_and_the_vehicle_follows_its_r
     assert np.abs(revisit_conflicts(level, pairs)).max() < 0.1
     np.testing.assert_array_equal(level.positions[:, :2], drifted.positions[:, :2])   # only heights move
     # The vehicle follows its road: each pose is pitched by the slope the correction adds to the path there.
-    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(drifted.positions, axis=0), axis=1))]
+    along = drifted.along_m
     added = level.positions[:, 2] - drifted.positions[:, 2]
     inner = slice(5, len(along) - 5)
     path_slope = (added[10:] - added[:-10]) / (along[10:] - along[:-10])      # frames 5 either side

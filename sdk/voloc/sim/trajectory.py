@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..errors import DatasetError
@@ -60,6 +61,11 @@ class Trajectory:
     def positions(self) -> np.ndarray:
         return self.map_from_velo[:, :3, 3]
 
+    @property
+    def along_m(self) -> np.ndarray:
+        """(N,) metres travelled to each frame from the first."""
+        return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(self.positions, axis=0), axis=1))]
+
     def __len__(self) -> int:
         return len(self.map_from_velo)
 
@@ -93,19 +99,16 @@ def revisit_pairs(traj: Trajectory, radius_m: float = REVISIT_RADIUS_M, gap_m: f
     (more than ``gap_m`` apart along the drive)."""
     from scipy.spatial import cKDTree
 
-    p = traj.positions
-    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    p, along = traj.positions, traj.along_m
     pairs = cKDTree(p[:, :2]).query_pairs(radius_m, output_type="ndarray").reshape(-1, 2)
     return pairs[np.abs(along[pairs[:, 0]] - along[pairs[:, 1]]) > gap_m]
 
 
-def revisit_conflicts(traj: Trajectory, pairs: np.ndarray, along: np.ndarray | None = None) -> np.ndarray:
+def revisit_conflicts(traj: Trajectory, pairs: np.ndarray) -> np.ndarray:
     """(P,) how much higher frame i of each revisit pair (i, j) is than the pass of frame j at i's place: j's
     height carried along its road's slope to the foot of i on j's heading (two frames 4 m apart on a 5% hill
     differ by 0.2 m without any disagreement)."""
-    p = traj.positions
-    if along is None:
-        along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    p, along = traj.positions, traj.along_m
     grid = np.arange(0.0, along[-1] + 1.0, 1.0)           # the height profile z(s) on a 1 m grid, its slope
     first = np.r_[True, np.diff(along) > 0]
     slope = np.interp(along, grid, np.gradient(np.interp(grid, along[first], p[first, 2]), grid))
@@ -130,11 +133,10 @@ def level_revisits(traj: Trajectory, tolerance_m: float = REVISIT_TOLERANCE_M, s
     pairs = revisit_pairs(traj)
     if not len(pairs):
         return traj
-    p = traj.positions
-    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
-    conflict = revisit_conflicts(traj, pairs, along)
+    conflict = revisit_conflicts(traj, pairs)
     if np.abs(conflict).max() <= tolerance_m:
         return traj
+    p, along = traj.positions, traj.along_m
     knots = np.arange(0.0, along[-1] + LEVEL_KNOT_M, LEVEL_KNOT_M)
     k = np.minimum((along // LEVEL_KNOT_M).astype(int), len(knots) - 2)
     w = (along - knots[k]) / LEVEL_KNOT_M
@@ -159,14 +161,9 @@ def level_revisits(traj: Trajectory, tolerance_m: float = REVISIT_TOLERANCE_M, s
             continue
         forward /= np.linalg.norm(forward)
         left = np.array([-forward[1], forward[0], 0.0])
-        pose[:3, :3] = _rotation(left, -np.arctan(slope[i])) @ pose[:3, :3]   # nose up where c climbs
+        pitch, _ = cv2.Rodrigues(left * -np.arctan(slope[i]))               # nose up where c climbs
+        pose[:3, :3] = pitch @ pose[:3, :3]
     return Trajectory(traj.name, out, traj.cam_from_velo.copy(), levelled_m=float(np.abs(c).max()))
-
-
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues: the rotation by ``angle`` (radians, right-handed) about the unit ``axis``."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
 
 
 def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_m: float = 1.0) -> Trajectory:

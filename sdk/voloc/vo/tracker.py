@@ -647,10 +647,11 @@ class VisualOdometry:
     def _up_world(self, kf_world: dict) -> np.ndarray | None:
         """The mean road normal of the keyframes, in the world. Planes tilted more than ``up_max_tilt_deg`` from
         the camera's horizontal are left out: the car stands on the road, so a true road plane keeps nearly the
-        camera's mounting attitude, while a warped stretch of reconstruction gives consistently tilted ones (on
-        the twin of 08 the planes of frames 90-250 tilt 10-15 degrees, the rest at most 5; their running mean put a
-        streaming session's up 10 degrees off for its first windows and 2 for 40 more). All planes count where
-        none is level enough."""
+        camera's mounting attitude, while a wrong fit (a slope beside the road, a car's side) tilts. On the
+        recorded-height twin of 08 the ground itself tilted 10-15 degrees under the camera over frames 90-250 (two
+        passes of one road at two heights, levelled in the twins since session 15); the running mean of those
+        planes put a streaming session's up 10 degrees off for its first windows and 2 for 40 more. All planes
+        count where none is level enough."""
         fits = [(kf_world[k.id][:3, :3] @ k.plane_normal, -k.plane_normal[1]) for k in self.keyframes
                 if k.plane_normal is not None and k.id in kf_world]
         if not fits:
