@@ -58,7 +58,8 @@ def test_road_alone_is_not_structure():
 
 
 @pytest.mark.parametrize("field,value", [("cell_m", 0.0), ("yaw_step_deg", -5.0), ("max_shift_m", float("nan")),
-                                         ("top_k", 2.5), ("dilate_cells", -1)])
+                                         ("top_k", 2.5), ("dilate_cells", -1), ("screen_k", -1),
+                                         ("screen_cell_m", 0.0), ("screen_yaw_step_deg", float("inf"))])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         VerifyConfig(**{field: value})
@@ -129,7 +130,8 @@ def test_verified_ranking_through_a_map_file(tmp_path):
     truth = np.array([[centres[2][0] + 4.0, -2.0, 4.0]])   # 2 m beside the route (the centres, y = 0)
     query = crop(world, truth[0, :2], np.deg2rad(200.0))
     query = query[rng.random(len(query)) < 0.3]
-    ranking, alignments, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], VerifyConfig(top_k=5))
+    plain = VerifyConfig(top_k=5, screen_k=0)   # no screen: all 6 would be screened (the test below)
+    ranking, alignments, ms = verified_ranking(tmp_path / "t.vlmap", [query], q_desc[None], plain)
     aligned = np.array([a[0].position for a in alignments])
     yaws = np.array([a[0].yaw_rad for a in alignments])
     assert ranking.shape == (1, 6) and sorted(ranking[0]) == list(range(6)) and ranking[0, 5] == 5
@@ -258,3 +260,36 @@ def test_candidate_spectra_are_made_once_and_the_least_recently_used_go():
             == [(c.row, a) for c, a in v.rerank(query, cands, points)])
     with pytest.raises(ValueError, match="size"):
         CandidateSpectra(v, points, size=0)
+
+
+def test_the_screen_finds_the_true_place_the_descriptor_ranked_last():
+    """A shortlist of 15 town crops with the true place last: verifying the descriptor's top 3 cannot find it;
+    screening all 15 at 1.5 m and 15 degrees and verifying the screen's best 3 puts it first, aligned as the full
+    verification would. Every candidate comes back once: the verified ones, then the screened-out ones, then
+    those beyond the screen."""
+    world = town(seed=2)
+    rng = np.random.default_rng(3)
+    centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
+    truth = 7
+    query = crop(world, np.array(centres[truth]) + [5.0, 3.0], np.deg2rad(-75.0))
+    query = query[rng.random(len(query)) < 0.25]
+    order = [i for i in rng.permutation(len(centres)) if i != truth] + [truth]
+    hits = [Candidate(i, i, (*centres[i], 4.0), 1.0 - 0.01 * k) for k, i in enumerate(order)]
+    points = lambda row: crop(world, centres[row])   # noqa: E731
+
+    plain = BevVerifier(VerifyConfig(top_k=3, screen_k=0))
+    assert plain.screener is None
+    ranked, rest = plain.verify(query, hits, points)
+    assert truth not in [c.row for c, _ in ranked] and [c.row for c in rest] == order[3:]
+
+    screened = BevVerifier(VerifyConfig(top_k=3, screen_k=12))
+    assert screened.config.depth == 12 and screened.screener.config.cell_m == 1.5
+    hits = hits[-12:]                                          # the true place last of the 12 screened
+    hits = hits + [Candidate(r, r, (0.0, 0.0, 4.0), 0.0) for r in (100, 101)]   # beyond the screen
+    ranked, rest = screened.verify(query, hits, points)
+    assert len(ranked) == 3 and ranked[0][0].row == truth
+    assert [c.row for c in rest][-2:] == [100, 101]
+    assert sorted(c.row for c in [c for c, _ in ranked] + rest) == sorted(c.row for c in hits)
+    full = BevVerifier(VerifyConfig(top_k=3, screen_k=0)).rerank(query, [hits[11]], points)[0][1]
+    assert ranked[0][1] == full
+    assert np.hypot(full.position[0] - 5.0, full.position[1] - 3.0) <= 1.5

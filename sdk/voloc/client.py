@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CalibrationError, FrameError
-from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers, wrap_angle
+from .verify import DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers, wrap_angle
 
 log = logging.getLogger("voloc.client")
 
@@ -106,6 +106,8 @@ class ClientConfig:
     verify_k: int = DEFAULT_VERIFY_K      # offline: re-rank this many candidates by geometry (0 = descriptor only);
     #                                       in "qpc" mode the server's setting decides (voloc serve --verify-k) and a
     #                                       session asks it for this many answers, for its sequence filter
+    screen_k: int = DEFAULT_SCREEN_K      # offline: > verify_k: the descriptor's top screen_k are screened by a
+    #                                       coarse verification and its best verify_k verified (voloc.verify)
     sequence_filter: bool = True          # sessions: verified windows agree with the previous ones (verify.py)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
@@ -264,15 +266,15 @@ class VOLocClient:
         from .wire import as_sent
 
         k = self.config.verify_k
-        hits = self._index.search(as_sent(descriptor, self.config.descriptor_dtype), max(self.config.top_k, k))
+        depth = max(self.config.top_k, self.verifier.config.depth if k else 0)
+        hits = self._index.search(as_sent(descriptor, self.config.descriptor_dtype), depth)
         t3 = time.perf_counter()
         timings["search"] = 1e3 * (t3 - t2)
         top = [h.to_dict() for h in hits]
         if k:
-            ranked = self.verifier.rerank(compressed, hits[:k], self._map.segment_points, spectra=self._spectra,
-                                          route=self._route, heading=qpc.stats.get("heading_box_rad"),
-                                          path=qpc.path, free=qpc.free)
-            top = verified_answers(ranked, hits[k:])
+            top = verified_answers(*self.verifier.verify(
+                compressed, hits, self._map.segment_points, spectra=self._spectra, route=self._route,
+                heading=qpc.stats.get("heading_box_rad"), path=qpc.path, free=qpc.free))
             timings["verify"] = 1e3 * (time.perf_counter() - t3)
         answer = {"map_id": self.map_id, "map_version": self.map_version, "top_k": top[:max(self.config.top_k, k)]}
         return self._result(answer, qpc, compressed, timings)
@@ -283,7 +285,7 @@ class VOLocClient:
         if self._verifier is None:
             from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
-            self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k))
+            self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k, screen_k=self.config.screen_k))
             if self._map is not None:   # consecutive windows share most candidates: keep their spectra
                 from .route import Route
 

@@ -37,6 +37,9 @@ def register(subparsers) -> None:
     p.add_argument("--verify-k", type=int, default=None, metavar="K",
                    help="also re-rank the descriptor's top K by geometric verification against the map's compressed "
                    "points (voloc.verify; default: 50; 0: off)")
+    p.add_argument("--screen-k", type=int, default=None, metavar="K",
+                   help="first screen the descriptor's top K by a coarse verification (2 m cells, 20-degree yaws) and "
+                   "verify its best --verify-k (default: VerifyConfig's; 0 or <= --verify-k: no screen)")
     p.add_argument("--route-gate", type=float, default=None, metavar="M",
                    help="verification keeps only fits within M metres of the map's route, the camera along it "
                    "(voloc.route; default: VerifyConfig's; 0: off)")
@@ -154,15 +157,15 @@ def _eval_recall(args) -> int:
     if verify_k < 0:
         print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
         return 1
-    if args.client and (args.route_gate is not None or args.free_weight is not None or args.verify_k is not None):
-        print("voloc: error: --client runs the client with its own defaults; leave out --route-gate, --free-weight "
-              "and --verify-k", file=sys.stderr)
+    chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight, "screen_k": args.screen_k}
+    if args.client and (args.verify_k is not None or any(v is not None for v in chosen.values())):
+        print("voloc: error: --client runs the client with its own defaults; leave out --route-gate, --free-weight, "
+              "--screen-k and --verify-k", file=sys.stderr)
         return 1
     try:
-        chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight}
         verify_config = VerifyConfig(top_k=verify_k, **{k: v for k, v in chosen.items() if v is not None})
     except ValueError as exc:
-        print(f"voloc: error: --route-gate / --free-weight: {exc}", file=sys.stderr)
+        print(f"voloc: error: --route-gate / --free-weight / --screen-k: {exc}", file=sys.stderr)
         return 1
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
@@ -336,6 +339,8 @@ def client_recall(map_path, seq_dir, cams: np.ndarray) -> dict:
             hits[i] = [any(x <= TRUE_POSITIVE_RADIUS_M for x in d[:k]) for k in (1, 5)]
         out[f"{key}_recall_at_1"] = float(100 * hits[:, 0].mean()) if len(hits) else None
         out[f"{key}_recall_at_5"] = float(100 * hits[:, 1].mean()) if len(hits) else None
+        verify = [r.timings["verify"] for r in results if "verify" in r.timings]
+        out[f"{key}_verify_ms"] = float(np.median(verify)) if verify else None   # spectra kept, as an app's
         if not sequence_filter:   # the filter re-orders answers, not windows: the same windows both times
             frames = [r.frames for r in results]
     out["client_windows"] = len(frames)
@@ -358,22 +363,22 @@ def verified_ranking(map_path, queries, descriptors, config, max_k: int = 25, he
     from .route import Route
     from .verify import BevVerifier
 
-    verifier, k = BevVerifier(config), config.top_k
+    verifier = BevVerifier(config)
     headings = [None] * len(queries) if headings is None else headings
     paths = [None] * len(queries) if paths is None else paths
     frees = [None] * len(queries) if frees is None else frees
     with MapFile.open(map_path) as m:
         index = DescriptorIndex.from_map(m, backend="numpy")
         route = Route.from_segments(m.segments) if route is None else route
-        depth = min(max(max_k, k, round(len(index) / 100)), len(index))   # Recall@1% needs 1% of the map
+        depth = min(max(max_k, config.depth, round(len(index) / 100)), len(index))   # R@1% needs 1% of the map
         ranking, alignments, ms = [], [], []
         for q, d, heading, path, free in zip(queries, descriptors, headings, paths, frees):
             hits = index.search(d, depth)
             t = time.perf_counter()
-            ranked = verifier.rerank(q, hits[:k], m.segment_points, spectra, route=route, heading=heading,
-                                     path=path, free=free)
+            ranked, rest = verifier.verify(q, hits, m.segment_points, spectra, route=route, heading=heading,
+                                           path=path, free=free)
             ms.append(1e3 * (time.perf_counter() - t))
-            ranking.append([c.row for c, _ in ranked] + [c.row for c in hits[k:]])
+            ranking.append([c.row for c, _ in ranked] + [c.row for c in rest])
             alignments.append([a for _, a in ranked])
     return np.array(ranking), alignments, np.array(ms)
 

@@ -20,7 +20,7 @@ import numpy as np
 MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
 SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
 DIRECTION_BINS = 36  # Route.within's direction bits: 5 degrees each over [0, pi)
-RASTERS = 256       # raster pairs a Route keeps (Route.within): ~45 KB each at the verifier's 95 x 95 cells
+RASTERS = 512       # raster pairs a Route keeps (Route.within): a query's screen of 400 and its 50 verified
 
 
 class Route:

@@ -61,7 +61,7 @@ from .freespace import FREE_CELL_M
 from .index import DescriptorIndex
 from . import wire
 from .mapfile import MapFile
-from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers
+from .verify import DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers
 
 log = logging.getLogger("voloc.server")
 
@@ -147,7 +147,8 @@ def read_api_keys(path: str | os.PathLike) -> list[str]:
 def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_keys: Iterable[str] | None = None,
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, aggregator=None, *, index_backend: str = "auto",
                blas_threads: int | None = 1, fast_path: bool = True,
-               batch_window: float = DEFAULT_BATCH_WINDOW_S, verify_k: int = DEFAULT_VERIFY_K):
+               batch_window: float = DEFAULT_BATCH_WINDOW_S, verify_k: int = DEFAULT_VERIFY_K,
+               screen_k: int = DEFAULT_SCREEN_K):
     """The ASGI application serving ``map_paths``.
 
     ``api_keys``: accepted keys (None or empty: no authentication). ``max_body_bytes``: largest request body.
@@ -159,8 +160,9 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
     FastAPI's routing (same code, a third less CPU per query). ``batch_window``: seconds a descriptor query may
     wait for others to share its matrix product (see ``_Batcher``). ``verify_k``: a compressed query cloud's
     top ``verify_k`` candidates are re-ranked by geometric verification against the map's points
-    (``voloc.verify``; 0 = descriptor order only); descriptor queries carry no geometry and are never
-    verified. The returned app has ``.state.maps`` ({id: ServedMap}).
+    (``voloc.verify``; 0 = descriptor order only); with ``screen_k`` > ``verify_k`` those are the best of its top
+    ``screen_k`` by a coarse verification first (``VerifyConfig.screen_k``). Descriptor queries carry no
+    geometry and are never verified. The returned app has ``.state.maps`` ({id: ServedMap}).
     """
     fastapi = require("fastapi", "server")
     from starlette.responses import Response, StreamingResponse
@@ -179,9 +181,10 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
         raise ValueError("create_app needs at least one map file")
     keys = [k for k in (api_keys or []) if k]
     blas_limit = _limit_blas_threads(blas_threads)
-    if int(verify_k) != verify_k or verify_k < 0:
-        raise ValueError(f"verify_k must be an integer >= 0, got {verify_k!r}")
-    localizer = _Localizer(maps, aggregator, batch_window, int(verify_k))
+    for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):
+        if int(value) != value or value < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    localizer = _Localizer(maps, aggregator, batch_window, int(verify_k), int(screen_k))
 
     models = _schema_models()
     app = fastapi.FastAPI(title="voloc map server", version=__version__,
@@ -303,7 +306,8 @@ class _Localizer:
     """The localize logic, free of any web framework: pick the map, parse the body (``voloc.wire``), search
     (batched, see ``_Batcher``), and answer JSON bytes; errors are ``_HTTPError``."""
 
-    def __init__(self, maps: dict[str, ServedMap], aggregator, batch_window: float = 0.0, verify_k: int = 0):
+    def __init__(self, maps: dict[str, ServedMap], aggregator, batch_window: float = 0.0, verify_k: int = 0,
+                 screen_k: int = 0):
         self.maps = maps
         self.aggregator = aggregator
         self.verify_k = verify_k
@@ -312,7 +316,7 @@ class _Localizer:
             from .route import Route
             from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
-            self.verifier = BevVerifier(VerifyConfig(top_k=verify_k))
+            self.verifier = BevVerifier(VerifyConfig(top_k=verify_k, screen_k=screen_k))
             # every query of a map draws its candidates from it: their spectra are kept (~52 KB each with the
             # free-space term's raw grid, ~26 KB without)
             self.spectra = {map_id: CandidateSpectra(self.verifier, served.mapfile.segment_points)
@@ -384,7 +388,7 @@ class _Localizer:
         if index.dim == 0:
             raise _HTTPError(409, "no_descriptors", f"map {served.map_id!r} has no descriptors (built before the "
                                                     "aggregator stage); it can be downloaded but not searched")
-        depth = top_k if points is None else max(top_k, self.verify_k)
+        depth = top_k if points is None else max(top_k, self.verifier.config.depth)
         try:
             index.check_query(descriptor)
             if prior is None:
@@ -399,17 +403,16 @@ class _Localizer:
         if points is not None and hits:
             from starlette.concurrency import run_in_threadpool
 
-            k = self.verify_k
             try:
-                ranked = await run_in_threadpool(self.verifier.rerank, points, hits[:k],
-                                                 served.mapfile.segment_points, self.spectra[served.map_id],
-                                                 self.routes[served.map_id], heading, path, free,
-                                                 free_cell_m or FREE_CELL_M)
+                ranked, rest = await run_in_threadpool(self.verifier.verify, points, hits,
+                                                       served.mapfile.segment_points, self.spectra[served.map_id],
+                                                       self.routes[served.map_id], heading, path, free,
+                                                       free_cell_m or FREE_CELL_M)
             except MapFormatError as exc:   # a candidate's points chunk is damaged on disk
                 raise _HTTPError(500, "map_unreadable", f"map {served.map_id!r}: {exc}") from None
             except ValueError as exc:
                 raise _HTTPError(422, "invalid_request", f"the query cloud cannot be verified: {exc}") from None
-            top = verified_answers(ranked, hits[k:])
+            top = verified_answers(ranked, rest)
         return json.dumps({"map_id": served.map_id, "map_version": served.version,
                            "top_k": top[:top_k], "searched": searched, "dtype": dtype},
                           separators=(",", ":")).encode()
@@ -686,14 +689,15 @@ def default_aggregator():
 def app_from_env():
     """App factory for ``uvicorn voloc.server:app_from_env --factory`` and multi-worker ``voloc serve``: the
     configuration is the JSON in ``$VOLOC_SERVE_CONFIG`` (``maps``, ``api_key_file``, ``max_body_bytes``,
-    ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds, ``verify_k``)."""
+    ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds, ``verify_k``, ``screen_k``)."""
     config = json.loads(os.environ["VOLOC_SERVE_CONFIG"])
     aggregator = aggregator_from_arg(config.get("aggregator"))
     keys = read_api_keys(config["api_key_file"]) if config.get("api_key_file") else None
     return create_app(config["maps"], api_keys=keys,
                       max_body_bytes=config.get("max_body_bytes", DEFAULT_MAX_BODY_BYTES), aggregator=aggregator,
                       batch_window=config.get("batch_window", DEFAULT_BATCH_WINDOW_S),
-                      verify_k=config.get("verify_k", DEFAULT_VERIFY_K))
+                      verify_k=config.get("verify_k", DEFAULT_VERIFY_K),
+                      screen_k=config.get("screen_k", DEFAULT_SCREEN_K))
 
 
 def aggregator_from_arg(arg: str | None):

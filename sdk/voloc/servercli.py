@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from .verify import DEFAULT_TOP_K as DEFAULT_VERIFY_K
+from .verify import DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K
 
 
 def register(subparsers) -> None:
@@ -32,6 +32,9 @@ def register(subparsers) -> None:
     serve.add_argument("--verify-k", type=int, default=DEFAULT_VERIFY_K, metavar="K",
                        help=f"re-rank a query cloud's top K by geometric verification (default {DEFAULT_VERIFY_K}; "
                             "0: off)")
+    serve.add_argument("--screen-k", type=int, default=DEFAULT_SCREEN_K, metavar="K",
+                       help="verify the best --verify-k of the descriptor's top K by a coarse verification first "
+                            f"(default {DEFAULT_SCREEN_K}; 0 or <= --verify-k: no screen)")
     serve.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
     serve.set_defaults(func=_serve)
 
@@ -67,9 +70,10 @@ def _serve(args) -> int:
     except (OSError, ValueError) as exc:
         print(f"voloc: error: API key file: {exc}", file=sys.stderr)
         return 1
-    if args.verify_k < 0:
-        print(f"voloc: error: --verify-k must be >= 0, got {args.verify_k}", file=sys.stderr)
-        return 1
+    for flag, value in (("--verify-k", args.verify_k), ("--screen-k", args.screen_k)):
+        if value < 0:
+            print(f"voloc: error: {flag} must be >= 0, got {value}", file=sys.stderr)
+            return 1
     agg_arg = None if (args.aggregator or "").lower() == "none" else (args.aggregator or "default")
     options = dict(host=args.host, port=args.port, log_level=args.log_level, access_log=False)
     if args.workers > 1:
@@ -77,13 +81,15 @@ def _serve(args) -> int:
         config = {"maps": [os.path.abspath(p) for p in args.maps], "api_key_file": args.api_key_file and
                   os.path.abspath(args.api_key_file), "max_body_bytes": max_body,
                   "aggregator": agg_arg if agg_arg in (None, "default") else os.path.abspath(agg_arg),
-                  "batch_window": args.batch_window_ms / 1000, "verify_k": args.verify_k}
+                  "batch_window": args.batch_window_ms / 1000, "verify_k": args.verify_k,
+                  "screen_k": args.screen_k}
         os.environ["VOLOC_SERVE_CONFIG"] = json.dumps(config)
         uvicorn.run("voloc.server:app_from_env", factory=True, workers=args.workers, **options)
         return 0
     aggregator = aggregator_from_arg(agg_arg)
     app = create_app(args.maps, api_keys=keys, max_body_bytes=max_body, aggregator=aggregator,
-                     batch_window=args.batch_window_ms / 1000, verify_k=args.verify_k)
+                     batch_window=args.batch_window_ms / 1000, verify_k=args.verify_k,
+                     screen_k=args.screen_k)
     maps = app.state.maps
     qpc = "on" if aggregator is not None else "off (no aggregator)"
     print(f"voloc serve: {len(maps)} map(s) ({', '.join(sorted(maps))}) on http://{args.host}:{args.port}"

@@ -39,6 +39,11 @@ Vidanapathirana et al., "Spectral Geometric Verification", 2022); this one is de
    (query free space on the map's undilated structure), one FFT correlation as before (the two products are
    summed before the inverse transform). On a road lined with look-alike trees and houses the wrong stretch
    fits the query's structure as well as the right one, but puts its trees where the camera looked through.
+7. The screen: on a large map the descriptor's top ``top_k`` often miss the true place (on the unseen 162-sub-map
+   twin of 08, 14% of windows). With ``screen_k`` > ``top_k`` (``BevVerifier.verify``) the descriptor's top
+   ``screen_k`` (400, every sub-map of a map up to 8 km of road) are first verified by a coarser copy of this
+   verifier (1.5 m cells, 15-degree yaws, one fit each: ~1 ms a candidate against ~2.6, spectra and route
+   rasters kept), and only its best ``top_k`` get the full verification.
 
 Chosen on validation twins (03, 05, 08; never the test twins 07 and 10) in session 8, R@1 after re-ranking the
 top 25, summed over the three (at min_z -4 m): the best overlap alone 122, peak-to-sidelobe ratio 127, peak
@@ -69,6 +74,13 @@ alone lowered to -4 m 240.8 / 242.5 / 273.8. Not taken: on real KITTI 04 (its ca
 map, the one real check) the third window's aligned position moved from 0.6 m off its road to 4.0 m at -4.0
 and -4.25 m (1.2 m at -3.75). Real streets hold parked cars and clutter 1.4-2 m up that the twins lack.
 
+Session 16 (validation twins 05 / 08 with their revisits levelled, all windows, descriptor order vs every
+sub-map verified vs screens of every sub-map keeping 50): R@1 / R@5 / in sequence on 05 90.0 / 94.5 / 96.4 for the
+descriptor's top 50, 92.7 / 98.2 / 100 for all 111 verified; on 08 52.2 / 72.7 / 82.6 and 55.3 / 81.4 / 97.5
+(162). Screens at 2 m and 20 degrees: 05 88.2 / 95.5 / 94.5, 08 54.7 / 77.6 / 88.2; at 2 m and 10 degrees 92.7 /
+98.2 / 100 and 54.7 / 81.4 / 92.5; at 1.5 m and 15 degrees (the pick) 92.7 / 98.2 / 99.1 and 55.3 / 83.2 / 97.5.
+Keeping the descriptor's first 10 or 25 besides the screen's best did not help.
+
 Grids are small (N ~ 80 cells a side at 1 m), so a candidate costs 36 small FFTs (~1.5 ms here, one thread, with
 its 6 best fits) and the query's own grids are made once per query. Pure numpy.
 """
@@ -78,7 +90,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -86,6 +98,7 @@ from .freespace import FREE_CELL_M, raster_centres
 from .route import direction_bits
 
 DEFAULT_TOP_K = 50   # candidates verified per query (session 9: at 10-degree yaws 50 cost what 25 did at 5)
+DEFAULT_SCREEN_K = 400   # descriptor candidates screened coarsely for the top_k verified (session 16: 8 km of road)
 
 
 @dataclass(frozen=True)
@@ -101,15 +114,20 @@ class VerifyConfig:
     route_gate_m: float = 5.0    # > 0: only fits within this of the map's route (voloc.route) when one is given
     route_heading_deg: float = 30.0   # ... whose camera heading is within this of the route's direction (either way)
     free_weight: float = 0.2     # > 0: the map's structure where the query's camera saw through (QPC.free) costs this
+    screen_k: int = DEFAULT_SCREEN_K   # > top_k: the descriptor's top screen_k are screened, the best top_k verified
+    screen_cell_m: float = 1.5         # the screen's grid cell ...
+    screen_yaw_step_deg: float = 15.0  # ... and yaw step (the same verification, ~1/3 the cost a candidate)
 
     def __post_init__(self):
-        for name in ("cell_m", "yaw_step_deg", "box_half_m"):
+        for name in ("cell_m", "yaw_step_deg", "box_half_m", "screen_cell_m", "screen_yaw_step_deg"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"VerifyConfig.{name} must be a positive number, got {getattr(self, name)!r}")
         if not np.isfinite(self.max_shift_m) or self.max_shift_m < 0:
             raise ValueError(f"VerifyConfig.max_shift_m must be >= 0, got {self.max_shift_m!r}")
-        if int(self.top_k) != self.top_k or self.top_k < 0:
-            raise ValueError(f"VerifyConfig.top_k must be an integer >= 0, got {self.top_k!r}")
+        for name in ("top_k", "screen_k"):
+            value = getattr(self, name)
+            if int(value) != value or value < 0:
+                raise ValueError(f"VerifyConfig.{name} must be an integer >= 0, got {value!r}")
         if int(self.dilate_cells) != self.dilate_cells or self.dilate_cells < 0:
             raise ValueError(f"VerifyConfig.dilate_cells must be an integer >= 0, got {self.dilate_cells!r}")
         if int(self.peaks) != self.peaks or self.peaks < 1:
@@ -123,6 +141,12 @@ class VerifyConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def depth(self) -> int:
+        """How many descriptor candidates a query hands to ``BevVerifier.verify``: the screened ones, or the
+        verified ones when there is no screen."""
+        return max(self.top_k, self.screen_k) if self.top_k else 0
 
 
 @dataclass(frozen=True)
@@ -164,6 +188,10 @@ class BevVerifier:
         self.n = _fft_size(reach + c.dilate_cells + self.radius + 2)
         self.yaws = np.deg2rad(np.arange(0.0, 360.0, c.yaw_step_deg))
         self._shifts = np.arange(-self.radius, self.radius + 1) % self.n   # grid rows of the shifts -r..r
+        self.screener = None   # the coarse verifier of the screen, the same in all but grid, yaws and peaks
+        if c.top_k and c.screen_k > c.top_k:
+            self.screener = BevVerifier(replace(c, cell_m=c.screen_cell_m, yaw_step_deg=c.screen_yaw_step_deg,
+                                                peaks=1, screen_k=0))
 
     def query(self, points, heading: float | None = None, path=None, free=None,
               free_cell_m: float = FREE_CELL_M) -> QueryGrids:
@@ -333,6 +361,25 @@ class BevVerifier:
         order = sorted(range(len(scored)), key=lambda k: (-scored[k][1].score, k))
         return [scored[k] for k in order]
 
+    def verify(self, points, hits, candidate_points, spectra=None, route=None, heading: float | None = None,
+               path=None, free=None, free_cell_m: float = FREE_CELL_M) -> tuple[list, list]:
+        """A descriptor shortlist ``hits`` (best first) verified: its first ``top_k``, or with a screen
+        (``screen_k`` > ``top_k``) the ``top_k`` of its first ``screen_k`` that the screener's coarse fits score
+        best, go through ``rerank``. Returns that ranking and the rest of ``hits``: the screened-out ones in the
+        screen's order, then those beyond it (``verified_answers(*verify(...))`` is a query's answer). Arguments
+        as ``rerank``'s; ``spectra`` (a ``CandidateSpectra`` of this verifier) keeps the screen's spectra too."""
+        k = self.config.top_k
+        hits = list(hits)
+        if self.screener is None or len(hits) <= k:
+            return self.rerank(points, hits[:k], candidate_points, spectra, route, heading, path, free,
+                               free_cell_m), hits[k:]
+        screened = self.screener.rerank(points, hits[:self.config.screen_k], candidate_points,
+                                        None if spectra is None else spectra.screen, route, heading, path, free,
+                                        free_cell_m)
+        kept = [c for c, _ in screened[:k]]
+        ranked = self.rerank(points, kept, candidate_points, spectra, route, heading, path, free, free_cell_m)
+        return ranked, [c for c, _ in screened[k:]] + hits[self.config.screen_k:]
+
     # ---- helpers
 
     def _structure(self, points, what: str) -> np.ndarray:
@@ -370,6 +417,9 @@ class CandidateSpectra:
         if int(size) != size or size < 1:
             raise ValueError(f"CandidateSpectra size must be an integer >= 1, got {size!r}")
         self.verifier, self.candidate_points, self.size = verifier, candidate_points, int(size)
+        # the screen's own spectra (~45% the size at 1.5 m cells): enough for one query's screen
+        self.screen = (None if verifier.screener is None else
+                       CandidateSpectra(verifier.screener, candidate_points, max(self.size, verifier.config.screen_k)))
         self._items: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
         self.hits = self.misses = 0
