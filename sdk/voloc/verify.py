@@ -79,7 +79,7 @@ sub-map verified vs screens of every sub-map keeping 50): R@1 / R@5 / in sequenc
 descriptor's top 50, 92.7 / 98.2 / 100 for all 111 verified; on 08 52.2 / 72.7 / 82.6 and 55.3 / 81.4 / 97.5
 (162). Screens at 2 m and 20 degrees: 05 88.2 / 95.5 / 94.5, 08 54.7 / 77.6 / 88.2; at 2 m and 10 degrees 92.7 /
 98.2 / 100 and 54.7 / 81.4 / 92.5; at 1.5 m and 15 degrees (the pick) 92.7 / 98.2 / 99.1 and 55.3 / 83.2 / 97.5.
-Keeping the descriptor's first 10 or 25 besides the screen's best did not help.
+Keeping the descriptor's first 10 or 25 besides the screen's best moved a window or two either way.
 
 Grids are small (N ~ 80 cells a side at 1 m), so a candidate costs 36 small FFTs (~1.5 ms here, one thread, with
 its 6 best fits) and the query's own grids are made once per query. Pure numpy.
