@@ -20,6 +20,7 @@ from voloc.errors import (AuthenticationError, MapNotFoundError, RequestRejected
 from voloc.index import DescriptorIndex  # noqa: E402
 from voloc.mapfile import MapFile, Segment, write_map  # noqa: E402
 from voloc.server import create_app  # noqa: E402
+from voloc.verify import DEFAULT_SCREEN_K  # noqa: E402
 from voloc.transport import Transport  # noqa: E402
 
 KEY = "s3cret-key"
@@ -283,6 +284,16 @@ def test_qpc_answers_are_reranked_by_geometric_verification(tmp_path):
         assert [m["segment_id"] for m in plain] == [100, 101, 102] and "verify_score" not in plain[0]
     with pytest.raises(ValueError, match="verify_k"):
         create_app([tmp_path / "t.vlmap"], verify_k=-2)
+    # verifying 2: the descriptor's first two are wrong; the default screen (all 6 here) hands the true one over
+    for screen_k in (0, DEFAULT_SCREEN_K):
+        with uvicorn_server(create_app([tmp_path / "t.vlmap"], aggregator=Fixed(), verify_k=2,
+                                       screen_k=screen_k)) as url, Transport(url) as t:
+            answer = t.localize_qpc("t", cloud, top_k=6)["top_k"]
+            assert (answer[0]["segment_id"] == 102) == bool(screen_k)
+            assert sorted(m["segment_id"] for m in answer) == list(range(100, 106))
+            assert sum("verify_score" in m for m in answer) == 2
+    with pytest.raises(ValueError, match="screen_k"):
+        create_app([tmp_path / "t.vlmap"], screen_k=-1)
 
 
 def test_qpc_free_space_reaches_the_servers_verifier(tmp_path):
@@ -318,7 +329,9 @@ def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
     from voloc.verify import DEFAULT_TOP_K
 
     a, _, _ = make_map(tmp_path / "a.vlmap", 5, seed=1, map_id="a")
-    monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None, "verify_k": 3}))
-    assert app_from_env().state.localizer.verify_k == 3
+    monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None, "verify_k": 3,
+                                                         "screen_k": 7}))
+    localizer = app_from_env().state.localizer
+    assert localizer.verify_k == 3 and localizer.verifier.config.screen_k == 7
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None}))
     assert app_from_env().state.localizer.verify_k == DEFAULT_TOP_K   # the verifier's default (50)
