@@ -448,7 +448,13 @@ def _bench_query(args) -> int:
         return Route(centres[:-1, :2], centres[1:, :2]) if k > 1 else Route(centres[:, :2], centres[:, :2])
 
     kept_route = route()
+    # the screen before it on maps larger than k (VerifyConfig.screen_k): as many candidates on a longer route
+    screener, n_screen = verifier.screener, verifier.config.screen_k if verifier.screener is not None else 0
+    screen_centres = np.column_stack([20.0 * np.arange(n_screen), np.zeros(n_screen), np.zeros(n_screen)])
+    screen_route = Route(screen_centres[:-1, :2], screen_centres[1:, :2]) if n_screen > 1 else None
     stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": [], "verify_cached": []}
+    if screener is not None:
+        stages["screen_cached"] = []
     sizes = []
     for _ in range(args.repeat):
         for c, (heading, path, free) in zip(clouds, hints):
@@ -476,6 +482,13 @@ def _bench_query(args) -> int:
             t6 = time.perf_counter()
             for name, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3, t6 - t5)):
                 stages[name].append(1e3 * v)
+            if screener is not None:   # spectra and route rasters kept, as a session's or a server's
+                spectrum = screener.candidate(compressed)
+                t7 = time.perf_counter()
+                query = screener.query(compressed, heading, path, free)
+                for centre in screen_centres:
+                    screener.align(query, spectrum, centre, screen_route)
+                stages["screen_cached"].append(1e3 * (time.perf_counter() - t7))
             sizes.append((len(c), len(refined), len(compressed)))
     sizes = np.array(sizes)
     out = {"clouds": len(clouds), "repeat": args.repeat,
@@ -488,7 +501,9 @@ def _bench_query(args) -> int:
            "with the route gate (a straight route through the candidates, the window's heading and path) and "
            "the free-space term (the window's QPC.free); "
            "verify_cached: the same with the candidates' spectra and route rasters already made "
-           "(voloc.verify.CandidateSpectra, voloc.route.Route.within)",
+           "(voloc.verify.CandidateSpectra, voloc.route.Route.within); screen_cached: the coarse screen of "
+           "screen_k candidates that chooses those k on a map of more than k sub-maps (VerifyConfig.screen_k), "
+           "spectra and route rasters kept", "screen_k": n_screen,
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
            "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -497,7 +512,8 @@ def _bench_query(args) -> int:
     print(f"per query: refine {out['refine_ms_median']:.1f} ms, GPC {out['gpc_ms_median']:.1f} ms, aggregate "
           f"{out['aggregate_ms_median']:.1f} ms, total {out['total_ms_median']:.1f} ms (median of "
           f"{len(stages['total'])}; targets 25 / 80 ms); verification of the top {k} {out['verify_ms_median']:.1f} ms "
-          f"({out['verify_cached_ms_median']:.1f} ms with the candidates' spectra kept)")
+          f"({out['verify_cached_ms_median']:.1f} ms with the candidates' spectra kept)"
+          + (f"; a screen of {n_screen} before it {out['screen_cached_ms_median']:.1f} ms" if n_screen else ""))
     return 0
 
 
