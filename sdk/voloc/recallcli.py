@@ -38,8 +38,8 @@ def register(subparsers) -> None:
                    help="also re-rank the descriptor's top K by geometric verification against the map's compressed "
                    "points (voloc.verify; default: 50; 0: off)")
     p.add_argument("--screen-k", type=int, default=None, metavar="K",
-                   help="first screen the descriptor's top K by a coarse verification (2 m cells, 20-degree yaws) and "
-                   "verify its best --verify-k (default: VerifyConfig's; 0 or <= --verify-k: no screen)")
+                   help="first screen the descriptor's top K by a coarse verification (1.5 m cells, 15-degree "
+                   "yaws) and verify its best --verify-k (default: VerifyConfig's; 0 or <= --verify-k: no screen)")
     p.add_argument("--route-gate", type=float, default=None, metavar="M",
                    help="verification keeps only fits within M metres of the map's route, the camera along it "
                    "(voloc.route; default: VerifyConfig's; 0: off)")
