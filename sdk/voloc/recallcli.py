@@ -439,19 +439,20 @@ def _bench_query(args) -> int:
         band = np.zeros((80, 80), bool)   # free space: the street's 10 m between its houses
         band[:, 30:50] = True
         hints = [(0.0, np.column_stack([np.linspace(-20, 20, 5), np.zeros(5)]), band)]
-    # the route gate's work: a straight route through k candidates 20 m apart, each with its own raster of the
+    # the route gate's work: a straight route through n candidates 20 m apart, each with its own raster of the
     # route (made on a candidate's first use and kept, like its spectrum)
-    centres = np.column_stack([20.0 * np.arange(k), np.zeros(k), np.zeros(k)])
     from .route import Route
 
-    def route():
-        return Route(centres[:-1, :2], centres[1:, :2]) if k > 1 else Route(centres[:, :2], centres[:, :2])
+    def straight(n):
+        centres = np.column_stack([20.0 * np.arange(n), np.zeros(n), np.zeros(n)])
+        ends = (centres[:-1, :2], centres[1:, :2]) if n > 1 else (centres[:, :2], centres[:, :2])
+        return centres, Route(*ends)
 
-    kept_route = route()
+    centres, kept_route = straight(k)
     # the screen before it on maps larger than k (VerifyConfig.screen_k): as many candidates on a longer route
     screener, n_screen = verifier.screener, verifier.config.screen_k if verifier.screener is not None else 0
-    screen_centres = np.column_stack([20.0 * np.arange(n_screen), np.zeros(n_screen), np.zeros(n_screen)])
-    screen_route = Route(screen_centres[:-1, :2], screen_centres[1:, :2]) if n_screen > 1 else None
+    if screener is not None:
+        screen_centres, screen_route = straight(n_screen)
     stages = {"refine": [], "gpc": [], "aggregate": [], "total": [], "verify": [], "verify_cached": []}
     if screener is not None:
         stages["screen_cached"] = []
@@ -468,7 +469,7 @@ def _bench_query(args) -> int:
             t3 = time.perf_counter()
             # verification of the top k: the query's grids, then each candidate's grid (read from the map's
             # compressed points, here the query's own, which costs the same) and its alignment
-            query, cold_route = verifier.query(compressed, heading, path, free), route()
+            query, cold_route = verifier.query(compressed, heading, path, free), straight(k)[1]
             for centre in centres:
                 verifier.align(query, verifier.candidate(compressed), centre, cold_route)
             t4 = time.perf_counter()
