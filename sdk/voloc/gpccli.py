@@ -38,6 +38,9 @@ def register(subparsers) -> None:
     parser.add_argument("--aggregator", metavar="PATH", help="aggregator ONNX file for the place descriptors "
                                                              "(default: the shipped fp32 models/aggregator.onnx)")
     parser.add_argument("--no-descriptors", action="store_true", help="store no descriptors (compression only)")
+    parser.add_argument("--views", action="store_true", help="describe each sub-map by its camera view (what a "
+                        "camera driving the map's route would triangulate of it: voloc.camview) instead of its "
+                        "points; ~0.4 s more per sub-map")
     parser.add_argument("--force", action="store_true", help="overwrite an existing map file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_build_map)
@@ -117,6 +120,11 @@ def _build_map(args) -> int:
         from .aggregate import Aggregator, default_aggregator_path
 
         aggregator = Aggregator(args.aggregator or default_aggregator_path(int8=False))
+    views = None
+    if args.views and aggregator is not None:
+        from .camview import ViewConfig
+
+        views = ViewConfig()
     if args.submaps is not None:
         from .storagebench import submap_folder
 
@@ -139,7 +147,8 @@ def _build_map(args) -> int:
 
     try:  # DatasetError (exit status 1) when no sub-map came out
         built = build_map(items, out, encoder, aggregator, map_id=args.map_id or name, xyz_step=args.xyz_step,
-                          feature_levels=args.feature_levels, meta=meta, on_submap=on_submap)
+                          feature_levels=args.feature_levels, meta=meta, on_submap=on_submap,
+                          views=views, on_view=lambda count: postfix(views=count))
     finally:
         close()
     report = built.report

@@ -38,8 +38,10 @@ from __future__ import annotations
 
 import logging
 import math
+import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -325,7 +327,8 @@ class BuiltMap:
 
 def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggregator=None, *, map_id: str,
               xyz_step: float = DEFAULT_XYZ_STEP, feature_levels: int = DEFAULT_FEATURE_LEVELS,
-              meta: dict | None = None, on_submap: Callable[[int], None] | None = None) -> BuiltMap:
+              meta: dict | None = None, on_submap: Callable[[int], None] | None = None, views=None,
+              on_view: Callable[[int], None] | None = None) -> BuiltMap:
     """Compress sub-maps into a ``.vlmap`` file: the map side after :func:`submaps` (``voloc build-map``).
 
     ``items`` yields ``(Segment, points)`` (points relative to the box centre); ``encoder`` is a
@@ -334,29 +337,45 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
     snapped to ``feature_levels`` (0 or 1: left to the file's 8-bit coding), (3) described by the aggregator from
     the points as the file will hold them (xyz on its ``xyz_step`` grid), then all are written in segment-id
     order. ``on_submap(count)`` is called after each sub-map. ``DatasetError`` when ``items`` yields nothing.
+
+    ``views`` (a :class:`voloc.camview.ViewConfig`) describes each sub-map by its camera view instead (what a
+    camera driving the map's route would triangulate of it, compressed and described as a query is): the
+    sub-maps are kept in a temporary folder until every box centre is known, then viewed along the drive in a
+    second pass (``on_view(count)`` after each). A sub-map with no neighbour on its drive has no route to look
+    along and keeps the descriptor of its points (logged).
     """
     import time
 
     from .aggregate import snap_to_map_grid
     from .mapfile import write_map
 
+    def describe(xyz, features):
+        return aggregator.describe(*snap_to_map_grid(xyz, features, xyz_step or 1e-6,
+                                                     feature_levels if feature_levels > 1 else 256))
+
     rows = []  # (segment, compressed points, descriptor or None, raw points)
     t_encode = t_describe = 0.0
-    for segment, points in items:
-        t0 = time.perf_counter()
-        xyz, features = encoder.encode(points)
-        t_encode += time.perf_counter() - t0
-        if feature_levels > 1:
-            features = snap_features(features, feature_levels)
-        descriptor = None
-        if aggregator is not None:
+    with tempfile.TemporaryDirectory(prefix="voloc-views-") as kept:
+        for segment, points in items:
             t0 = time.perf_counter()
-            descriptor = aggregator.describe(*snap_to_map_grid(xyz, features, xyz_step or 1e-6,
-                                                               feature_levels if feature_levels > 1 else 256))
+            xyz, features = encoder.encode(points)
+            t_encode += time.perf_counter() - t0
+            if feature_levels > 1:
+                features = snap_features(features, feature_levels)
+            descriptor = None
+            if aggregator is not None and views is None:
+                t0 = time.perf_counter()
+                descriptor = describe(xyz, features)
+                t_describe += time.perf_counter() - t0
+            elif aggregator is not None:
+                np.save(Path(kept) / f"{len(rows)}.npy", np.asarray(points, np.float32))
+            rows.append((segment, np.concatenate([xyz, features], axis=1), descriptor, int(len(points))))
+            if on_submap is not None:
+                on_submap(len(rows))
+        if aggregator is not None and views is not None and rows:
+            t0 = time.perf_counter()
+            rows = _describe_views(rows, Path(kept), encoder, describe, views, on_view)
             t_describe += time.perf_counter() - t0
-        rows.append((segment, np.concatenate([xyz, features], axis=1), descriptor, int(len(points))))
-        if on_submap is not None:
-            on_submap(len(rows))
     if not rows:
         from .errors import DatasetError
 
@@ -369,7 +388,34 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
     models = {"gpc_encoder": {"file": encoder.path.name, "sha256": encoder.sha256}}
     if aggregator is not None:
         models["aggregator"] = {"file": aggregator.path.name, "sha256": aggregator.sha256}
+        meta["descriptors_of"] = "camera views" if views is not None else "sub-maps"
+        if views is not None:
+            meta["view_config"] = views.to_dict()
     report = write_map(out, [r[0] for r in rows], [r[1] for r in rows],
                        descriptors=np.stack([r[2] for r in rows]) if aggregator is not None else None,
                        map_id=map_id, models=models, meta=meta, xyz_step=xyz_step or None, point_order="sorted")
     return BuiltMap(report, sum(raw_points), t_encode, t_describe)
+
+
+def _describe_views(rows: list, kept: Path, encoder, describe, views, on_view) -> list:
+    """``rows`` with each descriptor made from the sub-map's camera view (:func:`build_map`'s second pass)."""
+    from .camview import drive_neighbours, view_cloud
+
+    centres = np.array([r[0].center for r in rows])
+    around = drive_neighbours([r[0].sequence for r in rows], [r[0].frame for r in rows], centres)
+    out = []
+    for i, ((segment, compressed, _, n_raw), (before, after)) in enumerate(zip(rows, around)):
+        near = [centres[j] if j >= 0 else None for j in (before, after)]
+        cloud = view_cloud(np.load(kept / f"{i}.npy"), centres[i], *near, config=views, key=segment.id)
+        if len(cloud) < 3:
+            log.warning("sub-map %d (%s frame %d): no camera view (%s); described by its points", segment.id,
+                        segment.sequence, segment.frame, "no neighbour on its drive" if before < 0 and after < 0
+                        else f"{len(cloud)} points in view")
+            descriptor = describe(compressed[:, :3], compressed[:, 3:])
+        else:
+            xyz, features = encoder.encode(cloud)
+            descriptor = describe(xyz, features)
+        out.append((segment, compressed, descriptor, n_raw))
+        if on_view is not None:
+            on_view(i + 1)
+    return out
