@@ -311,3 +311,24 @@ def test_requantize_remakes_the_shipped_int8_file_from_the_fp32_graph(tmp_path):
     assert (tmp_path / "MODEL_CARD.md").read_text() == after
     with pytest.raises(SystemExit, match="aggregator.onnx"):
         export_aggregator.requantize(tmp_path / "nothing", [])
+
+
+def test_a_checkpoint_made_from_the_shipped_onnx_gives_its_descriptors(tmp_path):
+    """export_aggregator --to-checkpoint: a fine-tune can start from the shipped weights (checkpoints are scratch)."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import export_aggregator
+    from aggregator_model import Aggregator as TorchAggregator
+
+    path = export_aggregator.checkpoint_from_onnx(MODELS / "aggregator.onnx", tmp_path / "from_onnx.pt")
+    state = torch.load(path, weights_only=False)
+    model = TorchAggregator(**state["config"])
+    model.load_state_dict(state["model"])
+    model.eval()
+    xyz, features = golden_input()
+    with torch.no_grad():
+        mine = model(torch.from_numpy(aggregator_input(xyz, features))[None])[0].numpy()
+    shipped = Aggregator(MODELS / "aggregator.onnx").describe(xyz, features)
+    assert float(mine @ shipped) > 0.99999
+    with pytest.raises(SystemExit, match="do not match"):
+        export_aggregator.checkpoint_from_onnx(MODELS / "aggregator.onnx", tmp_path / "x.pt", {"fourier": 4})

@@ -8,7 +8,9 @@ snapped to the map file's grid (:func:`voloc.aggregate.snap_to_map_grid`), i.e. 
 device would feed the aggregator. Variant 0 has yaw 0 (a sub-map's map frame; a query's own VO frame, whose yaw
 is arbitrary w.r.t. the map anyway); the other variants have a random yaw (seeded by sequence, cloud, variant).
 
-Kinds: ``map`` (LiDAR sub-maps), ``qraw`` (VO query clouds, cropped, not refined), ``qref`` (refined).
+Kinds: ``map`` (LiDAR sub-maps), ``view`` (their camera views, ``voloc.camview``: variant v is the view made
+with seed v, then turned by the variant's yaw), ``qraw`` (VO query clouds, cropped, not refined), ``qref``
+(refined).
 Arrays: ``points`` (sum M, 6) float32 (xyz m + 3 features), ``offsets`` (n * variants + 1,), ``centres`` (n, 3)
 map frame, ``keys`` (n,) sub-map ids or window starts (cm), ``frames`` (n,), ``variants``.
 Re-running skips the files that exist.
@@ -27,11 +29,12 @@ import numpy as np
 
 from voloc.aggregate import snap_to_map_grid
 from voloc.atomic import write_atomic
+from voloc.camview import ViewConfig, drive_neighbours, view_cloud
 from voloc.gpc import GPCEncoder
 from voloc.gpccli import default_encoder_path
 
 HALF = np.array([20.0, 20.0, 7.5])
-KINDS = ("map", "qraw", "qref")
+KINDS = ("map", "view", "qraw", "qref")
 
 
 def rotate_crop(points: np.ndarray, yaw: float) -> np.ndarray:
@@ -48,11 +51,25 @@ def variant_yaw(seq: str, key: int, variant: int, kind: str) -> float:
 
 
 def _sources(kind: str, seq: str, submaps: Path, queries: Path):
-    """(key, centre, frame, points) of every cloud of this kind and sequence."""
-    if kind == "map":
-        for f in sorted((submaps / seq).glob("*.npz")):
+    """(key, centre, frame, points) of every cloud of this kind and sequence; for ``view`` the points are a
+    function of the variant (its camera views' seed)."""
+    if kind in ("map", "view"):
+        files = sorted((submaps / seq).glob("*.npz"))
+        heads = []
+        for f in files:
             with np.load(f) as d:
-                yield int(f.stem), d["center"], int(d["frame"]), d["points"]
+                heads.append((int(f.stem), d["center"], int(d["frame"])))
+        centres = np.array([h[1] for h in heads]).reshape(-1, 3)
+        around = drive_neighbours([seq] * len(heads), [h[2] for h in heads], centres)
+        for f, (key, centre, frame), (before, after) in zip(files, heads, around):
+            with np.load(f) as d:
+                points = d["points"]
+            if kind == "map":
+                yield key, centre, frame, points
+            else:
+                near = [centres[i] if i >= 0 else None for i in (before, after)]
+                yield key, centre, frame, lambda v, p=points, c=centre, n=near, k=key: view_cloud(
+                    p, c, *n, config=ViewConfig(seed=v), key=k)
     else:
         field = "raw" if kind == "qraw" else "refined"
         for f in sorted((queries / seq).glob("q*.npz")):
@@ -68,7 +85,7 @@ def build(kind: str, seq: str, submaps: Path, queries: Path, out: Path, variants
     t0 = time.perf_counter()
     for key, centre, frame, points in _sources(kind, seq, submaps, queries):
         for v in range(variants):
-            local = rotate_crop(points, variant_yaw(seq, key, v, kind))
+            local = rotate_crop(points(v) if callable(points) else points, variant_yaw(seq, key, v, kind))
             if len(local) < 3:
                 c = np.zeros((0, 6), np.float32)
             else:
@@ -126,8 +143,8 @@ def main(argv=None) -> int:
     encoder = GPCEncoder(args.encoder or default_encoder_path(), threads=1)
     for seq in args.sequences:
         for kind in args.kinds.split(","):
-            src = Path(args.submaps if kind == "map" else args.queries) / seq
-            if kind != "map" and not (src / "DONE").is_file():
+            src = Path(args.submaps if kind in ("map", "view") else args.queries) / seq
+            if kind not in ("map", "view") and not (src / "DONE").is_file():
                 print(f"{kind}-{seq}: no finished query folder {src}, skipped", flush=True)
                 continue
             build(kind, seq, Path(args.submaps), Path(args.queries), out, args.variants, encoder)

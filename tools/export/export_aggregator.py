@@ -156,6 +156,48 @@ def requantize(out: Path, maps) -> dict:
     return report
 
 
+def checkpoint_from_onnx(onnx_path: Path, out: Path, config: dict | None = None) -> Path:
+    """A training checkpoint (``train_aggregator.py --init``) holding the weights of an exported fp32 graph, so a
+    fine-tune can start from the shipped model when its checkpoint is gone. The graph's initializers are matched
+    to the parameters by exporting a copy of the architecture (``config``; default the shipped one) whose every
+    parameter is distinct: the exporter names some weights by parameter, others (transposed MatMul weights) by
+    number, and both numberings repeat for the same architecture."""
+    import tempfile
+
+    import onnx
+    from onnx import numpy_helper
+
+    def initializers(path):
+        return {i.name: numpy_helper.to_array(i) for i in onnx.load(str(path)).graph.initializer}
+
+    shipped = initializers(onnx_path)
+    torch.manual_seed(0)
+    model = Aggregator(**(config or {"fourier": 6}))
+    with torch.no_grad():
+        for p in model.parameters():   # LayerNorm ones and zeros would be shared by the exporter
+            p.add_(torch.randn_like(p) * 0.01)
+    with tempfile.TemporaryDirectory() as tmp:
+        probe = initializers(export_onnx(model, Path(tmp) / "probe.onnx"))
+    if set(probe) != set(shipped) or any(probe[k].shape != shipped[k].shape for k in probe):
+        raise SystemExit(f"{onnx_path}: its initializers do not match the architecture {model.config}")
+    state = {}
+    for name, value in model.state_dict().items():
+        v = value.numpy()
+        match = [(k, a) for k, a in probe.items() if a.size == v.size and (np.array_equal(a.reshape(v.shape), v)
+                                                                          or (v.ndim == 2 and np.array_equal(a, v.T)))]
+        if len(match) != 1:
+            raise SystemExit(f"{onnx_path}: parameter {name} matches {len(match)} initializers")
+        k, a = match[0]
+        w = shipped[k]
+        state[name] = torch.from_numpy((w.reshape(v.shape) if np.array_equal(a.reshape(v.shape), v) else w.T).copy())
+    model.load_state_dict(state)
+    tmp = out.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "step": 0, "config": model.config, "history": [],
+                "args": {"from_onnx": str(onnx_path)}}, tmp)
+    tmp.replace(out)
+    return out
+
+
 def _write(path: Path, text: str) -> None:
     """Write through a temporary file and a rename: a reader never sees half a file."""
     tmp = path.with_name(path.name + ".tmp")
@@ -197,12 +239,18 @@ def main(argv=None) -> int:
                     help="only re-quantize OUT/aggregator.onnx (no checkpoint): int8 file, golden, parity, card")
     ap.add_argument("--parity-maps", type=Path, nargs="*", default=[],
                     help="with --requantize: .vlmap files whose compressed sub-maps are the parity clouds")
+    ap.add_argument("--to-checkpoint", type=Path, metavar="ONNX", help="instead: write OUT/from_onnx.pt, a "
+                    "training checkpoint with this fp32 graph's weights (train_aggregator.py --init)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--cache", type=Path, help="aggregator_data.py cache for the parity clouds")
     ap.add_argument("--notes", default="", help="a paragraph for the model card (training summary, results)")
     args = ap.parse_args(argv)
     if args.requantize:
         print(json.dumps(requantize(args.out, args.parity_maps), indent=2))
+        return 0
+    if args.to_checkpoint:
+        args.out.mkdir(parents=True, exist_ok=True)
+        print(checkpoint_from_onnx(args.to_checkpoint, args.out / "from_onnx.pt"))
         return 0
     if args.checkpoint is None:
         ap.error("--checkpoint is required (or --requantize)")

@@ -97,7 +97,7 @@ class Pool:
         if len(c) > max_points:
             c = c[rng.choice(len(c), max_points, replace=False)]
         x = aggregator_input(c[:, :3], c[:, 3:])
-        if self.kind != "map":
+        if self.kind not in ("map", "view"):   # the VO's metric scale error; LiDAR (and its views) have none
             x[:, :3] *= rng.uniform(0.95, 1.05)
         if self.feature_dropout and rng.random() < self.feature_dropout:
             x[:, 3:] = 0.0
@@ -328,6 +328,8 @@ def main(argv=None) -> int:
     ap.add_argument("--queries", default="qref", help="fine-tuning query clouds: qref (refined) or qraw, or "
                     "several comma-separated cache kinds pooled (e.g. qref,pqref with pseudo clouds linked in as "
                     "pqref-XX.npz)")
+    ap.add_argument("--maps", default="map", help="the database side: map (LiDAR sub-maps) or view (their "
+                    "camera views, voloc.camview: what `voloc build-map --views` describes)")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--mining", choices=("batch", "bank"), default="batch", help="batch: tuples from the other "
                     "places of each step's batch, negatives mined by the current embedding (default); bank: "
@@ -357,7 +359,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     seqs = [q for q in TRAIN_SEQS if q not in args.hold_out.split(",")]
-    maps = Pool(cache, "map", seqs)
+    maps = Pool(cache, args.maps, seqs)
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
     else:
