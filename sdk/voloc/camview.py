@@ -14,7 +14,9 @@ twins against their 80 m maps, Recall@1:
 | shipped aggregator, camera views | 30.3 | 31.1 | 11.8 | 8.1 |
 
 The handcrafted descriptor gains on every twin; the shipped aggregator, trained to match queries with
-sub-maps, gains on the test twins and not on the validation twins (05, 08), so the default stays. For
+sub-maps, gains on the test twins and not on the validation twins (05, 08), so the default stays. Fine-tunes of
+it against views: ``tools/export/README.md``, session 17 (``aggregator_data.py --kinds view``,
+``train_aggregator.py --maps view``). For
 reference, world-cast pseudo queries as the database (``tools/export/make_pseudo_queries.py``, which needs
 the world a map server does not have) give Scan Context 81.8 on 07.
 
