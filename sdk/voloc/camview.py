@@ -56,10 +56,11 @@ import numpy as np
 
 from .qpc import QPCConfig, refine
 from .route import MAX_LINK_M
+from .sim.trajectory import kitti_camera
 
-# KITTI camera 0 of sequences 04-10 (f, cx, cy) and its image size: the virtual camera of every view.
-CAMERA = (707.0912, 601.8873, 183.1104)
-IMAGE_SIZE = (1226, 370)
+# The virtual camera of every view: KITTI's camera 0 of sequences 04-10 (the twins' cameras).
+_P0, IMAGE_SIZE = kitti_camera("07")
+CAMERA = (float(_P0[0, 0]), float(_P0[0, 2]), float(_P0[1, 2]))   # f, cx, cy
 CAMERA_HEIGHT_M = 1.65   # above the road (KITTI's camera 0)
 
 
@@ -69,7 +70,7 @@ class ViewConfig:
 
     half_window_m: float = 20.0
     every_m: float = 3.0
-    camera_below_centre_m: float = 4.0
+    camera_below_centre_m: float = QPCConfig.box_centre_above_camera_m
     grid_px: int = 34
     max_range_m: float = 40.0
     depth_noise: float = 0.004     # depth sigma / distance^2 (1/m)
