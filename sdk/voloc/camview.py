@@ -105,11 +105,13 @@ def drive_neighbours(sequences, frames, centres, max_link_m: float = MAX_LINK_M)
         by_sequence.setdefault(str(s), []).append(i)
     for rows in by_sequence.values():
         rows.sort(key=lambda i: frames[i])
+
+        def linked(i: int, r: int) -> int:   # row r of the drive, if it exists and is near enough to i
+            ok = 0 <= r < len(rows) and np.linalg.norm(centres[rows[r], :2] - centres[i, :2]) <= max_link_m
+            return rows[r] if ok else -1
+
         for j, i in enumerate(rows):
-            near = [r if 0 <= r < len(rows) else None for r in (j - 1, j + 1)]
-            near = [rows[r] if r is not None and np.linalg.norm(centres[rows[r], :2] - centres[i, :2]) <= max_link_m
-                    else -1 for r in near]
-            out[i] = (near[0], near[1])
+            out[i] = (linked(i, j - 1), linked(i, j + 1))
     return out
 
 
