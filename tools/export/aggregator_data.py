@@ -35,6 +35,7 @@ from voloc.gpccli import default_encoder_path
 
 HALF = np.array([20.0, 20.0, 7.5])
 KINDS = ("map", "view", "qraw", "qref")
+SUBMAP_KINDS = ("map", "view")   # made from the sub-map folder; the others from the query folder
 
 
 def rotate_crop(points: np.ndarray, yaw: float) -> np.ndarray:
@@ -53,7 +54,11 @@ def variant_yaw(seq: str, key: int, variant: int, kind: str) -> float:
 def _sources(kind: str, seq: str, submaps: Path, queries: Path):
     """(key, centre, frame, points) of every cloud of this kind and sequence; for ``view`` the points are a
     function of the variant (its camera views' seed)."""
-    if kind in ("map", "view"):
+    if kind == "map":
+        for f in sorted((submaps / seq).glob("*.npz")):
+            with np.load(f) as d:
+                yield int(f.stem), d["center"], int(d["frame"]), d["points"]
+    elif kind == "view":   # every centre first: a view looks along the drive to the neighbouring keys
         files = sorted((submaps / seq).glob("*.npz"))
         heads = []
         for f in files:
@@ -64,12 +69,9 @@ def _sources(kind: str, seq: str, submaps: Path, queries: Path):
         for f, (key, centre, frame), (before, after) in zip(files, heads, around):
             with np.load(f) as d:
                 points = d["points"]
-            if kind == "map":
-                yield key, centre, frame, points
-            else:
-                near = [centres[i] if i >= 0 else None for i in (before, after)]
-                yield key, centre, frame, lambda v, p=points, c=centre, n=near, k=key: view_cloud(
-                    p, c, *n, config=ViewConfig(seed=v), key=k)
+            near = [centres[i] if i >= 0 else None for i in (before, after)]
+            yield key, centre, frame, lambda v, p=points, c=centre, n=near, k=key: view_cloud(
+                p, c, *n, config=ViewConfig(seed=v), key=k)
     else:
         field = "raw" if kind == "qraw" else "refined"
         for f in sorted((queries / seq).glob("q*.npz")):
@@ -143,8 +145,8 @@ def main(argv=None) -> int:
     encoder = GPCEncoder(args.encoder or default_encoder_path(), threads=1)
     for seq in args.sequences:
         for kind in args.kinds.split(","):
-            src = Path(args.submaps if kind in ("map", "view") else args.queries) / seq
-            if kind not in ("map", "view") and not (src / "DONE").is_file():
+            src = Path(args.submaps if kind in SUBMAP_KINDS else args.queries) / seq
+            if kind not in SUBMAP_KINDS and not (src / "DONE").is_file():
                 print(f"{kind}-{seq}: no finished query folder {src}, skipped", flush=True)
                 continue
             build(kind, seq, Path(args.submaps), Path(args.queries), out, args.variants, encoder)

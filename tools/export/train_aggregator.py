@@ -49,7 +49,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from aggregator_data import CloudSet  # noqa: E402
+from aggregator_data import SUBMAP_KINDS, CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
 from aggregator_tuples import (NEG_M, negative_mask, partners, pick_places, quadruplet_loss,  # noqa: E402
                                second_negative)
@@ -97,7 +97,7 @@ class Pool:
         if len(c) > max_points:
             c = c[rng.choice(len(c), max_points, replace=False)]
         x = aggregator_input(c[:, :3], c[:, 3:])
-        if self.kind not in ("map", "view"):   # the VO's metric scale error; LiDAR (and its views) have none
+        if self.kind not in SUBMAP_KINDS:   # the VO's metric scale error; LiDAR (and its views) have none
             x[:, :3] *= rng.uniform(0.95, 1.05)
         if self.feature_dropout and rng.random() < self.feature_dropout:
             x[:, 3:] = 0.0
