@@ -128,6 +128,10 @@ def test_build_map_describes_camera_views(tmp_path, caplog):
         assert same.tolist() == [False, False, False, True]   # the lone sub-map keeps its points' descriptor
     # the views the aggregator saw are far smaller than the sub-maps (a camera sees part of the box)
     assert all(len(x) < len(points) // 10 for x, _ in viewed.seen[:3])
+    # and their features are on the map's 16 levels, as the sub-maps' and a query's are
+    levels = np.linspace(-1.0, 1.0, 16)
+    for _, f in viewed.seen[:3]:
+        assert np.abs(f.ravel()[:, None] - levels).min(axis=1).max() < 1e-6
 
 
 def test_build_map_cli_views(tmp_path):
