@@ -123,3 +123,11 @@ def test_cli_writes_what_the_cache_reads(tmp_path, loop):
     assert key == 4000 and centre.shape == (3,) and points.shape[1] == 3 and len(points) > len(raws[1][3])
     with pytest.raises(SystemExit, match="88.txt"):
         mpq.main(["88", "--poses", str(tmp_path / "poses"), "--out", str(tmp_path / "pseudo")])
+    # a second cast (the two-casts probe): the same windows, other rays and noise
+    assert mpq.main([*argv[:4], str(tmp_path / "cast1"), "--step", "40", "--cast", "1"]) == 0
+    assert json.loads((tmp_path / "cast1" / "77" / "DONE").read_text())["config"]["cast"] == 1
+    other = list(_sources("qref", "77", tmp_path / "submaps", tmp_path / "cast1"))
+    assert [c[0] for c in other] == [c[0] for c in clouds]
+    for (_, c0, f0, p0), (_, c1, f1, p1) in zip(clouds, other):
+        np.testing.assert_array_equal(c0, c1)
+        assert f0 == f1 and (len(p0) != len(p1) or not np.array_equal(p0, p1))

@@ -110,7 +110,7 @@ def pseudo_queries(traj, world, rng, *, camera_sequence: str = "04", step: float
 def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
     traj = kitti_twin_trajectory(pose_file, seq, level=not args.recorded_heights)
     world = build_world(args.seed, traj)
-    rng = np.random.default_rng([args.seed, int(seq) if seq.isdigit() else 0, 0x95E0])
+    rng = np.random.default_rng([args.seed, int(seq) if seq.isdigit() else 0, 0x95E0 + args.cast])
     options = {k: getattr(args, k) for k in ("step", "keyframe_every", "grid_px", "max_range", "depth_noise")}
     raw_counts, ground_share = [], []
     n_windows = len(window_starts(float(camera_track(traj)[1][-1]), QPCConfig(step_m=args.step)))
@@ -122,7 +122,8 @@ def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
         ground_share.append(ground_fraction(q["raw"]))
     return {"sequence": seq, "windows": len(raw_counts), "empty": n_windows - len(raw_counts),
             "raw_points_median": float(np.median(raw_counts or [0])),
-            "ground_share_mean": float(np.mean(ground_share or [0])), "config": {**options, "seed": args.seed}}
+            "ground_share_mean": float(np.mean(ground_share or [0])),
+            "config": {**options, "seed": args.seed, "cast": args.cast}}
 
 
 def ground_fraction(raw: np.ndarray) -> float:
@@ -151,6 +152,8 @@ def main(argv=None) -> int:
     ap.add_argument("--poses", type=Path, required=True, help="folder with the KITTI ground-truth poses XX.txt")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seed", type=int, default=0, help="world seed (the twins' default is 0)")
+    ap.add_argument("--cast", type=int, default=0, help="another draw of the same windows' ray jitter, keep rule "
+                    "and depth noise (the two-casts probe of validate_aggregator.py --casts; default 0)")
     ap.add_argument("--step", type=float, default=5.0, help="m of travel between window starts (default 5)")
     ap.add_argument("--recorded-heights", action="store_true",
                     help="the twins' worlds with the pose files' heights kept, as `voloc sim twin --recorded-heights`")

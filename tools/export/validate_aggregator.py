@@ -10,6 +10,11 @@ Two measures per checkpoint, on the twin left out of training with ``train_aggre
   what LiDAR pre-training learns, measurable before any camera data exists.
 - ``image``: the twin's refined VO query clouds (``qref``) against its yaw-0 sub-maps, as ``voloc eval-recall``
   does on the test twins (only where the cache holds ``qref-<seq>.npz``).
+- ``casts`` (``--casts A,B``: two cache kinds holding two casts of the same pseudo query windows,
+  ``make_pseudo_queries.py --cast 0`` and ``--cast 1``): cast B every 4th window (20 m at the default 5 m step)
+  against every window of cast A. No domain gap at all, only the casts' ray jitter and depth noise: the
+  descriptor's own power to tell places apart, with Scan Context on the same compressed xyz beside it
+  (``casts_scan_context_recall_at_1``) as the bar a handcrafted descriptor sets.
 
 Clouds are embedded whole (no point subsampling), as the runtime does. Never point ``--seq`` at 07 or 10 to choose
 a model: they are the test twins.
@@ -41,7 +46,23 @@ def descriptors(model, cs: CloudSet, variant: int) -> np.ndarray:
     return embed(model, clouds).numpy()
 
 
-def validate(model, cache: Path, seq: str) -> dict:
+def casts_probe(model, cache: Path, seq: str, kinds: tuple[str, str]) -> dict:
+    """Recall of cast B's windows (every 4th) against all of cast A's, the model's and Scan Context's."""
+    from voloc.scancontext import rank
+
+    a, b = (CloudSet(cache / f"{k}-{seq}.npz") for k in kinds)
+    if len(a) != len(b) or not np.allclose(a.centres, b.centres):
+        raise SystemExit(f"--casts {','.join(kinds)}: the two caches of {seq} are not casts of the same windows")
+    pick = np.arange(0, len(b), 4)
+    db, q = descriptors(model, a, 0), descriptors(model, b, 0)[pick]
+    learnt = recall_at_k(a.centres, db, b.centres[pick], q)
+    sc = recall_at_k(a.centres, None, b.centres[pick], None, ranking=rank(
+        [b.cloud(i, 0)[:, :3] for i in pick], [a.cloud(i, 0)[:, :3] for i in range(len(a))], 25))
+    return {"casts_recall_at_1": round(learnt["recall_at_1"], 2), "casts_recall_at_5": round(learnt["recall_at_5"], 2),
+            "casts_scan_context_recall_at_1": round(sc["recall_at_1"], 2), "casts_n": learnt["n_queries"]}
+
+
+def validate(model, cache: Path, seq: str, casts: tuple[str, str] | None = None) -> dict:
     model.eval()
     maps = CloudSet(cache / f"map-{seq}.npz")
     if maps.variants < 2:
@@ -66,6 +87,8 @@ def validate(model, cache: Path, seq: str) -> dict:
         image = recall_at_k(maps.centres, db, qs.centres, descriptors(model, qs, 0))
         out.update(image_recall_at_1=round(image["recall_at_1"], 2), image_recall_at_5=round(image["recall_at_5"], 2),
                    image_n=image["n_queries"])
+    if casts:
+        out.update(casts_probe(model, cache, seq, casts))
     return out
 
 
@@ -76,10 +99,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seq", default="03", help="the held-out twin (default 03)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--casts", default=None, metavar="A,B", help="two cache kinds with two casts of the same pseudo "
+                    "query windows: also measure the two-casts probe (see above)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.seq in ("07", "10"):
         raise SystemExit(f"--seq {args.seq} is a test twin: validate on the twin held out of training (03)")
+    casts = tuple(args.casts.split(",")) if args.casts else None
+    if casts and (len(casts) != 2 or not all((args.cache / f"{k}-{args.seq}.npz").is_file() for k in casts)):
+        raise SystemExit(f"--casts {args.casts}: need two kinds with {args.cache}/<kind>-{args.seq}.npz each")
     if not (args.cache / f"map-{args.seq}.npz").is_file():
         raise SystemExit(f"{args.cache / f'map-{args.seq}.npz'} not found: run aggregator_data.py for {args.seq}")
     results = []
@@ -87,7 +115,7 @@ def main(argv=None) -> int:
         ck = torch.load(path, weights_only=False)
         model = Aggregator(**ck["config"])
         model.load_state_dict(ck["model"])
-        rec = {"checkpoint": str(path), "step": ck.get("step"), **validate(model, args.cache, args.seq)}
+        rec = {"checkpoint": str(path), "step": ck.get("step"), **validate(model, args.cache, args.seq, casts)}
         print(json.dumps(rec), flush=True)
         results.append(rec)
     if args.json:
