@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools" / "export"))
 
 from aggregator_data import rotate_crop  # noqa: E402
-from aggregator_tuples import negative_mask, partners, pick_places, quadruplet_loss, second_negative  # noqa: E402
+from aggregator_tuples import (info_nce, negative_mask, partners, pick_places, quadruplet_loss,  # noqa: E402
+                               second_negative)
 
 MODELS = ROOT / "models"
 
@@ -59,6 +60,23 @@ def test_pair_averaged_loss():
     second = np.mean([max(dp - dn + 0.2, 0) for dp in (0.1, 0.4) for dn in (0.4, 1.0)])
     assert quadruplet_loss(a, p, n, s, lazy=False) == pytest.approx(first + second)
     assert quadruplet_loss(a, p, n, s, lazy=False) < quadruplet_loss(a, p, n, s)
+
+
+def test_info_nce_on_hand_built_unit_vectors():
+    t = 0.07
+    a = unit([1, 0, 0])
+    p = np.stack([unit([1, 0, 0]), unit([0, 1, 0])])            # cosines 1 and 0
+    n = np.stack([unit([-1, 0, 0]), unit([0, 0, 1])])           # cosines -1 and 0
+    pos, neg = np.exp([1 / t, 0.0]), np.exp([-1 / t, 0.0])
+    assert info_nce(a, p, n, t) == pytest.approx(np.log(pos.sum() + neg.sum()) - np.log(pos.sum()))
+    far = np.stack([unit([-1, 0, 0]), unit([-1, 0.1, 0])])
+    assert info_nce(a, p, far, t) < info_nce(a, p, n, t) < info_nce(a, p, np.stack([a, a]), t)
+    assert info_nce(a, p[:1], np.stack([unit([-1, 0, 0])] * 3), t) == pytest.approx(np.log1p(3 * np.exp(-2 / t)))
+    torch = pytest.importorskip("torch")                        # the same on tensors, with a gradient
+    x = torch.tensor(n, requires_grad=True)
+    v = info_nce(torch.tensor(a), torch.tensor(p), x, t)
+    v.backward()
+    assert float(v.detach()) == pytest.approx(info_nce(a, p, n, t)) and x.grad[1].norm() > 0
 
 
 def test_tuple_rules_respect_20_and_50_m():

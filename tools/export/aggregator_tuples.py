@@ -2,7 +2,7 @@
 
 Rules (the paper's, on centres in the map frame): positives are clouds of the same world whose centres are
 closer than 20 m; negatives are farther than 50 m or from another world (each twin is its own world); clouds in
-between are neither. ``quadruplet_loss`` works on numpy arrays and torch tensors alike.
+between are neither. ``quadruplet_loss`` and ``info_nce`` work on numpy arrays and torch tensors alike.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import numpy as np
 
 POS_M, NEG_M = 20.0, 50.0
 ALPHA, BETA = 0.5, 0.2
+NCE_TEMPERATURE = 0.07
 
 
 def partners(anchor_world: str, anchor_centre: np.ndarray, worlds: np.ndarray, centres: np.ndarray,
@@ -51,6 +52,25 @@ def quadruplet_loss(a, p, n, s, alpha: float = ALPHA, beta: float = BETA, lazy: 
         return _relu(d_ap.max() - d_an.min() + alpha) + _relu(d_ap.max() - d_sn.min() + beta)
     return (_relu(d_ap[:, None] - d_an[None, :] + alpha).mean()
             + _relu(d_ap[:, None] - d_sn[None, :] + beta).mean())
+
+
+def info_nce(a, p, n, temperature: float = NCE_TEMPERATURE):
+    """-log of the positives' share of a softmax over the anchor's cosines to its positives p (P, D) and negatives
+    n (M, D), all unit vectors (InfoNCE, van den Oord et al. 2018, with several positives). Every negative
+    pulls on the gradient, where the quadruplet loss's hinges see only those inside the margin: the optional
+    extra term of ``train_aggregator.py --nce-weight``."""
+    lp, ln = (p @ a) / temperature, (n @ a) / temperature
+    m = max(lp.max(), ln.max())
+    ep, en = _exp(lp - m).sum(), _exp(ln - m).sum()
+    return _log(ep + en) - _log(ep)
+
+
+def _exp(x):
+    return x.exp() if hasattr(x, "exp") else np.exp(x)
+
+
+def _log(x):
+    return x.log() if hasattr(x, "log") else np.log(x)
 
 
 # ------------------------------------------------------------------------------------------- in-batch tuples

@@ -19,7 +19,10 @@ distances between unit descriptors:
 By default the hinge is averaged over all (positive, negative) pairs instead of taken at the hardest pair
 (``aggregator_tuples.quadruplet_loss(lazy=False)``): on this CPU budget the lazy form collapsed every descriptor
 onto one point, twice (mean pairwise distance of the 07 sub-maps 0.03 at step 200); ``--lazy-after N`` switches
-to the lazy form after N steps.
+to the lazy form after N steps. ``--nce-weight W`` (``--mining batch``; default 0, the issue's loss alone) adds W
+times an InfoNCE term (``aggregator_tuples.info_nce``, temperature 0.07) over every in-batch negative of the
+anchor, not only the 18 nearest: on the two-casts probe it made the model learn to tell places apart much faster
+(tools/export/README.md, session 18).
 
 Mining (``--mining``). ``batch`` (default): each step takes ``--places`` anchors from two worlds, pairwise > 50 m
 apart within a world, half of them the places whose bank descriptors are nearest a random first one
@@ -51,8 +54,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import SUBMAP_KINDS, CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
-from aggregator_tuples import (NEG_M, negative_mask, partners, pick_places, quadruplet_loss,  # noqa: E402
-                               second_negative)
+from aggregator_tuples import (NEG_M, info_nce, negative_mask, partners, pick_places,  # noqa: E402
+                               quadruplet_loss, second_negative)
 
 from voloc.aggregate import aggregator_input  # noqa: E402
 
@@ -232,7 +235,7 @@ def has_positive(anchor_pool: Pool, target: Pool) -> np.ndarray:
 
 
 def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: int, n_places: int,
-               eligible: np.ndarray, lazy: bool = False) -> torch.Tensor:
+               eligible: np.ndarray, lazy: bool = False, nce_weight: float = 0.0) -> torch.Tensor:
     """One in-batch step (``aggregator_tuples``): ``n_places`` anchors, each with N_POS positives from every target
     pool (pre-training: itself under another yaw and a neighbour), all embedded once; then each anchor's tuple
     per target takes the N_NEG other-place clouds of that pool nearest it in the current embedding as its
@@ -284,7 +287,10 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
             s = second_negative(ai, hard, neg_t, rng)
             if s is None:
                 continue
-            losses.append(quadruplet_loss(emb[ai], emb[slots], emb[hard], emb[s], lazy=lazy))
+            loss = quadruplet_loss(emb[ai], emb[slots], emb[hard], emb[s], lazy=lazy)
+            if nce_weight:
+                loss = loss + nce_weight * info_nce(emb[ai], emb[slots], emb[cand])
+            losses.append(loss)
     if not losses:
         raise SystemExit(f"--places {n_places}: no anchor of this step had {N_NEG} negatives and one more far "
                          "from them among the other places' clouds; use more places (16 works)")
@@ -348,10 +354,14 @@ def main(argv=None) -> int:
     ap.add_argument("--bank-every", type=int, default=75)
     ap.add_argument("--lazy-after", type=int, default=-1, help="switch from the pair-averaged to the lazy "
                     "quadruplet loss after this many steps (default -1: never; see the module docstring)")
+    ap.add_argument("--nce-weight", type=float, default=0.0, help="add W x an InfoNCE term over every in-batch "
+                    "negative to the quadruplet loss (--mining batch; default 0: the quadruplet loss alone)")
     ap.add_argument("--monitor-every", type=int, default=0, help="print the 07/10 recall every N steps (0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
+    if args.nce_weight and args.mining != "batch":
+        raise SystemExit("--nce-weight needs --mining batch (the bank tuples have no in-batch negatives)")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -408,7 +418,8 @@ def main(argv=None) -> int:
             g["lr"] = base * min(1.0, (step + 1) / 20) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
         lazy = 0 <= args.lazy_after <= step
         if args.mining == "batch":
-            loss = batch_loss(model, anchors, targets, rng, args.max_points, args.places, eligible, lazy=lazy)
+            loss = batch_loss(model, anchors, targets, rng, args.max_points, args.places, eligible, lazy=lazy,
+                              nce_weight=args.nce_weight)
         else:
             loss = tuple_loss(model, bank_tuples(anchors, targets, rng, args.batch, order), anchors, targets, rng,
                               args.max_points, lazy=lazy)
