@@ -123,7 +123,7 @@ def test_training_pool_joins_several_query_kinds_by_world(tmp_path):
 
 def test_two_casts_probe_scores_a_descriptor_against_the_same_windows(tmp_path):
     torch = pytest.importorskip("torch")
-    from validate_aggregator import casts_probe
+    from validate_aggregator import casts_probe, casts_scan_context, load_casts
 
     class MeanOfFeatures(torch.nn.Module):   # a descriptor that tells these random clouds apart
         def forward(self, x, valid):
@@ -136,15 +136,16 @@ def test_two_casts_probe_scores_a_descriptor_against_the_same_windows(tmp_path):
         b = dict(d)
     b["points"] = b["points"] + np.random.default_rng(4).normal(0, 0.01, b["points"].shape).astype(np.float32)
     np.savez(tmp_path / "pb-00.npz", **b)
-    out = casts_probe(MeanOfFeatures(), tmp_path, "00", ("pa", "pb"))
+    casts = load_casts(tmp_path, "00", ("pa", "pb"))
+    out = casts_probe(MeanOfFeatures(), casts)
     assert out["casts_n"] == 10 and out["casts_recall_at_1"] == 100.0    # every 4th window of B is a query
-    assert 0.0 <= out["casts_scan_context_recall_at_1"] <= 100.0
+    assert 0.0 <= casts_scan_context(casts)["casts_scan_context_recall_at_1"] <= 100.0
     b["points"] = np.random.default_rng(5).normal(size=b["points"].shape).astype(np.float32)  # other places
     np.savez(tmp_path / "pc-00.npz", **b)
-    assert casts_probe(MeanOfFeatures(), tmp_path, "00", ("pa", "pc"))["casts_recall_at_1"] < 50.0
+    assert casts_probe(MeanOfFeatures(), load_casts(tmp_path, "00", ("pa", "pc")))["casts_recall_at_1"] < 50.0
     _cache_file(tmp_path / "pd-00.npz", centres[:-1], seed=6)
     with pytest.raises(SystemExit, match="not casts of the same windows"):
-        casts_probe(MeanOfFeatures(), tmp_path, "00", ("pa", "pd"))
+        load_casts(tmp_path, "00", ("pa", "pd"))
 
 
 # --------------------------------------------------------------------------------------------- the recall

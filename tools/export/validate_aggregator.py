@@ -46,23 +46,36 @@ def descriptors(model, cs: CloudSet, variant: int) -> np.ndarray:
     return embed(model, clouds).numpy()
 
 
-def casts_probe(model, cache: Path, seq: str, kinds: tuple[str, str]) -> dict:
-    """Recall of cast B's windows (every 4th) against all of cast A's, the model's and Scan Context's."""
-    from voloc.scancontext import rank
-
-    a, b = (CloudSet(cache / f"{k}-{seq}.npz") for k in kinds)
+def load_casts(cache: Path, seq: str, kinds) -> tuple[CloudSet, CloudSet, np.ndarray]:
+    """The two casts' caches of ``seq`` (kinds A, B) and the windows of B that are queries (every 4th)."""
+    paths = [cache / f"{k}-{seq}.npz" for k in kinds]
+    if len(paths) != 2 or not all(p.is_file() for p in paths):
+        raise SystemExit(f"--casts {','.join(kinds)}: need two kinds with {cache}/<kind>-{seq}.npz each")
+    a, b = (CloudSet(p) for p in paths)
     if len(a) != len(b) or not np.allclose(a.centres, b.centres):
         raise SystemExit(f"--casts {','.join(kinds)}: the two caches of {seq} are not casts of the same windows")
-    pick = np.arange(0, len(b), 4)
-    db, q = descriptors(model, a, 0), descriptors(model, b, 0)[pick]
-    learnt = recall_at_k(a.centres, db, b.centres[pick], q)
+    return a, b, np.arange(0, len(b), 4)
+
+
+def casts_probe(model, casts) -> dict:
+    """The model's recall of cast B's query windows against all of cast A's (``casts``: :func:`load_casts`)."""
+    a, b, pick = casts
+    learnt = recall_at_k(a.centres, descriptors(model, a, 0), b.centres[pick], descriptors(model, b, 0)[pick])
+    return {"casts_recall_at_1": round(learnt["recall_at_1"], 2), "casts_recall_at_5": round(learnt["recall_at_5"], 2),
+            "casts_n": learnt["n_queries"]}
+
+
+def casts_scan_context(casts) -> dict:
+    """Scan Context's recall on the same casts' compressed xyz: the bar, the same for every checkpoint."""
+    from voloc.scancontext import rank
+
+    a, b, pick = casts
     sc = recall_at_k(a.centres, None, b.centres[pick], None, ranking=rank(
         [b.cloud(i, 0)[:, :3] for i in pick], [a.cloud(i, 0)[:, :3] for i in range(len(a))], 25))
-    return {"casts_recall_at_1": round(learnt["recall_at_1"], 2), "casts_recall_at_5": round(learnt["recall_at_5"], 2),
-            "casts_scan_context_recall_at_1": round(sc["recall_at_1"], 2), "casts_n": learnt["n_queries"]}
+    return {"casts_scan_context_recall_at_1": round(sc["recall_at_1"], 2)}
 
 
-def validate(model, cache: Path, seq: str, casts: tuple[str, str] | None = None) -> dict:
+def validate(model, cache: Path, seq: str, casts=None) -> dict:
     model.eval()
     maps = CloudSet(cache / f"map-{seq}.npz")
     if maps.variants < 2:
@@ -87,8 +100,8 @@ def validate(model, cache: Path, seq: str, casts: tuple[str, str] | None = None)
         image = recall_at_k(maps.centres, db, qs.centres, descriptors(model, qs, 0))
         out.update(image_recall_at_1=round(image["recall_at_1"], 2), image_recall_at_5=round(image["recall_at_5"], 2),
                    image_n=image["n_queries"])
-    if casts:
-        out.update(casts_probe(model, cache, seq, casts))
+    if casts is not None:
+        out.update(casts_probe(model, casts))
     return out
 
 
@@ -105,9 +118,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     if args.seq in ("07", "10"):
         raise SystemExit(f"--seq {args.seq} is a test twin: validate on the twin held out of training (03)")
-    casts = tuple(args.casts.split(",")) if args.casts else None
-    if casts and (len(casts) != 2 or not all((args.cache / f"{k}-{args.seq}.npz").is_file() for k in casts)):
-        raise SystemExit(f"--casts {args.casts}: need two kinds with {args.cache}/<kind>-{args.seq}.npz each")
+    casts = load_casts(args.cache, args.seq, args.casts.split(",")) if args.casts else None
+    bar = casts_scan_context(casts) if casts is not None else {}   # once: it does not depend on the checkpoint
     if not (args.cache / f"map-{args.seq}.npz").is_file():
         raise SystemExit(f"{args.cache / f'map-{args.seq}.npz'} not found: run aggregator_data.py for {args.seq}")
     results = []
@@ -115,7 +127,7 @@ def main(argv=None) -> int:
         ck = torch.load(path, weights_only=False)
         model = Aggregator(**ck["config"])
         model.load_state_dict(ck["model"])
-        rec = {"checkpoint": str(path), "step": ck.get("step"), **validate(model, args.cache, args.seq, casts)}
+        rec = {"checkpoint": str(path), "step": ck.get("step"), **validate(model, args.cache, args.seq, casts), **bar}
         print(json.dumps(rec), flush=True)
         results.append(rec)
     if args.json:
