@@ -210,6 +210,10 @@ def test_recall_on_a_hand_built_case():
     assert r["one_percent_k"] == 1 and r["recall_at_1pct"] == r["recall_at_1"]
     # chance: 2, 3 and 2 of the 5 sub-maps are within 25 m of the answered queries
     assert r["chance_recall_at_1"] == pytest.approx(100 * 7 / 15)
+    # per query: ranks 1, 2, 3 of the first true entry; the unanswerable query has none
+    assert r["first_true_rank"] == [1, 2, 3, None]
+    assert r["answerable"] == [True, True, True, False]
+    assert recall_at_k(db_pos, db_desc, q_pos, q_desc, max_k=2)["first_true_rank"] == [1, 2, None, None]
     lo, hi = r["recall_at_1_ci95"]
     assert lo < 100 / 3 < hi and (lo, hi) == pytest.approx(wilson_interval(1, 3))
 
@@ -225,6 +229,9 @@ def test_recall_with_an_external_ranking_and_bad_input():
     db_pos = np.zeros((3, 3))
     r = recall_at_k(db_pos, None, np.zeros((2, 3)), None, max_k=3, ranking=np.array([[0, 1, 2], [2, 1, 0]]))
     assert r["recall_at_1"] == 100.0
+    far = recall_at_k(db_pos, None, np.array([[0, 0, 0], [90.0, 0, 0]]), None, max_k=2,
+                      ranking=np.array([[0, 1, 2], [2, 1, 0]]))
+    assert far["first_true_rank"] == [1, None]   # the second query's truth is nowhere (nothing within 25 m)
     with pytest.raises(ValueError, match="database"):
         recall_at_k(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((1, 3)), np.zeros((1, 4)))
 

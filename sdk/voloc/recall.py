@@ -45,6 +45,8 @@ def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors
                 radius_m: float = TRUE_POSITIVE_RADIUS_M, ranking: np.ndarray | None = None) -> dict:
     """Recall@1..max_k (percent), Recall@1%, the counts, per-query hits at 1, the Wilson 95% interval of
     Recall@1 and its chance level (the mean share of true entries in the database over the answered queries).
+    ``first_true_rank`` gives each query's 1-based rank of its first true entry, None where the top k has none
+    (``answerable`` says whether the database has one at all).
 
     ``ranking`` (Q, >= max_k) database indices per query replaces the descriptor search (for baselines with their
     own distance, such as Scan Context)."""
@@ -61,8 +63,8 @@ def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors
     dist = np.linalg.norm(q_pos[:, None, :] - db_pos[None, :, :], axis=2)
     answerable = (dist <= radius_m).any(axis=1)
     true_at = dist[np.arange(len(q_pos))[:, None], ranking] <= radius_m      # (Q, k_max)
-    first_hit = np.where(true_at.any(axis=1), true_at.argmax(axis=1) + 1, k_max + 1)
-    first_hit = first_hit[answerable]
+    ranks = np.where(true_at.any(axis=1), true_at.argmax(axis=1) + 1, k_max + 1)
+    first_hit = ranks[answerable]
     n = int(answerable.sum())
     curve = [100.0 * float(np.mean(first_hit <= k)) if n else 0.0 for k in range(1, k_max + 1)]
     positives = (dist[answerable] <= radius_m).sum(axis=1)
@@ -72,7 +74,8 @@ def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors
             "chance_recall_at_1": 100.0 * float(np.mean(positives / n_db)) if n else 0.0,
             "recall_at_1pct": curve[one_pct - 1], "one_percent_k": one_pct,
             "curve": curve[:max_k], "hit_at_1": (true_at[:, 0] & answerable).tolist(),
-            "answerable": answerable.tolist()}
+            "answerable": answerable.tolist(),
+            "first_true_rank": [int(r) if r <= k_max else None for r in ranks]}
 
 
 def plot_recall_curves(curves: dict[str, list[float]], path, title: str = "Recall@K") -> None:

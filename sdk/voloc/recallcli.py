@@ -206,7 +206,7 @@ def _eval_recall(args) -> int:
                "(VO excluded)",
                "aggregator": encoder.aggregator.path.name, "aggregator_sha256": encoder.aggregator.sha256,
                "fp32_aggregator": fp32.path.name, "curves": curves, "hit_at_1": main["hit_at_1"],
-               "truth": truth.round(2).tolist()}
+               "truth_rank": main["first_true_rank"], "truth": truth.round(2).tolist()}
     if args.lidar:
         from .scancontext import rank
 
@@ -267,6 +267,7 @@ def _eval_recall(args) -> int:
             out["lidar_query_verified_recall_at_1"] = lvr["recall_at_1"]
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
         details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
+                        "verified_truth_rank": vr["first_true_rank"],
                         "sequence_recall_at_1_ci95": sr["recall_at_1_ci95"],
                         "sequence_position_error_m_median": float(np.median(seq_err[seq_hit]))
                         if seq_hit.any() else None,
@@ -306,6 +307,13 @@ def _eval_recall(args) -> int:
           f"R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
           f"LiDAR R@1 {pct(out['lidar_query_recall_at_1'])}  Scan Context R@1 {pct(out['scan_context_recall_at_1'])}  "
           f"query {out['query_ms']:.1f} ms{verified}")
+    ranks = details.get("verified_truth_rank", details["truth_rank"])
+    missed = [f"{i} ({'-' if r is None else r})" for i, (r, ok) in enumerate(zip(ranks, main["answerable"]))
+              if ok and r != 1]
+    if missed:   # the windows the answer gets wrong and where their truth ranks ('-': not in the top 25)
+        more = f" and {len(missed) - 12} more (the JSON's details)" if len(missed) > 12 else ""
+        print(f"  missed at 1{' after verification' if 'verified_truth_rank' in details else ''}, window (rank of "
+              f"its truth): {', '.join(missed[:12])}{more}")
     if args.client:
         print(f"client ({out['client_windows']} windows as a session makes them): R@1 {pct(out['client_recall_at_1'])}"
               f" R@5 {pct(out['client_recall_at_5'])}, with the sequence filter R@1 "
