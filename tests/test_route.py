@@ -22,6 +22,7 @@ def test_route_joins_consecutive_centres_of_each_sequence_in_frame_order():
                                      ("b", 0, 500.0, 0.0), ("b", 10, 560.0, 0.0)), smooth=1)
     links = {(tuple(a), tuple(b)) for a, b in zip(r.starts, r.ends)}
     assert links == {((0.0, 0.0), (20.0, 0.0)), ((20.0, 0.0), (20.0, 20.0)),   # a: in frame order
+                     ((20.0, 20.0), (20.0, 40.0)),                              # and on past its last centre
                      ((500.0, 0.0), (500.0, 0.0)), ((560.0, 0.0), (560.0, 0.0))}  # b: too far apart, two points
     dist, direction = r.near([[10.0, 3.0], [24.0, 15.0], [-4.0, 3.0], [500.0, 2.0]])
     np.testing.assert_allclose(dist, [3.0, 4.0, 5.0, 2.0])
@@ -44,7 +45,38 @@ def test_smoothed_route_follows_a_turn_that_the_chords_cut():
     chords = Route.from_segments(segments(*rows), smooth=1).near(drive)[0].max()
     curve = Route.from_segments(segments(*rows)).near(drive)[0].max()
     assert chords > 2.5 and curve < 1.5 and curve < chords / 2   # measured: 2.62 and 1.20
-    assert len(Route.from_segments(segments(*rows))) == 4 * (len(keys) - 1)
+    assert len(Route.from_segments(segments(*rows))) == 4 * (len(keys) - 1) + 1   # + the reach past the end
+
+
+def test_route_runs_on_past_the_drives_last_centre_only():
+    """Key positions at 0, 20, 40 m along x: the drive began on the first and went on for up to 20 m past the
+    last (one more step would have cut another sub-map), so the route reaches 60 m and not back before 0."""
+    rows = [("a", 0, 0.0, 0.0), ("a", 10, 20.0, 0.0), ("a", 20, 40.0, 0.0)]
+    dist, direction = Route.from_segments(segments(*rows)).near([[55.0, 1.0], [65.0, 0.0], [-5.0, 0.0]])
+    np.testing.assert_allclose(dist, [1.0, 5.0, 5.0])
+    np.testing.assert_allclose(direction[0], 0.0)
+    np.testing.assert_allclose(Route.from_segments(segments(*rows), end_reach_m=0.0).near([[55.0, 1.0]])[0],
+                               [np.hypot(15.0, 1.0)])
+
+
+def test_route_gate_keeps_the_drives_last_window_whose_camera_runs_past_the_last_centre():
+    """The route's last centre is the copy at x = 115, the drive coming from the west; the query camera's path
+    runs 15 m on past its box centre. Only with the reach past the route's end does the copy there keep a fit
+    (the gate refused every point of it before: the path's far end lay 15 m beyond the route)."""
+    query, candidate = repeated_block()
+    rows = [("a", 0, 75.0, 0.0), ("a", 10, 95.0, 0.0), ("a", 20, 115.0, 0.0)]
+    path = np.array([[-15.0, 0.0], [-7.0, 0.0], [0.0, 0.0], [7.0, 0.0], [15.0, 0.0]])
+    v = BevVerifier(VerifyConfig(route_gate_m=5.0))
+    spectrum, centre = v.candidate(candidate), (100.0, 0.0, 4.0)
+
+    def fits_at_the_end(reach):
+        a = v.align(v.query(query, heading=0.0, path=path), spectrum, centre,
+                    Route.from_segments(segments(*rows), end_reach_m=reach))
+        return [pk for pk in a.peaks if np.hypot(pk[1] - 115.0, pk[2]) <= 1.5 and abs(wrap(pk[3])) <= 0.1]
+
+    assert not fits_at_the_end(0.0)
+    kept = fits_at_the_end(20.0)
+    assert kept and kept[0][0] > 0.5   # measured: 0.6 (the box clips the copy at 115 on its far side)
 
 
 def test_route_rejects_unpaired_or_non_finite_links():

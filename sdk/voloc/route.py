@@ -20,6 +20,7 @@ import numpy as np
 MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
 SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
 DIRECTION_BINS = 36  # Route.within's direction bits: 5 degrees each over [0, pi)
+END_REACH_M = 20.0  # how far a chain's ends run on along their end directions (Route.from_segments)
 RASTERS = 512       # raster pairs a Route keeps (Route.within): a query's screen of 400 and its 50 verified
 
 
@@ -39,12 +40,17 @@ class Route:
         self._lock = threading.Lock()
 
     @classmethod
-    def from_segments(cls, segments, max_link_m: float = MAX_LINK_M, smooth: int = SMOOTH_STEPS) -> Route:
+    def from_segments(cls, segments, max_link_m: float = MAX_LINK_M, smooth: int = SMOOTH_STEPS,
+                      end_reach_m: float = END_REACH_M) -> Route:
         """The route of a map's ``segments`` (``mapfile.Segment``: sequence, frame, centre): each sequence's
         centres in frame order, chained where consecutive ones are at most ``max_link_m`` apart; each chain a
         Catmull-Rom curve through its centres in ``smooth`` straight pieces per link (1: the chords), which
-        follows a turn the way the drive did instead of cutting its corner. A centre chained to neither
-        neighbour stays as a point (a zero-length link)."""
+        follows a turn the way the drive did instead of cutting its corner, and runs on ``end_reach_m`` past
+        its last centre along its last link. A drive starts on its first key position and goes on for up to one
+        key spacing (20 m) past its last (``mapbuild.key_frames``: one more would have made another sub-map),
+        and that sub-map's box holds the road there: without the reach, the gate refused every right fit of the drive's
+        last window, whose camera runs past the last centre (the twin of 10's window 44). A centre chained to
+        neither neighbour stays as a point (a zero-length link)."""
         by_sequence: dict[str, list] = {}
         for s in segments:
             by_sequence.setdefault(s.sequence, []).append((s.frame, np.asarray(s.center[:2], dtype=np.float64)))
@@ -54,19 +60,23 @@ class Route:
             chain = [entries[0][1]] if entries else []
             for (_, a), (_, b) in zip(entries, entries[1:]):
                 if np.linalg.norm(b - a) > max_link_m:
-                    cls._add_chain(chain, smooth, starts, ends)
+                    cls._add_chain(chain, smooth, starts, ends, end_reach_m)
                     chain = []
                 chain.append(b)
-            cls._add_chain(chain, smooth, starts, ends)
+            cls._add_chain(chain, smooth, starts, ends, end_reach_m)
         return cls(starts, ends)
 
     @staticmethod
-    def _add_chain(chain: list, smooth: int, starts: list, ends: list) -> None:
+    def _add_chain(chain: list, smooth: int, starts: list, ends: list, reach: float = 0.0) -> None:
         if len(chain) == 1:
             starts.append(chain[0])
             ends.append(chain[0])
             return
         p = np.array(chain)
+        out = p[-1] - p[-2]   # the reach past the last centre, straight on (the drive starts on its first)
+        if reach > 0 and np.any(out):
+            starts.append(p[-1])
+            ends.append(p[-1] + reach * out / np.linalg.norm(out))
         p = np.vstack([p[:1], p, p[-1:]])          # the ends repeat: the curve starts and stops on them
         t = np.arange(max(int(smooth), 1))[:, None] / max(int(smooth), 1)
         for k in range(1, len(p) - 2):
