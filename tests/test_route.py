@@ -57,6 +57,9 @@ def test_route_runs_on_past_the_drives_last_centre_only():
     np.testing.assert_allclose(direction[0], 0.0)
     np.testing.assert_allclose(Route.from_segments(segments(*rows), end_reach_m=0.0).near([[55.0, 1.0]])[0],
                                [np.hypot(15.0, 1.0)])
+    for bad in (-1.0, np.nan):
+        with pytest.raises(ValueError, match="end_reach_m"):
+            Route.from_segments(segments(*rows), end_reach_m=bad)
 
 
 def test_route_gate_keeps_the_drives_last_window_whose_camera_runs_past_the_last_centre():

@@ -310,7 +310,7 @@ def _eval_recall(args) -> int:
     ranks = details.get("verified_truth_rank", details["truth_rank"])
     missed = [f"{i} ({'-' if r is None else r})" for i, (r, ok) in enumerate(zip(ranks, main["answerable"]))
               if ok and r != 1]
-    if missed:   # the windows the answer gets wrong and where their truth ranks ('-': not in the top 25)
+    if missed:   # the windows the answer gets wrong and where their truth ranks ('-': not in the ranking's top 25)
         more = f" and {len(missed) - 12} more (the JSON's details)" if len(missed) > 12 else ""
         print(f"  missed at 1{' after verification' if 'verified_truth_rank' in details else ''}, window (rank of "
               f"its truth): {', '.join(missed[:12])}{more}")

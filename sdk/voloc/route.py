@@ -20,7 +20,7 @@ import numpy as np
 MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
 SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
 DIRECTION_BINS = 36  # Route.within's direction bits: 5 degrees each over [0, pi)
-END_REACH_M = 20.0  # how far a chain's ends run on along their end directions (Route.from_segments)
+END_REACH_M = 20.0  # how far each chain runs on past its last centre (Route.from_segments: one key spacing)
 RASTERS = 512       # raster pairs a Route keeps (Route.within): a query's screen of 400 and its 50 verified
 
 
@@ -48,9 +48,11 @@ class Route:
         follows a turn the way the drive did instead of cutting its corner, and runs on ``end_reach_m`` past
         its last centre along its last link. A drive starts on its first key position and goes on for up to one
         key spacing (20 m) past its last (``mapbuild.key_frames``: one more would have made another sub-map),
-        and that sub-map's box holds the road there: without the reach, the gate refused every right fit of the drive's
-        last window, whose camera runs past the last centre (the twin of 10's window 44). A centre chained to
-        neither neighbour stays as a point (a zero-length link)."""
+        and that sub-map's box holds the road there: without the reach, the gate refused every right fit of
+        the drive's last window, whose camera runs past the last centre (the twin of 10's window 44). A centre
+        chained to neither neighbour stays as a point (a zero-length link)."""
+        if not np.isfinite(end_reach_m) or end_reach_m < 0:
+            raise ValueError(f"a route's end_reach_m must be >= 0 (0: none), got {end_reach_m!r}")
         by_sequence: dict[str, list] = {}
         for s in segments:
             by_sequence.setdefault(s.sequence, []).append((s.frame, np.asarray(s.center[:2], dtype=np.float64)))
