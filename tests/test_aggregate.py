@@ -121,6 +121,28 @@ def test_training_pool_joins_several_query_kinds_by_world(tmp_path):
         Pool(tmp_path, "qref,pqreff", ["00", "05"])
 
 
+def test_a_pooled_database_keeps_lidar_clouds_at_their_scale(tmp_path):
+    """Only query clouds get the VO's scale jitter; a map,view pool (both made from LiDAR) gets none, and a
+    query pool beside it does."""
+    pytest.importorskip("torch")
+    from aggregator_data import CloudSet
+    from train_aggregator import Pool
+
+    for kind, seed in (("map", 0), ("view", 1), ("qref", 2)):
+        _cache_file(tmp_path / f"{kind}-00.npz", [[0, 0, 0], [5, 0, 0]], seed=seed)
+    db = Pool(tmp_path, "map,view", ["00"])
+    assert len(db) == 4 and db.set_kinds == ["map", "view"]
+    for j, (kind, i) in enumerate([("map", 0), ("map", 1), ("view", 0), ("view", 1)]):
+        raw = CloudSet(tmp_path / f"{kind}-00.npz").cloud(i, 0)
+        want = aggregator_input(raw[:, :3], raw[:, 3:])
+        np.testing.assert_allclose(db.cloud(j, np.random.default_rng(j), 640, variant=0), want, rtol=1e-6)
+    q = Pool(tmp_path, "qref", ["00"])
+    raw = CloudSet(tmp_path / "qref-00.npz").cloud(0, 0)
+    plain = aggregator_input(raw[:, :3], raw[:, 3:])
+    scale = q.cloud(0, np.random.default_rng(0), 640, variant=0)[:, :3] / plain[:, :3]
+    assert np.ptp(scale) < 1e-5 and 0.95 <= scale.mean() <= 1.05 and abs(scale.mean() - 1.0) > 1e-4
+
+
 def test_two_casts_probe_scores_a_descriptor_against_the_same_windows(tmp_path):
     torch = pytest.importorskip("torch")
     from validate_aggregator import casts_probe, casts_scan_context, load_casts

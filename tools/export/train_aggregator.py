@@ -65,16 +65,18 @@ N_POS, N_NEG, N_HARD, N_FRESH = 2, 18, 12, 4
 
 class Pool:
     """All clouds of one kind over several worlds, with global indices. ``kind`` may name several comma-separated
-    kinds (``qref,pqref``: two sources of query clouds pooled; a cloud's world is its file's sequence)."""
+    kinds (``qref,pqref``: two sources of query clouds pooled; ``map,view``: sub-maps and their camera views as one
+    database; a cloud's world is its file's sequence)."""
 
     def __init__(self, cache: Path, kind: str, seqs):
         self.kinds = kind.split(",")
-        self.sets = []
+        self.sets, self.set_kinds = [], []
         for k in self.kinds:  # every kind named must be there: a misspelt one would shrink the pool silently
             found = [CloudSet(p) for s in seqs if (p := cache / f"{k}-{s}.npz").is_file()]
             if not found:
                 raise SystemExit(f"no {k} clouds in {cache} for {list(seqs)}")
             self.sets += found
+            self.set_kinds += [k] * len(found)
         self.kind = kind
         self.index = [(k, i) for k, cs in enumerate(self.sets) for i in range(len(cs))]
         self.world = np.array([self.sets[k].seq for k, _ in self.index])  # the twin each cloud belongs to
@@ -100,7 +102,7 @@ class Pool:
         if len(c) > max_points:
             c = c[rng.choice(len(c), max_points, replace=False)]
         x = aggregator_input(c[:, :3], c[:, 3:])
-        if self.kind not in SUBMAP_KINDS:   # the VO's metric scale error; LiDAR (and its views) have none
+        if self.set_kinds[k] not in SUBMAP_KINDS:   # the VO's metric scale error; LiDAR (and its views) have none
             x[:, :3] *= rng.uniform(0.95, 1.05)
         if self.feature_dropout and rng.random() < self.feature_dropout:
             x[:, 3:] = 0.0
@@ -335,7 +337,8 @@ def main(argv=None) -> int:
                     "several comma-separated cache kinds pooled (e.g. qref,pqref with pseudo clouds linked in as "
                     "pqref-XX.npz)")
     ap.add_argument("--maps", default="map", help="the database side: map (LiDAR sub-maps) or view (their "
-                    "camera views, voloc.camview: what `voloc build-map --views` describes)")
+                    "camera views, voloc.camview: what `voloc build-map --views` describes), or both "
+                    "comma-separated (map,view: one database pool)")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--mining", choices=("batch", "bank"), default="batch", help="batch: tuples from the other "
                     "places of each step's batch, negatives mined by the current embedding (default); bank: "
