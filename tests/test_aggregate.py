@@ -131,7 +131,7 @@ def test_a_pooled_database_keeps_lidar_clouds_at_their_scale(tmp_path):
     for kind, seed in (("map", 0), ("view", 1), ("qref", 2)):
         _cache_file(tmp_path / f"{kind}-00.npz", [[0, 0, 0], [5, 0, 0]], seed=seed)
     db = Pool(tmp_path, "map,view", ["00"])
-    assert len(db) == 4 and db.set_kinds == ["map", "view"]
+    assert len(db) == 4 and [cs.kind for cs in db.sets] == ["map", "view"]
     for j, (kind, i) in enumerate([("map", 0), ("map", 1), ("view", 0), ("view", 1)]):
         raw = CloudSet(tmp_path / f"{kind}-00.npz").cloud(i, 0)
         want = aggregator_input(raw[:, :3], raw[:, 3:])

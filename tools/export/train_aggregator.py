@@ -70,13 +70,12 @@ class Pool:
 
     def __init__(self, cache: Path, kind: str, seqs):
         self.kinds = kind.split(",")
-        self.sets, self.set_kinds = [], []
+        self.sets = []
         for k in self.kinds:  # every kind named must be there: a misspelt one would shrink the pool silently
             found = [CloudSet(p) for s in seqs if (p := cache / f"{k}-{s}.npz").is_file()]
             if not found:
                 raise SystemExit(f"no {k} clouds in {cache} for {list(seqs)}")
             self.sets += found
-            self.set_kinds += [k] * len(found)
         self.kind = kind
         self.index = [(k, i) for k, cs in enumerate(self.sets) for i in range(len(cs))]
         self.world = np.array([self.sets[k].seq for k, _ in self.index])  # the twin each cloud belongs to
@@ -102,7 +101,7 @@ class Pool:
         if len(c) > max_points:
             c = c[rng.choice(len(c), max_points, replace=False)]
         x = aggregator_input(c[:, :3], c[:, 3:])
-        if self.set_kinds[k] not in SUBMAP_KINDS:   # the VO's metric scale error; LiDAR (and its views) have none
+        if cs.kind not in SUBMAP_KINDS:   # the VO's metric scale error; LiDAR (and its views) have none
             x[:, :3] *= rng.uniform(0.95, 1.05)
         if self.feature_dropout and rng.random() < self.feature_dropout:
             x[:, 3:] = 0.0
