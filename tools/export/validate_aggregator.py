@@ -118,10 +118,10 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     if args.seq in ("07", "10"):
         raise SystemExit(f"--seq {args.seq} is a test twin: validate on the twin held out of training (03)")
-    casts = load_casts(args.cache, args.seq, args.casts.split(",")) if args.casts else None
-    bar = casts_scan_context(casts) if casts is not None else {}   # once: it does not depend on the checkpoint
     if not (args.cache / f"map-{args.seq}.npz").is_file():
         raise SystemExit(f"{args.cache / f'map-{args.seq}.npz'} not found: run aggregator_data.py for {args.seq}")
+    casts = load_casts(args.cache, args.seq, args.casts.split(",")) if args.casts else None
+    bar = casts_scan_context(casts) if casts is not None else {}   # once: it does not depend on the checkpoint
     results = []
     for path in args.checkpoints:
         ck = torch.load(path, weights_only=False)
