@@ -307,13 +307,14 @@ def _eval_recall(args) -> int:
           f"R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
           f"LiDAR R@1 {pct(out['lidar_query_recall_at_1'])}  Scan Context R@1 {pct(out['scan_context_recall_at_1'])}  "
           f"query {out['query_ms']:.1f} ms{verified}")
-    ranks = details.get("verified_truth_rank", details["truth_rank"])
+    verified_ranks = "verified_truth_rank" in details
+    ranks = details["verified_truth_rank" if verified_ranks else "truth_rank"]
     missed = [f"{i} ({'-' if r is None else r})" for i, (r, ok) in enumerate(zip(ranks, main["answerable"]))
               if ok and r != 1]
     if missed:   # the windows the answer gets wrong and where their truth ranks ('-': not in the ranking's top 25)
         more = f" and {len(missed) - 12} more (the JSON's details)" if len(missed) > 12 else ""
-        print(f"  missed at 1{' after verification' if 'verified_truth_rank' in details else ''}, window (rank of "
-              f"its truth): {', '.join(missed[:12])}{more}")
+        print(f"  missed at 1{' after verification' if verified_ranks else ''}, window (rank of its truth): "
+              f"{', '.join(missed[:12])}{more}")
     if args.client:
         print(f"client ({out['client_windows']} windows as a session makes them): R@1 {pct(out['client_recall_at_1'])}"
               f" R@5 {pct(out['client_recall_at_5'])}, with the sequence filter R@1 "
