@@ -406,3 +406,27 @@ def test_a_checkpoint_made_from_the_shipped_onnx_gives_its_descriptors(tmp_path)
     assert float(mine @ shipped) > 0.99999
     with pytest.raises(SystemExit, match="do not match"):
         export_aggregator.checkpoint_from_onnx(MODELS / "aggregator.onnx", tmp_path / "x.pt", {"fourier": 4})
+
+
+def test_a_soup_of_checkpoints_is_their_weight_average_and_refuses_another_architecture(tmp_path):
+    """export_aggregator --checkpoint A B: the exported weights are the mean of the runs' weights."""
+    torch = pytest.importorskip("torch")
+    import export_aggregator
+    from aggregator_model import Aggregator as TorchAggregator
+
+    paths = []
+    for seed, config in ((0, {"fourier": 6}), (1, {"fourier": 6}), (2, {"fourier": 4})):
+        torch.manual_seed(seed)
+        model = TorchAggregator(**config)
+        paths.append(tmp_path / f"s{seed}.pt")
+        torch.save({"model": model.state_dict(), "step": 200, "config": model.config, "args": {"seed": seed}},
+                   paths[-1])
+    soup = export_aggregator.average_checkpoints(paths[:2])
+    a, b = (torch.load(p, weights_only=False)["model"] for p in paths[:2])
+    for name, value in soup["model"].items():
+        assert torch.allclose(value, (a[name] + b[name]) / 2, atol=1e-7), name
+    assert any(not torch.equal(soup["model"][k], a[k]) for k in a)
+    assert soup["step"] == 400 and soup["args"] == [{"seed": 0}, {"seed": 1}]
+    TorchAggregator(**soup["config"]).load_state_dict(soup["model"])   # loads as one model
+    with pytest.raises(SystemExit, match="s2.pt"):
+        export_aggregator.average_checkpoints(paths)

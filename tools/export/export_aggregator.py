@@ -10,6 +10,12 @@ descriptors of both files on a fixed seeded input, pinned by the tests) and the 
 measured on real compressed clouds (sub-maps and query clouds of 07 and 10): the cosine between torch, fp32 and
 int8 descriptors.
 
+    python tools/export/export_aggregator.py --checkpoint R/s0/last.pt R/s1/last.pt R/s2/last.pt --out models
+
+with several checkpoints exports their uniform weight average (a "model soup", Wortsman et al. 2022): fine-tunes
+of one recipe from the same initial weights under different seeds, whose spread on the real queries is larger
+than the effects measured on them (session 19), averaged into one graph of the same size and speed.
+
     python tools/export/export_aggregator.py --requantize --out models --parity-maps M/03.vlmap M/05.vlmap
 
 re-quantizes the fp32 graph already in ``OUT`` (no checkpoint, no torch model): a new int8 file, its golden
@@ -198,6 +204,23 @@ def checkpoint_from_onnx(onnx_path: Path, out: Path, config: dict | None = None)
     return out
 
 
+def average_checkpoints(paths: list[Path]) -> dict:
+    """The uniform weight average of training checkpoints of one architecture: ``{"model", "config", "step",
+    "args"}`` with ``step`` the sum and ``args`` the list of each run's arguments. Refuses checkpoints of different
+    architectures, or whose parameters differ in names or shapes, naming the file."""
+    states = [torch.load(p, weights_only=False, map_location="cpu") for p in paths]
+    first = states[0]
+    for path, st in zip(paths[1:], states[1:]):
+        if st["config"] != first["config"]:
+            raise SystemExit(f"{path}: architecture {st['config']} is not {paths[0]}'s {first['config']}")
+        if {k: v.shape for k, v in st["model"].items()} != {k: v.shape for k, v in first["model"].items()}:
+            raise SystemExit(f"{path}: its parameters differ from {paths[0]}'s in names or shapes")
+    model = {k: sum(st["model"][k].double() for st in states).div(len(states)).to(v.dtype)
+             for k, v in first["model"].items()}
+    return {"model": model, "config": first["config"], "step": sum(st["step"] for st in states),
+            "args": [st["args"] for st in states] if len(states) > 1 else first["args"]}
+
+
 def _write(path: Path, text: str) -> None:
     """Write through a temporary file and a rename: a reader never sees half a file."""
     tmp = path.with_name(path.name + ".tmp")
@@ -234,7 +257,8 @@ def write_card_section(card: Path, section: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, help="the training checkpoint (RUNS/<row>/last.pt)")
+    ap.add_argument("--checkpoint", type=Path, nargs="+", help="the training checkpoint (RUNS/<row>/last.pt); "
+                    "several: export their uniform weight average (seeds of one recipe)")
     ap.add_argument("--requantize", action="store_true",
                     help="only re-quantize OUT/aggregator.onnx (no checkpoint): int8 file, golden, parity, card")
     ap.add_argument("--parity-maps", type=Path, nargs="*", default=[],
@@ -256,7 +280,7 @@ def main(argv=None) -> int:
         ap.error("--checkpoint is required (or --requantize)")
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    state = torch.load(args.checkpoint, weights_only=False, map_location="cpu")
+    state = average_checkpoints(args.checkpoint)
     model = Aggregator(**state["config"])
     model.load_state_dict(state["model"])
     model.eval()
@@ -267,7 +291,9 @@ def main(argv=None) -> int:
     golden = golden_record(fp32, int8)
     _write(args.out / "aggregator_golden.json", json.dumps(golden, indent=1) + "\n")
     _write(args.out / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
-    training = {"checkpoint": str(args.checkpoint), "step": state["step"], "args": state["args"]}
+    checkpoint = [str(p) for p in args.checkpoint]
+    training = {"checkpoint": checkpoint[0] if len(checkpoint) == 1 else checkpoint, "step": state["step"],
+                "args": state["args"]}
     cfg = {"blocks": 2, "latents": 64, "dim": 128, "self_layers": 4, "heads": 4, **state["config"]}
     lines = ["## Aggregator (place descriptor)", "",
              f"Exported {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')} by "
