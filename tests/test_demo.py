@@ -202,6 +202,10 @@ def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
     assert abs(r["fp32_verified_recall_at_1"] - r["verified_recall_at_1"]) <= 100.0 / r["n_queries"]   # +- a query
     assert r["details"]["verified_position_error_m_median"] is None or \
         r["details"]["verified_position_error_m_median"] < r["details"]["verified_centre_error_m_median"] + 1.0
+    d = r["details"]   # per window: how far the verified answer's sub-map and the aligned position are off
+    centre, position = d["verified_answer_centre_error_m"], d["verified_position_error_m"]
+    assert len(centre) == len(position) == len(d["verified_hit_at_1"])
+    assert all(e <= 25.0 for e, hit in zip(centre, d["verified_hit_at_1"]) if hit)
     heading = r["details"]["verified_heading_error_deg_median"]   # 0.3 degrees on the twins of 07 / 10
     assert heading is not None and heading < 5.0
     if r["sequence_recall_at_1"] > 0:   # the fit a session answers with lands near the truth too

@@ -268,6 +268,8 @@ def _eval_recall(args) -> int:
             curves[f"LiDAR query + verification of the top {verify_k}"] = lvr["curve"]
         details.update({"verified_recall_at_1_ci95": vr["recall_at_1_ci95"], "verified_hit_at_1": vr["hit_at_1"],
                         "verified_truth_rank": vr["first_true_rank"],
+                        "verified_answer_centre_error_m": centre_err.round(1).tolist(),
+                        "verified_position_error_m": err.round(2).tolist(),
                         "sequence_recall_at_1_ci95": sr["recall_at_1_ci95"],
                         "sequence_position_error_m_median": float(np.median(seq_err[seq_hit]))
                         if seq_hit.any() else None,
