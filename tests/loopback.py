@@ -39,7 +39,10 @@ class FaultyMapServer:
     - ``cut_after``: list of byte counts; each full or ranged file answer pops one and drops the connection
       after sending that many bytes of the body;
     - ``corrupt``: number of file answers in which one byte is flipped;
-    - ``canned``: list of ``(status, headers, body)`` answered, in order, before any normal answer;
+    - ``canned``: list of ``(status, headers, body)`` answered, in order, before any normal answer (a
+      ``Content-Length`` in the headers longer than the body sends the body and drops the connection: an answer
+      cut off mid-body);
+    - ``file_canned``: the same for the file's requests only (the manifest answers normally);
     - ``chunk_delay``: seconds to sleep between 64 KiB chunks of a file answer.
 
     Counters: ``requests`` (list of (method, path, headers dict)), ``bodies`` (each request's body),
@@ -51,6 +54,7 @@ class FaultyMapServer:
         self.cut_after: list[int] = []
         self.corrupt = 0
         self.canned: list[tuple[int, dict, bytes]] = []
+        self.file_canned: list[tuple[int, dict, bytes]] = []
         self.chunk_delay = 0.0
         self.requests: list[tuple[str, str, dict]] = []
         self.bodies: list[bytes] = []
@@ -119,6 +123,8 @@ class FaultyMapServer:
             self.requests.append((method, path, headers))
             self.bodies.append(body)
             canned = self.canned.pop(0) if self.canned else None
+            if canned is None and self.file_canned and path.endswith("/file"):
+                canned = self.file_canned.pop(0)
         if canned is not None:
             status, extra, body = canned
             return self._send(h, status, body, {"Content-Type": "application/json", **extra})
@@ -143,9 +149,12 @@ class FaultyMapServer:
         h.send_response(status)
         for k, v in headers.items():
             h.send_header(k, v)
-        h.send_header("Content-Length", str(len(body)))
+        if "Content-Length" not in headers:
+            h.send_header("Content-Length", str(len(body)))
         h.end_headers()
         h.wfile.write(body)
+        if int(headers.get("Content-Length", len(body))) > len(body):
+            h.close_connection = True
 
     def _file(self, h, headers: dict, method: str) -> None:
         data, etag = self.data, f'"{self.sha256}"'

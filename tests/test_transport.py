@@ -97,6 +97,29 @@ def test_unreachable_server_is_offline_after_the_retries():
     assert isinstance(info.value, ConnectionError) and len(sleeps) == 2
 
 
+def test_an_answer_cut_off_mid_body_is_retried_then_offline(server):
+    """Headers sent, then the connection dropped: retried like a refused connection, then OfflineError."""
+    cut = (200, {"Content-Length": "100"}, b'{"maps": [')
+    sleeps = []
+    server.canned = [cut]
+    with Transport(server.url, retries=2, sleep=sleeps.append) as t:
+        assert t.maps()[0]["id"] == "t"   # the retry got the whole answer
+        assert len(sleeps) == 1
+        server.canned = [cut] * 3
+        with pytest.raises(OfflineError, match="after 3 attempt") as info:
+            t.maps()
+    assert isinstance(info.value, ConnectionError) and len(sleeps) == 3
+
+
+@pytest.mark.parametrize("body, reason", [(b"<html>proxy login</html>", "not JSON"), (b"[1, 2]", "not a JSON object"),
+                                          (b'{"servers": []}', "no 'maps' field")])
+def test_a_200_that_is_not_the_protocol_is_a_server_error(server, body, reason):
+    server.canned = [(200, {"Content-Type": "text/html"}, body)]
+    with Transport(server.url, retries=0) as t, pytest.raises(ServerError, match=reason) as info:
+        t.maps()
+    assert info.value.status == 200 and "/v1/maps" in str(info.value)
+
+
 def test_api_key_and_body_are_sent(server):
     with Transport(server.url, api_key="abc") as t:
         answer = t.localize_descriptor("t", np.ones(256), top_k=3, prior=((1, 2, 3), 10))

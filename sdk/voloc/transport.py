@@ -40,6 +40,10 @@ log = logging.getLogger("voloc.transport")
 DEFAULT_TIMEOUT = (3.05, 30.0)  # (connect, read) seconds
 RETRY_STATUSES = frozenset({429, 500, 502, 503, 504})
 PERMANENT_ERRORS = frozenset({"aggregator_unavailable"})
+# retried, then OfflineError: nothing answered, or the answer was cut off mid-body (headers sent, then the
+# connection dropped) or its content encoding broken
+TRANSIENT_ERRORS = (requests.ConnectionError, requests.Timeout, requests.exceptions.ChunkedEncodingError,
+                    requests.exceptions.ContentDecodingError)
 Progress = Callable[[int, int | None], None]
 
 
@@ -118,14 +122,14 @@ class Transport:
 
     def maps(self) -> list[dict]:
         """Manifests of every map on the server."""
-        return self._request("GET", "/v1/maps").json()["maps"]
+        return _answer(self._request("GET", "/v1/maps"), "maps")
 
     def manifest(self, map_id: str) -> dict:
         """``{"id", "version", "size", "sha256", "segments", "descriptor_dim", "created", "models", ...}``."""
-        return self._request("GET", f"/v1/maps/{_quote(map_id)}").json()
+        return _answer(self._request("GET", f"/v1/maps/{_quote(map_id)}"))
 
     def health(self) -> dict:
-        return self._request("GET", "/healthz").json()
+        return _answer(self._request("GET", "/healthz"))
 
     def download(self, map_id: str, out: BinaryIO, *, offset: int = 0, etag: str | None = None,
                  progress: Progress | None = None, chunk_size: int = 1 << 16) -> int:
@@ -189,7 +193,7 @@ class Transport:
     def _localize(self, path: str, map_id: str | None, body: bytes, media_type: str) -> dict:
         params = {"map_id": map_id} if map_id is not None else None
         r = self._request("POST", path, params=params, data=body, headers={"Content-Type": media_type})
-        answer = r.json()
+        answer = _answer(r)
         answer["bytes_sent"] = len(body)
         answer["bytes_received"] = len(r.content)
         return answer
@@ -202,7 +206,7 @@ class Transport:
             try:
                 r = self.session.request(method, url, params=params, data=data, headers=headers,
                                          timeout=self.timeout, stream=stream)
-            except (requests.ConnectionError, requests.Timeout) as exc:
+            except TRANSIENT_ERRORS as exc:   # no answer, or one cut off mid-body
                 if last:
                     raise OfflineError(f"{url}: the map server could not be reached after {attempt + 1} attempt(s) "
                                        f"({_reason(exc)})", url=url) from exc
@@ -230,6 +234,21 @@ class Transport:
 
     def _backoff(self, attempt: int) -> float:
         return min(self.max_backoff, self.backoff * 2 ** attempt) * (0.5 + random.random() / 2)
+
+
+def _answer(r: requests.Response, key: str | None = None):
+    """The JSON object of a successful answer (or its ``key``); ``ServerError`` naming the URL when the body is
+    not a JSON object (a proxy's HTML page, a truncated body) or lacks ``key``."""
+    try:
+        body = r.json()
+    except ValueError as exc:
+        raise ServerError(f"{r.url}: the server's answer ({r.status_code}) is not JSON: {r.text[:120].strip()!r}",
+                          url=r.url, status=r.status_code, detail=r.text[:300]) from exc
+    if not isinstance(body, dict) or (key is not None and key not in body):
+        what = f"has no {key!r} field" if isinstance(body, dict) else "is not a JSON object"
+        raise ServerError(f"{r.url}: the server's answer ({r.status_code}) {what}", url=r.url, status=r.status_code,
+                          detail=str(body)[:300])
+    return body if key is None else body[key]
 
 
 def _status_error(url: str, status: int, detail: str) -> Exception:
