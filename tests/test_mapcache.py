@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from loopback import FaultyMapServer, dead_url, fetch_in_child, make_map
-from voloc.errors import DownloadError, MapNotFoundError, OfflineError
+from voloc.errors import DownloadError, MapNotFoundError, OfflineError, ServerError
 from voloc.mapcache import MapCache, TqdmProgress, parse_map_url
 from voloc.mapfile import MapFile
 from voloc.transport import Transport
@@ -144,6 +144,22 @@ def test_new_version_on_the_server_replaces_the_cached_one(server, tmp_path):
     path = cache.fetch(url)
     assert _sha(path) == server.sha256 != old
     assert json.loads((path.parent / "map.json").read_text())["sha256"] == server.sha256
+
+
+def test_a_failing_file_server_falls_back_to_the_cached_version(server, tmp_path):
+    """The manifest names a new version, then the file's server answers 503: the verified old copy is used."""
+    cache = _cache(tmp_path / "cache")
+    url = f"{server.url}/v1/maps/city"
+    old = cache.fetch(url)
+    old_sha = _sha(old)
+    server.set_map(make_map(tmp_path / "v2.vlmap", 401, seed=9, map_id="city")[0])
+    down = (503, {}, json.dumps({"detail": "storage down"}).encode())
+    server.file_canned = [down] * 2   # both attempts (retries=1)
+    assert cache.fetch(url) == old and _sha(old) == old_sha
+    server.file_canned = [down] * 2   # with nothing cached the server's error stands
+    with pytest.raises(ServerError, match="storage down"):
+        _cache(tmp_path / "empty").fetch(url)
+    assert _sha(cache.fetch(url)) == server.sha256   # the file's server is back: the new version
 
 
 def test_resume_of_a_changed_file_starts_over(server, tmp_path):

@@ -160,9 +160,11 @@ class MapCache:
                     return entry.file
                 try:
                     return self._download(transport, entry, manifest, base, progress)
-                except OfflineError as exc:
+                except (OfflineError, ServerError) as exc:   # cut off, or the file's server failing
                     cached = self._verified(entry)
                     if cached is None:
+                        if isinstance(exc, ServerError):
+                            raise
                         raise OfflineError(f"{url_or_path}: download interrupted and no earlier version is "
                                            f"cached ({exc}); the partial file is kept and resumed next time",
                                            url=str(url_or_path)) from exc
