@@ -185,6 +185,14 @@ def test_qpc_with_an_aggregator_and_several_maps(tmp_path):
         assert np.allclose(np.sort(xyz[:, 0]), np.sort(pts[:, 0]), atol=wire.DEFAULT_QPC_XYZ_STEP / 2 + 1e-4)
         with pytest.raises(RequestRejectedError, match="map_id is required"):
             t.localize_descriptor(None, desc_a[0])
+        # a JSON body may name the map itself, which a server of several maps needs
+        r = requests.post(f"{url}/v1/localize", json={"descriptor": desc_b[5].tolist(), "map_id": "b"})
+        assert r.status_code == 200, r.text
+        assert r.json()["map_id"] == "b" and r.json()["top_k"][0]["segment_id"] == 5
+        for body_id, query, status, message in ((["b"], "", 422, "must be a string"), ("b", "?map_id=a", 422, "differ"),
+                                                ("c", "", 404, "no map 'c'")):
+            r = requests.post(f"{url}/v1/localize{query}", json={"descriptor": desc_b[5].tolist(), "map_id": body_id})
+            assert r.status_code == status and message in r.json()["detail"], r.text
         assert t.localize_descriptor("a", desc_a[7])["top_k"][0]["segment_id"] == 7
         assert t.health()["aggregator"] is True
 

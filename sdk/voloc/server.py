@@ -338,19 +338,21 @@ class _Localizer:
 
     async def descriptor(self, map_id: str | None, content_type: str, body: bytes) -> bytes:
         """``POST /v1/localize``: binary (``voloc.wire``) or JSON body."""
-        served = self.pick(map_id)
         try:
             if content_type.startswith("application/json") or (not content_type and body[:1] == b"{"):
                 try:
                     obj = json.loads(body)
                 except ValueError as exc:
                     raise WireFormatError(f"JSON request is not valid JSON ({exc})") from None
-                if isinstance(obj, dict) and obj.get("map_id") not in (None, served.map_id):
-                    if map_id is not None:
-                        raise _HTTPError(422, "invalid_request", "map_id in the query and in the body differ")
-                    served = self.pick(obj["map_id"])
+                named = obj.get("map_id") if isinstance(obj, dict) else None   # the body may name the map
+                if named is not None and not isinstance(named, str):
+                    raise WireFormatError(f"map_id in the body must be a string, got {type(named).__name__}")
+                if None not in (map_id, named) and named != map_id:
+                    raise _HTTPError(422, "invalid_request", "map_id in the query and in the body differ")
+                served = self.pick(map_id if map_id is not None else named)
                 req = wire.descriptor_request_from_json(obj)
             else:
+                served = self.pick(map_id)
                 req = wire.decode_descriptor_request(body)
         except WireFormatError as exc:
             raise _HTTPError(422, "invalid_request", str(exc)) from None
