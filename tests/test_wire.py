@@ -77,7 +77,10 @@ def test_json_form_is_validated_like_the_binary_one():
     assert req.top_k == 3 and req.prior == wire.Prior((1.0, 2.0, 3.0), 9.0)
     for bad, message in [({"descriptor": [1.0, float("nan")]}, "NaN"), ({"descriptor": "abc"}, "list of numbers"),
                          ({"descriptor": [1.0], "top_k": 1000}, "top_k"), ({"descriptor": [1.0], "x": 1}, "unknown"),
-                         ({"descriptor": [1.0], "prior": {"center": [0, 0]}}, "prior")]:
+                         ({"descriptor": [1.0], "prior": {"center": [0, 0]}}, "prior"),
+                         ({"descriptor": [1.0, 10 ** 400]}, "out of range"), ({"descriptor": [1.0, 1e300]}, "float32"),
+                         ({"descriptor": [1.0], "prior": {"center": [10 ** 400, 0, 0], "radius": 5}}, "prior"),
+                         ({"descriptor": [1.0], "prior": {"center": [0, 0, 0], "radius": 10 ** 400}}, "prior")]:
         with pytest.raises(WireFormatError, match=message):
             wire.descriptor_request_from_json(bad)
 

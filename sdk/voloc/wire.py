@@ -123,7 +123,7 @@ def make_prior(prior) -> Prior | None:
         center, radius = prior
         c = np.asarray(center, dtype=np.float64).reshape(3)
         r = float(radius)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"prior must be (center [x, y, z], radius), got {prior!r}") from None
     if not np.all(np.isfinite(c)) or not math.isfinite(r) or r <= 0:
         raise ValueError(f"prior centre must be finite and radius positive, got centre {c.tolist()} radius {r}")
@@ -232,9 +232,14 @@ def descriptor_request_from_json(obj) -> DescriptorRequest:
     desc = obj.get("descriptor")
     if not isinstance(desc, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in desc):
         raise WireFormatError("JSON request: 'descriptor' must be a list of numbers")
-    values = np.asarray(desc, dtype=np.float64)
+    try:
+        values = np.asarray(desc, dtype=np.float64)
+    except OverflowError:   # an integer beyond any float
+        raise WireFormatError("JSON request: descriptor has a value out of range") from None
+    with np.errstate(over="ignore"):
+        values = values.astype(np.float32)
     if not np.all(np.isfinite(values)):
-        raise WireFormatError("JSON request: descriptor contains NaN or inf")
+        raise WireFormatError("JSON request: descriptor contains NaN or inf, or a value beyond float32")
     top_k = obj.get("top_k", 5)
     if not isinstance(top_k, int) or isinstance(top_k, bool):
         raise WireFormatError(f"JSON request: top_k must be an integer, got {top_k!r}")
@@ -247,7 +252,7 @@ def descriptor_request_from_json(obj) -> DescriptorRequest:
             prior = make_prior((prior["center"], prior["radius"]))
         except ValueError as exc:
             raise WireFormatError(f"JSON request: {exc}") from None
-    return DescriptorRequest(descriptor=values.astype(np.float32), top_k=top_k, prior=prior, dtype="float32")
+    return DescriptorRequest(descriptor=values, top_k=top_k, prior=prior, dtype="float32")
 
 
 # ------------------------------------------------------------------------------------------------------- QPC
