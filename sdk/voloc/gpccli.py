@@ -98,14 +98,27 @@ def _build_map(args) -> int:
     if (args.seq_dir is None) == (args.submaps is None):
         print("voloc: error: build-map needs exactly one of SEQ_DIR and --submaps DIR", file=sys.stderr)
         return 2
-    if args.max_range is not None and args.submaps is not None:
-        print("voloc: error: --max-range applies to SEQ_DIR (the sub-maps in --submaps DIR are cut already)",
+    if args.submaps is not None and (args.max_range is not None or args.poses is not None):
+        flag = "--max-range" if args.max_range is not None else "--poses"
+        print(f"voloc: error: {flag} applies to SEQ_DIR (the sub-maps in --submaps DIR are cut already)",
               file=sys.stderr)
+        return 2
+    if args.views and args.no_descriptors:
+        print("voloc: error: --views describes the sub-maps; it has no use with --no-descriptors", file=sys.stderr)
         return 2
     try:
         config = SubmapConfig() if args.max_range is None else SubmapConfig(max_range=args.max_range)
     except ValueError as exc:
         print(f"voloc: error: --max-range: {exc}", file=sys.stderr)
+        return 2
+    import numpy as np
+
+    from .mapfile import DEFAULT_BOX_SIZE, _xyz_step
+
+    try:   # checked before the sub-maps are encoded, not when the file is written at the end
+        _xyz_step(np.asarray(DEFAULT_BOX_SIZE, np.float64), args.xyz_step or None)
+    except ValueError as exc:
+        print(f"voloc: error: --xyz-step: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     if out.exists() and not args.force:
