@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from voloc import __version__
 from voloc.cli import main
 
@@ -44,6 +46,45 @@ def test_build_map_refuses_a_bad_max_range_by_name(tmp_path, capsys):
         assert main(argv) == 2
         assert "--max-range" in capsys.readouterr().err
     assert not (tmp_path / "m.vlmap").exists()
+
+
+@pytest.mark.parametrize("extra, named", [(["--xyz-step", "-0.1"], "--xyz-step"),
+                                          (["--xyz-step", "0.0001"], "too fine"),
+                                          (["--xyz-step", "nan"], "--xyz-step"),
+                                          (["--submaps", "S", "--poses", "p.txt"], "--poses"),
+                                          (["--views", "--no-descriptors"], "--views")])
+def test_build_map_refuses_bad_or_conflicting_options_before_any_work(tmp_path, capsys, extra, named):
+    """Refused by name with exit status 2 at once, not after every sub-map is encoded (nor silently ignored)."""
+    seq = tmp_path / "sequences" / "00"
+    extra = [str(tmp_path) if a == "S" else a for a in extra]
+    argv = ["build-map", *([] if "--submaps" in extra else [str(seq)]), "--out", str(tmp_path / "m.vlmap"), *extra]
+    assert main(argv) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "m.vlmap").exists()
+
+
+def test_eval_recall_refuses_submaps_without_the_lidar_query_and_bench_query_an_empty_run(tmp_path, capsys):
+    argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
+            str(tmp_path / "r.json"), "--submaps", str(tmp_path)]
+    assert main(argv) == 1
+    assert "--lidar" in capsys.readouterr().err
+    for flag in ("--repeat", "--points"):
+        assert main(["bench", "query", "--json", str(tmp_path / "q.json"), flag, "0"]) == 2
+        assert "--repeat and --points must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists() and not (tmp_path / "q.json").exists()
+
+
+def test_bench_query_times_a_sequence_that_has_no_poses(kitti_root, tmp_path):
+    """The benchmark only times the clouds: a camera sequence without ground truth (KITTI 11-21) is fine."""
+    import json
+
+    seq = tmp_path / "sequences" / "04"
+    seq.mkdir(parents=True)
+    for name in ("image_0", "calib.txt", "times.txt"):
+        (seq / name).symlink_to(kitti_root / "sequences" / "04" / name)
+    out = tmp_path / "q.json"
+    assert main(["bench", "query", "--seq", str(seq), "--json", str(out), "--repeat", "1"]) == 0
+    assert json.loads(out.read_text())["clouds"] >= 1
 
 
 def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):

@@ -16,6 +16,7 @@ pytest.importorskip("embreex")
 
 from voloc.aggregate import default_aggregator_path
 from voloc.demo import run_demo
+from voloc.mapfile import MapFile
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 SMALL = dict(seed=2, loop_m=150.0, laps=0.8)
@@ -175,7 +176,7 @@ def test_jpeg_bytes_grow_with_quality():
     assert 0 < jpeg_bytes(image, 50) < jpeg_bytes(image, 90) < jpeg_bytes(image, 100)
 
 
-def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
+def test_eval_recall_on_the_demo_world(demo_run, tmp_path, capsys):
     """The benchmark command end to end (VO, queries, the LiDAR and Scan Context baselines, verification) on the
     demo's world and map: every field of the contract, and verification does not lose to the descriptor alone
     (the demo loop measured 31.6% -> 78.9% on 2026-12-16)."""
@@ -206,6 +207,16 @@ def test_eval_recall_on_the_demo_world(demo_run, tmp_path):
     centre, position = d["verified_answer_centre_error_m"], d["verified_position_error_m"]
     assert len(centre) == len(position) == len(d["verified_hit_at_1"])
     assert all(e <= 25.0 for e, hit in zip(centre, d["verified_hit_at_1"]) if hit)
+    printed = capsys.readouterr().out   # each missed window with its truth's rank and how far the answer is
+    with MapFile.open(report.summary["map"]["path"]) as m:
+        centres = np.array([seg.center for seg in m.segments])
+    truth = np.array(d["truth"])
+    answerable = (np.linalg.norm(truth[:, None] - centres[None], axis=2) <= 25.0).any(axis=1)
+    missed = [i for i, hit in enumerate(d["verified_hit_at_1"]) if answerable[i] and not hit]
+    for i in missed[:12]:
+        rank = d["verified_truth_rank"][i]
+        assert f"{i} ({'-' if rank is None else rank}, {centre[i]:.0f} m)" in printed
+    assert ("how far the answer is" in printed) == bool(missed)
     heading = r["details"]["verified_heading_error_deg_median"]   # 0.3 degrees on the twins of 07 / 10
     assert heading is not None and heading < 5.0
     if r["sequence_recall_at_1"] > 0:   # the fit a session answers with lands near the truth too

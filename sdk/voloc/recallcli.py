@@ -106,13 +106,14 @@ def run_vo_cached(seq, vo_cache=None, progress=None):
     return result
 
 
-def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
-    """The QPCs of a camera sequence and their true box centres in the map frame."""
+def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True, need_truth: bool = True):
+    """The QPCs of a camera sequence and their true box centres in the map frame (None with ``need_truth=False``
+    and no pose file: a benchmark that only times the clouds)."""
     from .kitti import load_sequence
     from .qpc import QPCConfig, build_qpc, travelled_distance, window_starts
 
     seq = load_sequence(seq_dir, poses=poses)
-    if seq.poses is None:
+    if seq.poses is None and need_truth:
         from .errors import DatasetError
 
         raise DatasetError("the query sequence needs a pose file for the ground truth (--poses)", seq_dir)
@@ -121,7 +122,7 @@ def query_windows(seq_dir, poses=None, vo_cache=None, refined: bool = True):
     dist = travelled_distance(result)
     qpcs = [q for s in window_starts(float(dist[-1]), config)
             if (q := build_qpc(result, s, config, dist, refined=refined)) is not None]
-    return seq, result, qpcs, true_centres(seq, qpcs)
+    return seq, result, qpcs, true_centres(seq, qpcs) if seq.poses is not None else None
 
 
 def lidar_queries(lidar_dir, qpcs, truth) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -156,6 +157,10 @@ def _eval_recall(args) -> int:
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
     if verify_k < 0:
         print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
+        return 1
+    if args.submaps and not args.lidar:
+        print("voloc: error: --submaps is the Scan Context baseline's database, which runs on the LiDAR query: "
+              "pass --lidar SEQ_DIR too", file=sys.stderr)
         return 1
     chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight, "screen_k": args.screen_k}
     if args.client and (args.verify_k is not None or any(v is not None for v in chosen.values())):
@@ -311,12 +316,13 @@ def _eval_recall(args) -> int:
           f"query {out['query_ms']:.1f} ms{verified}")
     verified_ranks = "verified_truth_rank" in details
     ranks = details["verified_truth_rank" if verified_ranks else "truth_rank"]
-    missed = [f"{i} ({'-' if r is None else r})" for i, (r, ok) in enumerate(zip(ranks, main["answerable"]))
-              if ok and r != 1]
+    off = details.get("verified_answer_centre_error_m") or [None] * len(ranks)
+    missed = [f"{i} ({'-' if r is None else r}{'' if m is None else f', {m:.0f} m'})"
+              for i, (r, ok, m) in enumerate(zip(ranks, main["answerable"], off)) if ok and r != 1]
     if missed:   # the windows the answer gets wrong and where their truth ranks ('-': not in the ranking's top 25)
         more = f" and {len(missed) - 12} more (the JSON's details)" if len(missed) > 12 else ""
-        print(f"  missed at 1{' after verification' if verified_ranks else ''}, window (rank of its truth): "
-              f"{', '.join(missed[:12])}{more}")
+        print(f"  missed at 1{' after verification' if verified_ranks else ''}, window (rank of its truth"
+              f"{', how far the answer is' if verified_ranks else ''}): {', '.join(missed[:12])}{more}")
     if args.client:
         print(f"client ({out['client_windows']} windows as a session makes them): R@1 {pct(out['client_recall_at_1'])}"
               f" R@5 {pct(out['client_recall_at_5'])}, with the sequence filter R@1 "
@@ -434,13 +440,17 @@ def _bench_query(args) -> int:
     from .qpc import QPCConfig, refine
     from .verify import BevVerifier
 
+    if args.repeat < 1 or args.points < 1:
+        print(f"voloc: error: --repeat and --points must be >= 1, got {args.repeat} and {args.points}",
+              file=sys.stderr)
+        return 2
     cv2.setNumThreads(1)
     verifier = BevVerifier()
     k = verifier.config.top_k
     one_core = QPCConfig(threads=1)  # the whole query on one core, the refine's kNN search too
     encoder = PlaceEncoder(threads=1)
     if args.seq:
-        _, _, qpcs, _ = query_windows(args.seq, vo_cache=args.vo_cache, refined=False)
+        _, _, qpcs, _ = query_windows(args.seq, vo_cache=args.vo_cache, refined=False, need_truth=False)
         clouds = [q.points for q in qpcs]
         hints = [(q.stats["heading_box_rad"], q.path, q.free) for q in qpcs]
     else:
