@@ -197,6 +197,24 @@ def test_qpc_with_an_aggregator_and_several_maps(tmp_path):
         assert t.health()["aggregator"] is True
 
 
+def test_a_server_that_fails_to_start_leaves_no_map_open(tmp_path, monkeypatch):
+    import voloc.server as server
+    from voloc.errors import MapFormatError
+
+    good, _, _ = make_map(tmp_path / "a.vlmap", 10, map_id="a")
+    bad = tmp_path / "b.vlmap"
+    bad.write_bytes(b"not a map at all" * 10)
+    opened = []
+    real = server.load_map
+    monkeypatch.setattr(server, "load_map", lambda p, **kw: opened.append(real(p, **kw)) or opened[-1])
+    with pytest.raises(MapFormatError, match="b.vlmap"):
+        create_app([good, bad])
+    assert len(opened) == 1 and opened[0].file.closed   # the good map opened first is closed again
+    with pytest.raises(ValueError, match="verify_k"):
+        create_app([good], verify_k=-1)
+    assert len(opened) == 1   # settings are checked before any map is opened
+
+
 def test_map_without_descriptors_is_409(tmp_path):
     seg = [Segment(id=0, sequence="s", frame=0, center=(0, 0, 0))]
     write_map(tmp_path / "n.vlmap", seg, [np.zeros((3, 6))], None, map_id="bare")

@@ -117,7 +117,14 @@ def load_map(path: str | os.PathLike, *, index_backend: str = "auto") -> ServedM
     except BaseException:
         f.close()
         raise
-    sha = h.hexdigest()
+    try:   # nothing stays open when the header or the index refuse the file
+        return _served(path, f, size, h.hexdigest(), mf, index_backend)
+    except BaseException:
+        mf.close()
+        raise
+
+
+def _served(path: Path, f, size: int, sha: str, mf: MapFile, index_backend: str) -> ServedMap:
     header = mf.header
     manifest = {
         "id": mf.map_id,
@@ -169,21 +176,27 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
 
     if isinstance(map_paths, (str, os.PathLike)):
         map_paths = [map_paths]
+    for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):   # before any map is opened
+        if int(value) != value or value < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
     maps: dict[str, ServedMap] = {}
-    for p in map_paths:
-        served = load_map(p, index_backend=index_backend)
-        if served.map_id in maps:
+    try:   # a bad map closes the ones opened before it
+        for p in map_paths:
+            served = load_map(p, index_backend=index_backend)
+            if served.map_id in maps:
+                served.close()
+                raise MapFormatError(f"{p}: map id {served.map_id!r} is also the id of {maps[served.map_id].path}")
+            maps[served.map_id] = served
+            log.info("serving map %s (%d segments, %d bytes) from %s", served.map_id, len(served.index),
+                     served.size, p)
+    except BaseException:
+        for served in maps.values():
             served.close()
-            raise MapFormatError(f"{p}: map id {served.map_id!r} is also the id of {maps[served.map_id].path}")
-        maps[served.map_id] = served
-        log.info("serving map %s (%d segments, %d bytes) from %s", served.map_id, len(served.index), served.size, p)
+        raise
     if not maps:
         raise ValueError("create_app needs at least one map file")
     keys = [k for k in (api_keys or []) if k]
     blas_limit = _limit_blas_threads(blas_threads)
-    for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):
-        if int(value) != value or value < 0:
-            raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
     localizer = _Localizer(maps, aggregator, batch_window, int(verify_k), int(screen_k))
 
     models = _schema_models()
