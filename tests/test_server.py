@@ -249,6 +249,11 @@ def test_fastapi_route_answers_like_the_fast_path(served):
         fast = t.localize_descriptor("city", query)
     with uvicorn_server(create_app([path], fast_path=False)) as slow_url, Transport(slow_url) as t:
         slow = t.localize_descriptor("city", query)
+        for base in (url, slow_url):   # an empty ?map_id= is no map id on both paths
+            r = requests.post(f"{base}/v1/localize?map_id=", headers={"X-API-Key": KEY},
+                              json={"descriptor": query.tolist()})
+            assert r.status_code == 200, (base, r.text)
+            assert [h["segment_id"] for h in r.json()["top_k"]] == [h["segment_id"] for h in fast["top_k"]]
         with pytest.raises(RequestRejectedError, match="100 values"):
             t.localize_descriptor("city", np.ones(100))
         with pytest.raises(MapNotFoundError):

@@ -338,7 +338,7 @@ class _Localizer:
         self.batchers = {map_id: _Batcher(served.index, batch_window) for map_id, served in maps.items()}
 
     def pick(self, map_id: str | None) -> ServedMap:
-        if map_id is None:
+        if not map_id:   # None, or ``?map_id=`` left empty (which the fast path's parse_qs drops)
             if len(self.maps) == 1:
                 return next(iter(self.maps.values()))
             raise _HTTPError(422, "map_id_required", f"map_id is required: this server holds {len(self.maps)} "
@@ -351,6 +351,7 @@ class _Localizer:
 
     async def descriptor(self, map_id: str | None, content_type: str, body: bytes) -> bytes:
         """``POST /v1/localize``: binary (``voloc.wire``) or JSON body."""
+        map_id = map_id or None
         try:
             if content_type.startswith("application/json") or (not content_type and body[:1] == b"{"):
                 try:
