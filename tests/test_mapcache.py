@@ -65,6 +65,21 @@ def test_download_is_verified_cached_and_reused(server, map_path, tmp_path):
     assert server.file_requests == 1
 
 
+def test_a_transfer_that_keeps_ending_short_is_offline_not_a_digest_failure(server, tmp_path):
+    """A server that ends the body early without an error (no length to check): after the resumes, OfflineError
+    saying how far it got, with the partial file kept, instead of a misleading failed SHA-256 check."""
+    class Short(Transport):
+        def download(self, map_id, out, *, offset=0, etag=None, progress=None):
+            out.write(server.data[offset:offset + 1000])   # 1000 bytes a time, then the body "ends"
+            return offset + 1000
+
+    cache = _cache(tmp_path / "cache", resumes=2,
+                   transport_factory=lambda base: Short(base, timeout=(1, 5), retries=0, sleep=lambda s: None))
+    with pytest.raises(OfflineError, match=f"stopped at 3000 of {len(server.data)} bytes"):
+        cache.fetch(f"{server.url}/v1/maps/city")
+    assert [p.stat().st_size for p in (tmp_path / "cache").rglob("*.incomplete")] == [3000]
+
+
 def test_cut_transfer_is_resumed_with_a_range_request(server, tmp_path):
     size = len(server.data)
     server.cut_after = [size // 3, size // 4]  # two cuts: from 0, then from size/3

@@ -292,6 +292,9 @@ class MapCache:
                 raise DownloadError(f"map {map_id}: the server sent {got} bytes, the manifest says {size}")
             if got == size:
                 return
+        have = partial.stat().st_size if partial.exists() else 0
+        raise OfflineError(f"map {map_id}: the transfer stopped at {have} of {size} bytes, {self.resumes + 1} "
+                           f"time(s) without an error; the partial file is kept", url=transport.base_url)
 
 
 class TqdmProgress:
