@@ -5,7 +5,7 @@ the endpoints of ``voloc.server`` and the request bodies of ``voloc.wire``, and 
 
 Retry policy (the same for every call; all voloc requests are idempotent, a search changes nothing):
 
-- connection errors and timeouts, and HTTP 500/502/503/504, are retried up to ``retries`` times with
+- connection errors and timeouts, answers cut off mid-body, and HTTP 500/502/503/504, are retried up to ``retries`` times with
   exponential backoff ``backoff * 2**attempt`` (capped at ``max_backoff``, times a random factor in [0.5, 1] so
   that many clients do not retry in step);
 - HTTP 429 (and a 503 that carries one) waits the server's ``Retry-After`` (seconds or an HTTP date) instead;
@@ -13,7 +13,8 @@ Retry policy (the same for every call; all voloc requests are idempotent, a sear
 - a 503 with error code ``aggregator_unavailable`` (the server cannot describe query clouds) is permanent and
   not retried.
 
-When the retries run out: ``OfflineError`` (nothing answered) or ``ServerError`` (5xx or 429). Other answers map
+When the retries run out: ``OfflineError`` (nothing answered, or never a whole answer) or ``ServerError`` (5xx or
+429). A success whose body is not the protocol's JSON (a proxy's page) is a ``ServerError`` too. Other answers map
 to ``AuthenticationError`` (401, 403), ``MapNotFoundError`` (404), ``RequestRejectedError`` (other 4xx); each
 carries the URL, the status and the server's ``detail``. One ``Transport`` per thread (a requests session is
 not meant to be shared); ``close()`` or a ``with`` block releases its connections.
