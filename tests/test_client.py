@@ -129,6 +129,26 @@ def test_answer_entries_with_bad_peaks_are_refused_by_name():
     assert Match.from_dict({**entry, "aligned_peaks": [[0.4, 1, 2, 0.1]]}).aligned_peaks == ((0.4, 1.0, 2.0, 0.1),)
 
 
+def test_a_flushed_window_reports_the_vo_time_it_took():
+    """The last, partial window is built and refined in flush(): its "vo" timing is that time less the refine,
+    as for the windows add() builds (it was the frames' time less a refine it never held: often negative)."""
+    import time
+    from types import SimpleNamespace
+
+    from voloc.client import LocalizationResult, LocalizationSession
+
+    class Stream:
+        def flush(self):
+            time.sleep(0.05)   # 50 ms: the VO result, the window, then its refine (40 ms of it)
+            return SimpleNamespace(refine_ms=40.0)
+
+    session = LocalizationSession.__new__(LocalizationSession)
+    session._stream, session._sequence, session._vo_ms = Stream(), None, 3.0
+    session.client = SimpleNamespace(query=lambda qpc, hypotheses: LocalizationResult(LocalizationStatus.OK))
+    vo = session.flush().timings["vo"]
+    assert 3.0 + 50.0 - 40.0 <= vo < 3.0 + 50.0   # the frames' 3 ms + the flush's own work less its refine
+
+
 def test_window_sequence_chains_answers_without_peaks():
     """Answers from a server that sends no aligned_peaks still chain: each match's aligned fit is its one peak. The
     second window's runner-up continues the first window's answer by the VO's 20 m, so it wins."""

@@ -354,7 +354,10 @@ class LocalizationSession:
 
     def flush(self) -> LocalizationResult | None:
         """At the end of a drive: the last, partial window if it is at least half full."""
-        return self._emit(self._stream.flush())
+        t0 = time.perf_counter()   # the window's VO result and refine, as add() times them
+        qpc = self._stream.flush()
+        self._vo_ms += 1e3 * (time.perf_counter() - t0)
+        return self._emit(qpc)
 
     def _emit(self, qpc) -> LocalizationResult | None:
         if qpc is None:
