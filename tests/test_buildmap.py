@@ -68,6 +68,26 @@ def test_build_map_writes_segments_in_id_order_with_descriptors(tmp_path):
         assert len(m.segment_points(0)) == 50
 
 
+@pytest.mark.parametrize("xyz_step, levels", [(0.04, 6), (0.0, 16)])
+def test_descriptors_are_made_from_the_points_the_file_stores_at_any_step(tmp_path, xyz_step, levels):
+    """A step that does not divide the half box (7.5 m / 0.04) or box / 65535 (0): the aggregator saw exactly
+    what the file reads back, and a query snapped with the map's own grid (map_grid) lands on it too."""
+    from voloc.aggregate import map_grid, snap_to_map_grid
+
+    agg = FakeAggregator()
+    build_map(_items(np.random.default_rng(4), [0, 1]), tmp_path / "m.vlmap", FakeEncoder(), agg, map_id="t",
+              xyz_step=xyz_step, feature_levels=levels)
+    with MapFile.open(tmp_path / "m.vlmap") as m:
+        for i, (xyz, features) in enumerate(agg.seen):
+            stored = m.segment_points(i)
+            order = np.lexsort(stored[:, :3].T)
+            seen = np.hstack([xyz, features])[np.lexsort(xyz.T)]
+            np.testing.assert_allclose(seen[:, :3], stored[order, :3], atol=2e-6)
+            np.testing.assert_allclose(seen[:, 3:], stored[order, 3:], atol=2 / 255)   # 8 bits over their range
+        again = np.hstack(snap_to_map_grid(agg.seen[0][0], agg.seen[0][1], **map_grid(m.header)))
+        np.testing.assert_allclose(again, np.hstack(agg.seen[0]), atol=1e-6)
+
+
 def test_build_map_without_aggregator_or_sub_maps(tmp_path):
     built = build_map(_items(np.random.default_rng(4), [0]), tmp_path / "m.vlmap", FakeEncoder(), None, map_id="t")
     with MapFile.open(built.report.path) as m:

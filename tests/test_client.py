@@ -129,6 +129,21 @@ def test_answer_entries_with_bad_peaks_are_refused_by_name():
     assert Match.from_dict({**entry, "aligned_peaks": [[0.4, 1, 2, 0.1]]}).aligned_peaks == ((0.4, 1.0, 2.0, 0.1),)
 
 
+def test_the_offline_client_snaps_queries_as_its_map_was_built(real04_map):
+    from voloc.aggregate import map_grid, snap_to_map_grid
+    from voloc.mapfile import MapFile
+
+    with MapFile.open(real04_map) as m:
+        grid = map_grid(m.header)
+    assert grid == {"xyz_step": (1 / 32,) * 3, "origin": (-20.0, -20.0, -7.5), "feature_levels": 16}
+    with VOLocClient(real04_map, mode="offline") as client:
+        assert client.encoder.grid == grid
+        rng = np.random.default_rng(0)
+        xyz, f = rng.uniform(-19, 19, (50, 3)), rng.uniform(-1, 1, (50, 3))
+        np.testing.assert_array_equal(np.hstack(snap_to_map_grid(xyz, f, **grid)),
+                                      np.hstack(snap_to_map_grid(xyz, f)))   # the defaults: the same grid
+
+
 def test_a_flushed_window_reports_the_vo_time_it_took():
     """The last, partial window is built and refined in flush(): its "vo" timing is that time less the refine,
     as for the windows add() builds (it was the frames' time less a refine it never held: often negative)."""

@@ -44,14 +44,25 @@ def aggregator_input(xyz: np.ndarray, features: np.ndarray) -> np.ndarray:
     return np.concatenate([xyz / BOX_HALF_M, features], axis=1)
 
 
-def snap_to_map_grid(xyz: np.ndarray, features: np.ndarray, xyz_step: float = 1 / 32,
-                     feature_levels: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """What a map file keeps of compressed points: xyz rounded to ``xyz_step`` m, features to ``feature_levels``
-    values in [-1, 1] (the defaults of ``voloc build-map``)."""
-    xyz = (np.round(np.asarray(xyz, np.float64) / xyz_step) * xyz_step).astype(np.float32)
+def snap_to_map_grid(xyz: np.ndarray, features: np.ndarray, xyz_step=1 / 32, feature_levels: int = 16,
+                     origin=-BOX_HALF_M) -> tuple[np.ndarray, np.ndarray]:
+    """What a map file keeps of compressed points: xyz on the grid of ``xyz_step`` m (a scalar or per axis) from
+    the box's corner ``origin`` (as ``voloc.mapfile`` codes them), features on ``feature_levels`` values in
+    [-1, 1] (the defaults of ``voloc build-map``; with 1/32 m the grid from the corner is the one from 0)."""
+    o, step = np.asarray(origin, np.float64), np.asarray(xyz_step, np.float64)
+    xyz = (o + np.round((np.asarray(xyz, np.float64) - o) / step) * step).astype(np.float32)
     step = 2.0 / (feature_levels - 1)
     f = np.round((np.clip(features, -1.0, 1.0) + 1.0) / step) * step - 1.0
     return xyz, f.astype(np.float32)
+
+
+def map_grid(header: dict) -> dict:
+    """``snap_to_map_grid``'s keywords for a map file's header: its xyz step and origin, and the feature levels
+    it was built with (8-bit coding only: 256), so a query is snapped as the map's sub-maps were described."""
+    xyz = header["quantization"]["xyz"]
+    levels = (header.get("meta") or {}).get("feature_levels")
+    return {"xyz_step": tuple(xyz["step"]), "origin": tuple(xyz["origin"]),
+            "feature_levels": int(levels) if levels and int(levels) > 1 else 256}
 
 
 def reference_cloud(n: int = 700, seed: int = 1234) -> tuple[np.ndarray, np.ndarray]:
@@ -103,16 +114,17 @@ class PlaceEncoder:
     """A cloud around its box centre -> (compressed points (M, 6), descriptor (256,)): GPC encoder, the map's
     quantisation, aggregator. The same object serves the map builder and the device."""
 
-    def __init__(self, encoder_path=None, aggregator_path=None, threads: int = 1):
+    def __init__(self, encoder_path=None, aggregator_path=None, threads: int = 1, grid: dict | None = None):
         from .gpc import GPCEncoder
         from .gpccli import default_encoder_path
 
         self.gpc = GPCEncoder(encoder_path or default_encoder_path(), threads=threads)
         self.aggregator = Aggregator(aggregator_path, threads=threads)
+        self.grid = grid or {}   # snap_to_map_grid's keywords: a map's own quantization (map_grid), or the defaults
 
     def compress(self, points: np.ndarray) -> np.ndarray:
         xyz, features = self.gpc.encode(points)
-        xyz, features = snap_to_map_grid(xyz, features)
+        xyz, features = snap_to_map_grid(xyz, features, **self.grid)
         return np.concatenate([xyz, features], axis=1)
 
     def encode(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -145,7 +145,7 @@ class VOLocClient:
         self.config = config or ClientConfig()
         self.camera = _camera_matrix(camera)
         self.map_url = str(map_url)
-        self._encoder = None
+        self._encoder, self._grid = None, None   # online: the server's maps are built with the defaults
         self._index = self._transport = self._map = self._verifier = self._spectra = self._route = None
         if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
             raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
@@ -177,6 +177,9 @@ class VOLocClient:
 
                 raise MapFormatError(f"{self.map_path}: the map has no descriptors (build it with the aggregator)")
             self._index = DescriptorIndex.from_map(m)
+            from .aggregate import map_grid
+
+            self._grid = map_grid(m.header)   # queries are snapped as this map's sub-maps were
             self.map_id = m.map_id
             self.map_version = file_sha256(self.map_path)[:16]  # the server's version string of the same file
         except BaseException:
@@ -190,7 +193,8 @@ class VOLocClient:
         if self._encoder is None:
             from .aggregate import PlaceEncoder
 
-            self._encoder = PlaceEncoder(self.config.encoder_path, self.config.aggregator_path, self.config.threads)
+            self._encoder = PlaceEncoder(self.config.encoder_path, self.config.aggregator_path, self.config.threads,
+                                         grid=self._grid)
         return self._encoder
 
     def close(self) -> None:
