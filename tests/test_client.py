@@ -115,6 +115,11 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
         VOLocClient(real04_map, mode="telepathy")
     with pytest.raises(ValueError, match="verify_k"):
         VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=-1))
+    with pytest.raises(ValueError, match="descriptor_weight"):
+        VOLocClient(real04_map, mode="offline", config=ClientConfig(descriptor_weight=float("nan")))
+    with VOLocClient(real04_map, mode="offline", config=ClientConfig(descriptor_weight=0.2)) as weighted:
+        assert weighted.verifier.config.descriptor_weight == 0.2
+        assert weighted.verifier.screener.config.descriptor_weight == 0.0   # the coarse screen: fits alone
     with pytest.raises(MapNotFoundError):
         VOLocClient(tmp_path / "missing.vlmap", mode="offline")
 

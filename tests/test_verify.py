@@ -48,6 +48,28 @@ def test_rerank_puts_the_true_place_first_among_distractors(yaw_step, margin):
     assert scores == sorted(scores, reverse=True)
 
 
+def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
+    """VerifyConfig.descriptor_weight: the same candidates and fits, ranked by score + w x cosine."""
+    world = town(seed=2)
+    rng = np.random.default_rng(3)
+    centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
+    query = crop(world, np.array(centres[7]) + [5.0, 3.0], np.deg2rad(-75.0))
+    query = query[rng.random(len(query)) < 0.25]
+    cosine = rng.uniform(0.0, 1.0, len(centres))
+    cands = [Candidate(i, i, (*centres[i], 4.0), float(cosine[i])) for i in rng.permutation(len(centres))]
+    points = lambda row: crop(world, centres[row])   # noqa: E731
+    plain = BevVerifier(VerifyConfig(screen_k=0)).rerank(query, cands, points)
+    for w in (0.0, 0.2, 5.0):
+        ranked = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=w)).rerank(query, cands, points)
+        fused = [a.score + w * c.score for c, a in ranked]
+        assert fused == sorted(fused, reverse=True)
+        assert {c.row: a.score for c, a in ranked} == {c.row: a.score for c, a in plain}   # the same fits
+    assert [c.row for c, _ in BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0.0)).rerank(
+        query, cands, points)] == [c.row for c, _ in plain]
+    heavy = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=5.0)).rerank(query, cands, points)
+    assert [c.row for c, _ in heavy] != [c.row for c, _ in plain]   # the weight does re-order
+
+
 def test_road_alone_is_not_structure():
     """Points below min_z (the road) are ignored: a flat query scores 0 everywhere instead of matching all."""
     rng = np.random.default_rng(4)
@@ -59,7 +81,8 @@ def test_road_alone_is_not_structure():
 
 @pytest.mark.parametrize("field,value", [("cell_m", 0.0), ("yaw_step_deg", -5.0), ("max_shift_m", float("nan")),
                                          ("top_k", 2.5), ("dilate_cells", -1), ("screen_k", -1),
-                                         ("screen_cell_m", 0.0), ("screen_yaw_step_deg", float("inf"))])
+                                         ("screen_cell_m", 0.0), ("screen_yaw_step_deg", float("inf")),
+                                         ("descriptor_weight", -0.1), ("descriptor_weight", float("nan"))])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         VerifyConfig(**{field: value})

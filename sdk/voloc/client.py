@@ -108,6 +108,8 @@ class ClientConfig:
     #                                       session asks it for this many answers, for its sequence filter
     screen_k: int = DEFAULT_SCREEN_K      # offline: > verify_k: the descriptor's top screen_k are screened by a
     #                                       coarse verification and its best verify_k verified (voloc.verify)
+    descriptor_weight: float = 0.0        # offline: verified candidates ranked by fit score + this x descriptor
+    #                                       cosine (VerifyConfig.descriptor_weight; 0: the fit alone)
     sequence_filter: bool = True          # sessions: verified windows agree with the previous ones (verify.py)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)
@@ -149,6 +151,8 @@ class VOLocClient:
         self._index = self._transport = self._map = self._verifier = self._spectra = self._route = None
         if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
             raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
+        if not (np.isfinite(self.config.descriptor_weight) and self.config.descriptor_weight >= 0):
+            raise ValueError(f"ClientConfig.descriptor_weight must be >= 0, got {self.config.descriptor_weight!r}")
         self.map_id, self.map_version = map_id, None
         if mode == "offline":
             self._open_offline(api_key)
@@ -289,7 +293,8 @@ class VOLocClient:
         if self._verifier is None:
             from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
-            self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k, screen_k=self.config.screen_k))
+            self._verifier = BevVerifier(VerifyConfig(top_k=self.config.verify_k, screen_k=self.config.screen_k,
+                                                      descriptor_weight=self.config.descriptor_weight))
             if self._map is not None:   # consecutive windows share most candidates: keep their spectra
                 from .route import Route
 

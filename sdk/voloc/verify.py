@@ -117,6 +117,7 @@ class VerifyConfig:
     screen_k: int = DEFAULT_SCREEN_K   # > top_k: the descriptor's top screen_k are screened, the best top_k verified
     screen_cell_m: float = 1.5         # the screen's grid cell ...
     screen_yaw_step_deg: float = 15.0  # ... and yaw step (the same verification, ~1/3 the cost a candidate)
+    descriptor_weight: float = 0.0     # > 0: verified candidates ranked by fit score + this x descriptor cosine
 
     def __post_init__(self):
         for name in ("cell_m", "yaw_step_deg", "box_half_m", "screen_cell_m", "screen_yaw_step_deg"):
@@ -136,6 +137,9 @@ class VerifyConfig:
             raise ValueError(f"VerifyConfig.route_gate_m must be >= 0 (0: no gate), got {self.route_gate_m!r}")
         if not np.isfinite(self.free_weight) or self.free_weight < 0:
             raise ValueError(f"VerifyConfig.free_weight must be >= 0 (0: no free-space term), got {self.free_weight!r}")
+        if not np.isfinite(self.descriptor_weight) or self.descriptor_weight < 0:
+            raise ValueError(f"VerifyConfig.descriptor_weight must be >= 0 (0: fit score alone), got "
+                             f"{self.descriptor_weight!r}")
         if not 0 < self.route_heading_deg <= 180:
             raise ValueError(f"VerifyConfig.route_heading_deg must be in (0, 180], got {self.route_heading_deg!r}")
 
@@ -191,7 +195,7 @@ class BevVerifier:
         self.screener = None   # the coarse verifier of the screen, the same in all but grid, yaws and peaks
         if c.top_k and c.screen_k > c.top_k:
             self.screener = BevVerifier(replace(c, cell_m=c.screen_cell_m, yaw_step_deg=c.screen_yaw_step_deg,
-                                                peaks=1, screen_k=0))
+                                                peaks=1, screen_k=0, descriptor_weight=0.0))
 
     def query(self, points, heading: float | None = None, path=None, free=None,
               free_cell_m: float = FREE_CELL_M) -> QueryGrids:
@@ -350,7 +354,9 @@ class BevVerifier:
                heading: float | None = None, path=None, free=None,
                free_cell_m: float = FREE_CELL_M) -> list[tuple[object, Alignment]]:
         """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
-        descriptor, re-ordered by alignment score (ties keep the descriptor's order). ``candidate_points(row)``
+        descriptor, re-ordered by alignment score (ties keep the descriptor's order; with
+        ``descriptor_weight`` w > 0 by score + w x the candidate's descriptor cosine, its ``score``, a tie-breaker
+        between fits of near-equal score). ``candidate_points(row)``
         returns a candidate's compressed points (N, 3+F) in its box frame; ``spectra(row)``, when given (a
         ``CandidateSpectra`` of this verifier), its spectrum instead. ``route``, ``heading`` and ``path`` (the
         camera's, in the query box frame): the route gate's (``align``); ``free``: the query's free space
@@ -358,7 +364,13 @@ class BevVerifier:
         q = self.query(points, heading, path, free, free_cell_m)
         spectrum = spectra or (lambda row: self.candidate(candidate_points(row)))
         scored = [(c, self.align(q, spectrum(c.row), c.position, route)) for c in candidates]
-        order = sorted(range(len(scored)), key=lambda k: (-scored[k][1].score, k))
+        w = self.config.descriptor_weight
+
+        def rank(k):   # the fit's score (+ w x the descriptor's cosine), then the descriptor's order
+            candidate, alignment = scored[k]
+            return -(alignment.score + w * getattr(candidate, "score", 0.0)), k
+
+        order = sorted(range(len(scored)), key=rank)
         return [scored[k] for k in order]
 
     def verify(self, points, hits, candidate_points, spectra=None, route=None, heading: float | None = None,
