@@ -87,6 +87,15 @@ def test_bench_query_times_a_sequence_that_has_no_poses(kitti_root, tmp_path):
     assert json.loads(out.read_text())["clouds"] >= 1
 
 
+def test_serve_refuses_a_bad_descriptor_weight(tmp_path, capsys):
+    pytest.importorskip("uvicorn")
+    pytest.importorskip("fastapi")
+    (tmp_path / "m.vlmap").write_bytes(b"x")   # refused before the map is opened
+    for value in ("-0.5", "nan"):
+        assert main(["serve", str(tmp_path / "m.vlmap"), "--descriptor-weight", value]) == 1
+        assert "--descriptor-weight must be >= 0" in capsys.readouterr().err
+
+
 def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
     from voloc.gpccli import _folder_config
 

@@ -325,6 +325,8 @@ def test_qpc_answers_are_reranked_by_geometric_verification(tmp_path):
             assert sum("verify_score" in m for m in answer) == 2
     with pytest.raises(ValueError, match="screen_k"):
         create_app([tmp_path / "t.vlmap"], screen_k=-1)
+    with pytest.raises(ValueError, match="descriptor_weight"):
+        create_app([tmp_path / "t.vlmap"], descriptor_weight=float("nan"))
 
 
 def test_qpc_free_space_reaches_the_servers_verifier(tmp_path):
@@ -361,8 +363,9 @@ def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
 
     a, _, _ = make_map(tmp_path / "a.vlmap", 5, seed=1, map_id="a")
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None, "verify_k": 3,
-                                                         "screen_k": 7}))
+                                                         "screen_k": 7, "descriptor_weight": 0.2}))
     localizer = app_from_env().state.localizer
     assert localizer.verify_k == 3 and localizer.verifier.config.screen_k == 7
+    assert localizer.verifier.config.descriptor_weight == 0.2
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None}))
     assert app_from_env().state.localizer.verify_k == DEFAULT_TOP_K   # the verifier's default (50)

@@ -47,6 +47,7 @@ import hashlib
 import hmac
 import json
 import logging
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -155,7 +156,7 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, aggregator=None, *, index_backend: str = "auto",
                blas_threads: int | None = 1, fast_path: bool = True,
                batch_window: float = DEFAULT_BATCH_WINDOW_S, verify_k: int = DEFAULT_VERIFY_K,
-               screen_k: int = DEFAULT_SCREEN_K):
+               screen_k: int = DEFAULT_SCREEN_K, descriptor_weight: float = 0.0):
     """The ASGI application serving ``map_paths``.
 
     ``api_keys``: accepted keys (None or empty: no authentication). ``max_body_bytes``: largest request body.
@@ -168,8 +169,9 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
     wait for others to share its matrix product (see ``_Batcher``). ``verify_k``: a compressed query cloud's
     top ``verify_k`` candidates are re-ranked by geometric verification against the map's points
     (``voloc.verify``; 0 = descriptor order only); with ``screen_k`` > ``verify_k`` those are the best of its top
-    ``screen_k`` by a coarse verification first (``VerifyConfig.screen_k``). Descriptor queries carry no
-    geometry and are never verified. The returned app has ``.state.maps`` ({id: ServedMap}).
+    ``screen_k`` by a coarse verification first (``VerifyConfig.screen_k``); ``descriptor_weight`` ranks the
+    verified by fit score + that x descriptor cosine (``VerifyConfig.descriptor_weight``; 0: the fit alone).
+    Descriptor queries carry no geometry and are never verified. The returned app has ``.state.maps`` ({id: ServedMap}).
     """
     fastapi = require("fastapi", "server")
     from starlette.responses import Response, StreamingResponse
@@ -179,6 +181,8 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
     for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):   # before any map is opened
         if int(value) != value or value < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    if not (math.isfinite(descriptor_weight) and descriptor_weight >= 0):
+        raise ValueError(f"descriptor_weight must be >= 0, got {descriptor_weight!r}")
     maps: dict[str, ServedMap] = {}
     try:   # a bad map closes the ones opened before it
         for p in map_paths:
@@ -197,7 +201,7 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
         raise ValueError("create_app needs at least one map file")
     keys = [k for k in (api_keys or []) if k]
     blas_limit = _limit_blas_threads(blas_threads)
-    localizer = _Localizer(maps, aggregator, batch_window, int(verify_k), int(screen_k))
+    localizer = _Localizer(maps, aggregator, batch_window, int(verify_k), int(screen_k), float(descriptor_weight))
 
     models = _schema_models()
     app = fastapi.FastAPI(title="voloc map server", version=__version__,
@@ -320,7 +324,7 @@ class _Localizer:
     (batched, see ``_Batcher``), and answer JSON bytes; errors are ``_HTTPError``."""
 
     def __init__(self, maps: dict[str, ServedMap], aggregator, batch_window: float = 0.0, verify_k: int = 0,
-                 screen_k: int = 0):
+                 screen_k: int = 0, descriptor_weight: float = 0.0):
         self.maps = maps
         self.aggregator = aggregator
         self.verify_k = verify_k
@@ -329,7 +333,8 @@ class _Localizer:
             from .route import Route
             from .verify import BevVerifier, CandidateSpectra, VerifyConfig
 
-            self.verifier = BevVerifier(VerifyConfig(top_k=verify_k, screen_k=screen_k))
+            self.verifier = BevVerifier(VerifyConfig(top_k=verify_k, screen_k=screen_k,
+                                                     descriptor_weight=descriptor_weight))
             # every query of a map draws its candidates from it: their spectra are kept (~52 KB each with the
             # free-space term's raw grid, ~26 KB without)
             self.spectra = {map_id: CandidateSpectra(self.verifier, served.mapfile.segment_points)
@@ -705,7 +710,8 @@ def default_aggregator():
 def app_from_env():
     """App factory for ``uvicorn voloc.server:app_from_env --factory`` and multi-worker ``voloc serve``: the
     configuration is the JSON in ``$VOLOC_SERVE_CONFIG`` (``maps``, ``api_key_file``, ``max_body_bytes``,
-    ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds, ``verify_k``, ``screen_k``)."""
+    ``aggregator``: a model path, "default" or null, ``batch_window`` in seconds, ``verify_k``, ``screen_k``,
+    ``descriptor_weight``)."""
     config = json.loads(os.environ["VOLOC_SERVE_CONFIG"])
     aggregator = aggregator_from_arg(config.get("aggregator"))
     keys = read_api_keys(config["api_key_file"]) if config.get("api_key_file") else None
@@ -713,7 +719,8 @@ def app_from_env():
                       max_body_bytes=config.get("max_body_bytes", DEFAULT_MAX_BODY_BYTES), aggregator=aggregator,
                       batch_window=config.get("batch_window", DEFAULT_BATCH_WINDOW_S),
                       verify_k=config.get("verify_k", DEFAULT_VERIFY_K),
-                      screen_k=config.get("screen_k", DEFAULT_SCREEN_K))
+                      screen_k=config.get("screen_k", DEFAULT_SCREEN_K),
+                      descriptor_weight=config.get("descriptor_weight", 0.0))
 
 
 def aggregator_from_arg(arg: str | None):

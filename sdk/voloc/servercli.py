@@ -35,6 +35,9 @@ def register(subparsers) -> None:
     serve.add_argument("--screen-k", type=int, default=DEFAULT_SCREEN_K, metavar="K",
                        help="verify the best --verify-k of the descriptor's top K by a coarse verification first "
                             f"(default {DEFAULT_SCREEN_K}; 0 or <= --verify-k: no screen)")
+    serve.add_argument("--descriptor-weight", type=float, default=0.0, metavar="W",
+                       help="rank a query cloud's verified candidates by fit score + W x descriptor cosine (a "
+                            "tie-breaker; default 0: the fit alone)")
     serve.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
     serve.set_defaults(func=_serve)
 
@@ -70,8 +73,9 @@ def _serve(args) -> int:
     except (OSError, ValueError) as exc:
         print(f"voloc: error: API key file: {exc}", file=sys.stderr)
         return 1
-    for flag, value in (("--verify-k", args.verify_k), ("--screen-k", args.screen_k)):
-        if value < 0:
+    for flag, value in (("--verify-k", args.verify_k), ("--screen-k", args.screen_k),
+                        ("--descriptor-weight", args.descriptor_weight)):
+        if not value >= 0:   # NaN too
             print(f"voloc: error: {flag} must be >= 0, got {value}", file=sys.stderr)
             return 1
     agg_arg = None if (args.aggregator or "").lower() == "none" else (args.aggregator or "default")
@@ -82,14 +86,14 @@ def _serve(args) -> int:
                   os.path.abspath(args.api_key_file), "max_body_bytes": max_body,
                   "aggregator": agg_arg if agg_arg in (None, "default") else os.path.abspath(agg_arg),
                   "batch_window": args.batch_window_ms / 1000, "verify_k": args.verify_k,
-                  "screen_k": args.screen_k}
+                  "screen_k": args.screen_k, "descriptor_weight": args.descriptor_weight}
         os.environ["VOLOC_SERVE_CONFIG"] = json.dumps(config)
         uvicorn.run("voloc.server:app_from_env", factory=True, workers=args.workers, **options)
         return 0
     aggregator = aggregator_from_arg(agg_arg)
     app = create_app(args.maps, api_keys=keys, max_body_bytes=max_body, aggregator=aggregator,
                      batch_window=args.batch_window_ms / 1000, verify_k=args.verify_k,
-                     screen_k=args.screen_k)
+                     screen_k=args.screen_k, descriptor_weight=args.descriptor_weight)
     maps = app.state.maps
     qpc = "on" if aggregator is not None else "off (no aggregator)"
     print(f"voloc serve: {len(maps)} map(s) ({', '.join(sorted(maps))}) on http://{args.host}:{args.port}"
