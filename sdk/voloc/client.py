@@ -151,8 +151,9 @@ class VOLocClient:
         self._index = self._transport = self._map = self._verifier = self._spectra = self._route = None
         if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
             raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
-        if not (np.isfinite(self.config.descriptor_weight) and self.config.descriptor_weight >= 0):
-            raise ValueError(f"ClientConfig.descriptor_weight must be >= 0, got {self.config.descriptor_weight!r}")
+        from .verify import VerifyConfig
+
+        VerifyConfig(descriptor_weight=self.config.descriptor_weight)   # checked now, not at the first query
         self.map_id, self.map_version = map_id, None
         if mode == "offline":
             self._open_offline(api_key)

@@ -352,8 +352,8 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
     step = xyz_step or np.asarray(DEFAULT_BOX_SIZE, np.float64) / XYZ_LEVELS   # write_map's step for 0 / None
 
     def describe(xyz, features):   # on the grid the file codes the points on (from the box's corner)
-        return aggregator.describe(*snap_to_map_grid(xyz, features, step, feature_levels if feature_levels > 1
-                                                     else 256, origin=-np.asarray(DEFAULT_BOX_SIZE) / 2))
+        return aggregator.describe(*snap_to_map_grid(xyz, features, step,
+                                                     feature_levels if feature_levels > 1 else 256))
 
     rows = []  # (segment, compressed points, descriptor or None, raw points)
     t_encode = t_describe = 0.0

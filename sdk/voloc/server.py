@@ -47,7 +47,6 @@ import hashlib
 import hmac
 import json
 import logging
-import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -181,8 +180,9 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
     for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):   # before any map is opened
         if int(value) != value or value < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    if not (math.isfinite(descriptor_weight) and descriptor_weight >= 0):
-        raise ValueError(f"descriptor_weight must be >= 0, got {descriptor_weight!r}")
+    from .verify import VerifyConfig
+
+    VerifyConfig(descriptor_weight=descriptor_weight)   # its own check (ValueError naming the field)
     maps: dict[str, ServedMap] = {}
     try:   # a bad map closes the ones opened before it
         for p in map_paths:

@@ -5,9 +5,9 @@ the endpoints of ``voloc.server`` and the request bodies of ``voloc.wire``, and 
 
 Retry policy (the same for every call; all voloc requests are idempotent, a search changes nothing):
 
-- connection errors and timeouts, answers cut off mid-body, and HTTP 500/502/503/504, are retried up to ``retries`` times with
-  exponential backoff ``backoff * 2**attempt`` (capped at ``max_backoff``, times a random factor in [0.5, 1] so
-  that many clients do not retry in step);
+- connection errors and timeouts, answers cut off mid-body, and HTTP 500/502/503/504, are retried up to
+  ``retries`` times with exponential backoff ``backoff * 2**attempt`` (capped at ``max_backoff``, times a
+  random factor in [0.5, 1] so that many clients do not retry in step);
 - HTTP 429 (and a 503 that carries one) waits the server's ``Retry-After`` (seconds or an HTTP date) instead;
   one longer than ``max_retry_after`` is not waited for: ``ServerError`` is raised at once with ``retry_after``;
 - a 503 with error code ``aggregator_unavailable`` (the server cannot describe query clouds) is permanent and
