@@ -404,6 +404,19 @@ def test_refine_of_tiny_clouds(n):
         assert np.all(out >= pts.min(axis=0) - 1e-5) and np.all(out <= pts.max(axis=0) + 1e-5)  # float32 units
 
 
+def test_refine_removes_outliers_from_the_smallest_cloud_that_has_k_neighbours():
+    """At K + 1 points every point has its K neighbours among the others, so the outlier test runs (it was
+    skipped there); at K points it cannot, and the cloud is kept whole."""
+    rng = np.random.default_rng(23)
+    k = QPCConfig().outlier_k
+    for n, kept in ((k + 1, k), (k, k)):
+        pts = rng.normal(0, 0.3, (n, 3))
+        pts[0] = 30.0
+        out, stats = refine(pts)
+        assert stats["after_outliers"] == kept
+        assert (out.max() > 29) == (n == k)
+
+
 def test_spatial_order_is_a_permutation_that_keeps_neighbours_close():
     rng = np.random.default_rng(20)
     pts = rng.permutation(_street_like(rng, 5000))

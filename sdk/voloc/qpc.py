@@ -358,7 +358,7 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     keep = np.ones(n, dtype=bool)
     blocks = search_blocks(n, cfg.threads)  # the kNN search's threads (1 for a small cloud); checks cfg.threads
     d2 = nbr = None  # (N, k_den + 1) whole rows: the point itself, then its neighbours
-    if n > k + 1:
+    if n >= k + 1:  # every point has its K neighbours among the others
         index = NeighborIndex(cols, leaf_size=_LEAF_SIZE, columns=True, data_out=ws.array("B", (n, 3), np.float32))
         full_d2, full_nbr = ws.array("C", (n, k + 1), np.float32), ws.array("D", (n, k + 1), np.int32)
         # column 0: the point itself, at distance 0; the same answer on any number of threads
