@@ -177,6 +177,66 @@ def test_a_failing_file_server_falls_back_to_the_cached_version(server, tmp_path
     assert _sha(cache.fetch(url)) == server.sha256   # the file's server is back: the new version
 
 
+class _Crash(BaseException):
+    pass
+
+
+def _crash_before_the_sidecar_rename(monkeypatch):
+    """os.replace as a crash between the map file's rename and its sidecar's."""
+    import os
+
+    real = os.replace
+
+    def replace(src, dst, *args, **kwargs):
+        if Path(src).name == "map.json.next":
+            raise _Crash
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+
+
+@pytest.mark.parametrize("first", [True, False])
+def test_a_crash_between_the_file_and_its_sidecar_keeps_the_new_version_usable(server, tmp_path, monkeypatch,
+                                                                                first):
+    """The new file is in place, the sidecar still the old one's (or none): offline the file is used, and the next
+    fetch finishes the update without downloading the map again."""
+    cache = _cache(tmp_path / "cache")
+    url = f"{server.url}/v1/maps/city"
+    if not first:
+        cache.fetch(url)
+        server.set_map(make_map(tmp_path / "v2.vlmap", 401, seed=9, map_id="city")[0])
+    downloads = server.full_downloads
+    with monkeypatch.context() as m:
+        _crash_before_the_sidecar_rename(m)
+        with pytest.raises(_Crash):
+            cache.fetch(url)
+    assert server.full_downloads == downloads + 1
+    folder = next((tmp_path / "cache" / "maps").glob("*/city"))
+    assert (folder / "map.json.next").is_file() and (folder / "map.json").is_file() != first
+    path = cache.cached(url)
+    assert path is not None and _sha(path) == server.sha256
+    assert cache.cached(server.url) == path  # the server's only map, found by its pending sidecar too
+    assert _sha(cache.fetch(url)) == server.sha256
+    assert server.full_downloads == downloads + 1  # settled, not fetched again
+    assert not (folder / "map.json.next").exists()
+    assert json.loads((folder / "map.json").read_text())["sha256"] == server.sha256
+
+
+def test_a_stale_pending_sidecar_is_dropped_and_the_file_kept(server, tmp_path):
+    """A crash before the file's rename leaves the old file, its sidecar, and a pending sidecar that describes
+    no file on disk: the old file stays usable and the next fetch deletes the pending one."""
+    cache = _cache(tmp_path / "cache")
+    url = f"{server.url}/v1/maps/city"
+    path = cache.fetch(url)
+    stale = json.loads((path.parent / "map.json").read_text())
+    stale["sha256"] = "0" * 64
+    (path.parent / "map.json.next").write_text(json.dumps(stale))
+    assert cache.cached(url) == path
+    server.set_map(make_map(tmp_path / "v2.vlmap", 401, seed=9, map_id="city")[0])
+    assert _sha(cache.fetch(url)) == server.sha256
+    assert not (path.parent / "map.json.next").exists()
+
+
 def test_resume_of_a_changed_file_starts_over(server, tmp_path):
     """A partial download of the old version is not glued onto the new one (If-Range, digest-named parts)."""
     size = len(server.data)

@@ -16,10 +16,13 @@ The cache follows huggingface_hub's file download:
 - bytes go to ``<sha256>.incomplete``; a transfer cut in the middle is resumed with ``Range: bytes=N-`` (and
   ``If-Range`` with the expected ETag, so a file that changed on the server is fetched whole again), by the next
   attempt of this call or by a later call;
-- the finished file is checked against the manifest's SHA-256 and opened as a map before it is renamed
-  (``os.replace``) to ``map.vlmap``, and only then is the sidecar written (atomically), so a crash at any point
-  leaves either the old verified file or nothing. A file that fails the check is deleted and fetched once more
-  from scratch; if that fails too, ``DownloadError`` is raised and nothing is put into the cache;
+- the finished file is checked against the manifest's SHA-256 and opened as a map; its sidecar is written
+  (atomically) as ``map.json.next``, the file renamed (``os.replace``) to ``map.vlmap``, then the sidecar to
+  ``map.json``. A crash at any point leaves a file that one of the two sidecars describes: a reader accepts the
+  file when its digest matches either, and the next fetch (under the lock) keeps the sidecar that matches and
+  deletes the other, so an interrupted update is neither lost nor mistaken for a damaged file. A file that
+  fails the check is deleted and fetched once more from scratch; if that fails too, ``DownloadError`` is raised
+  and nothing is put into the cache;
 - when the server cannot be reached (or fails with 5xx), a cached copy is used after re-checking its digest
   (with a warning in the log); with none, ``OfflineError`` is raised ("offline and not cached").
 
@@ -50,6 +53,7 @@ log = logging.getLogger("voloc.mapcache")
 
 MAP_FILE = "map.vlmap"
 SIDECAR = "map.json"
+PENDING = SIDECAR + ".next"  # the sidecar of a version being put in place
 LOCK_FILE = ".lock"
 _MAP_PATH = re.compile(r"^(?P<prefix>.*?)/v1/maps/(?P<id>[^/]+)(?:/file)?/?$")
 _SAFE = re.compile(r"^[A-Za-z0-9._-]{1,100}$")
@@ -88,15 +92,20 @@ class CacheEntry:
         return self.folder / SIDECAR
 
     @property
+    def pending(self) -> Path:
+        return self.folder / PENDING
+
+    @property
     def lock(self) -> Path:
         return self.folder / LOCK_FILE
 
     def incomplete(self, sha256: str) -> Path:
         return self.folder / f"{sha256}.incomplete"
 
-    def metadata(self) -> dict | None:
+    def metadata(self, pending: bool = False) -> dict | None:
+        """The sidecar's record (``pending``: the one of a version being put in place), or None."""
         try:
-            meta = json.loads(self.sidecar.read_text(encoding="utf-8"))
+            meta = json.loads((self.pending if pending else self.sidecar).read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
         return meta if isinstance(meta, dict) and isinstance(meta.get("sha256"), str) else None
@@ -156,6 +165,7 @@ class MapCache:
                 return entry.file
             entry.folder.mkdir(parents=True, exist_ok=True)
             with _FileLock(entry.lock, self.lock_timeout):
+                self._settle(entry)
                 if self._is_current(entry, manifest):  # another process finished it while we waited
                     return entry.file
                 try:
@@ -182,7 +192,7 @@ class MapCache:
         map_id = map_id or url_map_id
         if map_id is not None:
             return self._verified(self.entry(base, map_id))
-        folders = [f for f in self._server_folder(base).glob("*") if (f / SIDECAR).is_file()]
+        folders = [f for f in self._server_folder(base).glob("*") if (f / SIDECAR).is_file() or (f / PENDING).is_file()]
         if len(folders) != 1:
             return None
         return self._verified(CacheEntry(folders[0]))
@@ -220,13 +230,35 @@ class MapCache:
             return False
 
     def _verified(self, entry: CacheEntry) -> Path | None:
-        meta = entry.metadata()
-        if meta is None or not entry.file.is_file():
-            return None
-        if _file_sha256(entry.file) != meta["sha256"]:
+        """The file when its digest matches the sidecar or the pending one (a crash between the file's rename
+        and the sidecar's; the sidecar read again last, in case another process just renamed it), else None."""
+        digest = None
+        for meta in (entry.metadata(), entry.metadata(pending=True), entry.metadata()):
+            if meta is None:
+                continue
+            if digest is None:
+                if not entry.file.is_file():
+                    return None
+                digest = _file_sha256(entry.file)
+            if digest == meta["sha256"]:
+                return entry.file
+        if digest is not None:
             log.warning("%s does not match the digest in %s; not using it", entry.file, entry.sidecar)
-            return None
-        return entry.file
+        return None
+
+    def _settle(self, entry: CacheEntry) -> None:
+        """Finish or undo an update a crash interrupted (called under the lock): the pending sidecar becomes
+        the sidecar when it describes the file, and is deleted when it does not."""
+        meta = entry.metadata(pending=True)
+        if meta is None:
+            entry.pending.unlink(missing_ok=True)
+            return
+        if entry.file.is_file() and _file_sha256(entry.file) == meta["sha256"]:
+            log.info("%s: finishing the update to version %s a crash interrupted", entry.folder, meta.get("version"))
+            os.replace(entry.pending, entry.sidecar)
+        else:
+            entry.pending.unlink()
+        _fsync_directory(entry.folder)
 
     def _download(self, transport: Transport, entry: CacheEntry, manifest: dict, base: str,
                   progress: Progress | None) -> Path:
@@ -254,13 +286,16 @@ class MapCache:
             partial.unlink(missing_ok=True)
             raise DownloadError(f"{base}: map {map_id} matches its digest but is not a valid map ({exc})",
                                 url=base) from exc
-        os.replace(partial, entry.file)
-        _fsync_directory(entry.folder)
         meta = {"url": f"{base}/v1/maps/{map_id}", "base_url": base, "map_id": map_id, "sha256": sha,
                 "etag": f'"{sha}"', "size": size, "version": manifest["version"],
                 "fetched_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "manifest": manifest}
-        write_atomic(entry.sidecar, [json.dumps(meta, indent=2, sort_keys=True).encode("utf-8")])
+        # the new sidecar before the file it describes, so every crash leaves a file one sidecar describes
+        write_atomic(entry.pending, [json.dumps(meta, indent=2, sort_keys=True).encode("utf-8")])
+        os.replace(partial, entry.file)
+        _fsync_directory(entry.folder)
+        os.replace(entry.pending, entry.sidecar)
+        _fsync_directory(entry.folder)
         log.info("cached map %s version %s (%d bytes) at %s", map_id, manifest["version"], size, entry.file)
         return entry.file
 
