@@ -68,10 +68,11 @@ def test_build_map_writes_segments_in_id_order_with_descriptors(tmp_path):
         assert len(m.segment_points(0)) == 50
 
 
-@pytest.mark.parametrize("xyz_step, levels", [(0.04, 6), (0.0, 16)])
+@pytest.mark.parametrize("xyz_step, levels", [(0.04, 6), (0.0, 16), (1 / 32, 8), (1 / 32, 256)])
 def test_descriptors_are_made_from_the_points_the_file_stores_at_any_step(tmp_path, xyz_step, levels):
-    """A step that does not divide the half box (7.5 m / 0.04) or box / 65535 (0): the aggregator saw exactly
-    what the file reads back, and a query snapped with the map's own grid (map_grid) lands on it too."""
+    """A step that does not divide the half box (7.5 m / 0.04) or box / 65535 (0), feature levels that do not
+    divide 255 (6, 8) or fill the 8 bits (256): the aggregator saw exactly what the file reads back, and a query
+    snapped with the map's own grid (map_grid) lands on it too."""
     from voloc.aggregate import map_grid, snap_to_map_grid
 
     agg = FakeAggregator()
@@ -83,7 +84,7 @@ def test_descriptors_are_made_from_the_points_the_file_stores_at_any_step(tmp_pa
             order = np.lexsort(stored[:, :3].T)
             seen = np.hstack([xyz, features])[np.lexsort(xyz.T)]
             np.testing.assert_allclose(seen[:, :3], stored[order, :3], atol=2e-6)
-            np.testing.assert_allclose(seen[:, 3:], stored[order, 3:], atol=2 / 255)   # 8 bits over their range
+            np.testing.assert_allclose(seen[:, 3:], stored[order, 3:], atol=1e-6)   # each level's index: exact
         again = np.hstack(snap_to_map_grid(agg.seen[0][0], agg.seen[0][1], **map_grid(m.header)))
         np.testing.assert_allclose(again, np.hstack(agg.seen[0]), atol=1e-6)
 

@@ -51,6 +51,8 @@ def test_build_map_refuses_a_bad_max_range_by_name(tmp_path, capsys):
 @pytest.mark.parametrize("extra, named", [(["--xyz-step", "-0.1"], "--xyz-step"),
                                           (["--xyz-step", "0.0001"], "too fine"),
                                           (["--xyz-step", "nan"], "--xyz-step"),
+                                          (["--feature-levels", "300"], "--feature-levels"),
+                                          (["--feature-levels", "-1"], "--feature-levels"),
                                           (["--submaps", "S", "--poses", "p.txt"], "--poses"),
                                           (["--views", "--no-descriptors"], "--views")])
 def test_build_map_refuses_bad_or_conflicting_options_before_any_work(tmp_path, capsys, extra, named):

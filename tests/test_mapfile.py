@@ -231,7 +231,27 @@ def test_bad_writer_input_raises_value_error_and_writes_nothing(tmp_path):
         write_map(path, segments, points, desc[:2], map_id="m")
     with pytest.raises(ValueError, match="features"):
         write_map(path, segments, [points[0], points[1][:, :4], points[2]], desc, map_id="m")
+    with pytest.raises(ValueError, match="segment 10: features are not on 16 uniform values"):
+        write_map(path, segments, points, desc, map_id="m", feature_levels=16)   # raw tanh features
+    for levels in (1, 257, 2.5):
+        with pytest.raises(ValueError, match="feature_levels must be"):
+            write_map(path, segments, points, desc, map_id="m", feature_levels=levels)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("levels", [2, 8, 16, 200])
+def test_features_on_uniform_levels_are_stored_exactly(tmp_path, levels):
+    """Snapped features are coded as their level's index, whatever the levels and the span of each channel
+    (channels here miss the ends, so their min-max coding over 255 codes would be off by up to 1/255)."""
+    segments, points, desc = make_inputs(3)
+    step = 2.0 / (levels - 1)
+    rng = np.random.default_rng(levels)
+    snapped = [np.hstack([p[:, :3], (rng.integers(1, levels - 1 if levels > 2 else 2, (len(p), p.shape[1] - 3))
+                                     * step - 1.0)]) for p in points]
+    write_map(tmp_path / "m.vlmap", segments, snapped, desc, map_id="m", feature_levels=levels)
+    with MapFile.open(tmp_path / "m.vlmap") as m:
+        for i, want in enumerate(snapped):
+            np.testing.assert_allclose(m.segment_points(i)[:, 3:], want[:, 3:], atol=1e-6)
 
 
 def test_failed_write_keeps_the_old_file_and_leaves_no_temp_files(tmp_path, monkeypatch):

@@ -120,6 +120,10 @@ def _build_map(args) -> int:
     except ValueError as exc:
         print(f"voloc: error: --xyz-step: {exc}", file=sys.stderr)
         return 2
+    if not 0 <= args.feature_levels <= 256:
+        print(f"voloc: error: --feature-levels must be 0..256 (the file codes features in 8 bits), got "
+              f"{args.feature_levels}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     if out.exists() and not args.force:
         raise OutputExistsError(f"{out} exists (use --force to overwrite)")

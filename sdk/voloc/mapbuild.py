@@ -395,7 +395,8 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
             meta["view_config"] = views.to_dict()
     report = write_map(out, [r[0] for r in rows], [r[1] for r in rows],
                        descriptors=np.stack([r[2] for r in rows]) if aggregator is not None else None,
-                       map_id=map_id, models=models, meta=meta, xyz_step=xyz_step or None, point_order="sorted")
+                       map_id=map_id, models=models, meta=meta, xyz_step=xyz_step or None, point_order="sorted",
+                       feature_levels=feature_levels if feature_levels > 1 else None)
     return BuiltMap(report, sum(raw_points), t_encode, t_describe)
 
 

@@ -51,7 +51,9 @@ Quantization (stated in the header, per map):
   of the result (< 2 um within the box). A coarser ``xyz_step`` may be passed (it must keep box/step <= 65535);
   coarse codes leave the high byte planes nearly constant, which zstd then removes almost for free.
 - features are coded per channel as uint8 with offset = the channel's minimum over the map and
-  step = (max - min)/255, so the added error is at most step/2 (a constant channel has step 0, exact).
+  step = (max - min)/255, so the added error is at most step/2 (a constant channel has step 0, exact). Features
+  already snapped to L <= 256 uniform values over [-1, 1] (``write_map(feature_levels=L)``, what ``voloc
+  build-map`` stores) are coded as their value's index, offset -1 and step 2/(L - 1): exact for any L.
 - Points outside the box by more than step/2 are a caller bug and raise ``ValueError``; points within step/2
   outside it are clamped onto the box face (error still <= step/2).
 
@@ -152,6 +154,7 @@ def write_map(
     descriptor_dtype: str = "float32",
     point_order: str = "keep",
     compression_level: int = 19,
+    feature_levels: int | None = None,
 ) -> MapWriteReport:
     """Write a map file atomically and return what was written.
 
@@ -160,8 +163,14 @@ def write_map(
     time; pass a fixed string for byte-reproducible files. Empty or NaN segments are skipped with a warning.
     ``point_order="sorted"`` stores each segment's points sorted by their quantized (x, y, z), with x
     delta-coded, which makes files smaller (~20 % on city-like sub-maps) but does not keep the input order.
+    ``feature_levels=L`` (2..256) states that the features lie on L uniform values over [-1, 1] and codes them
+    exactly (``ValueError`` naming the segment when one does not).
     """
     path = Path(path)
+    if feature_levels is not None and not (isinstance(feature_levels, (int, np.integer))
+                                           and 2 <= feature_levels <= FEATURE_LEVELS + 1):
+        raise ValueError(f"feature_levels must be an integer in 2..{FEATURE_LEVELS + 1} or None, "
+                         f"got {feature_levels!r}")
     if created is not None and not isinstance(created, str):
         raise ValueError(f"created must be an ISO 8601 string or None, got {created!r}")
     if not isinstance(map_id, str) or not map_id:
@@ -218,7 +227,16 @@ def write_map(
         if excess > 0:
             raise ValueError(f"segment {seg.id}: points lie up to {excess:.4f} m outside the {box.tolist()} m box "
                              "(points must be relative to the box centre)")
-    if n_features:
+    if n_features and feature_levels is not None:
+        f_offset, f_step = np.full(n_features, -1.0), np.full(n_features, 2.0 / (feature_levels - 1))
+        for seg, pts in zip(segments, points):
+            index = (pts[:, 3:] + 1.0) / f_step
+            off = np.abs(index - np.rint(index)).max(initial=0.0)
+            if off > 1e-3 or index.min(initial=0.0) < -1e-3 or index.max(initial=0.0) > feature_levels - 1 + 1e-3:
+                raise ValueError(f"segment {seg.id}: features are not on {feature_levels} uniform values over "
+                                 f"[-1, 1] (up to {off:.3g} of a step off, range {pts[:, 3:].min():.4g}.."
+                                 f"{pts[:, 3:].max():.4g})")
+    elif n_features:
         feats = np.concatenate([p[:, 3:] for p in points])
         f_offset = feats.min(axis=0)
         f_step = (feats.max(axis=0) - f_offset) / FEATURE_LEVELS
