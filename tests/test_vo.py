@@ -277,3 +277,38 @@ def test_eval_vo_command_writes_the_metrics(tmp_path):
         assert key in m
     assert m["frames"] == 12 and m["drift_percent"] is None and m["tracked_fraction"] >= 0.9
     assert (tmp_path / "m.png").stat().st_size > 1000
+
+
+@needs_kitti
+def test_a_vo_cache_is_reused_only_for_the_frames_it_was_made_from(seq04, tmp_path):
+    """eval-recall's --vo-cache: the same frames reuse it; a run over other frames (another sequence of the same
+    length, or another frame count) is refused by name instead of scoring one drive's VO against another's poses."""
+    from voloc.errors import DatasetError
+    from voloc.kitti import load_sequence
+    from voloc.recallcli import run_vo_cached
+    from voloc.vo.io import load_result, save_result
+
+    cache = tmp_path / "vo.npz"
+    first = run_vo_cached(seq04, cache)
+    again = run_vo_cached(seq04, cache)
+    np.testing.assert_array_equal(again.world_from_cam, first.world_from_cam)
+    seq06 = load_sequence(KITTI / "sequences" / "06")
+    assert len(seq06) == len(seq04)
+    with pytest.raises(DatasetError, match="other images") as info:
+        run_vo_cached(seq06, cache)
+    assert info.value.path == cache
+    old = load_result(cache)   # a cache from before the fingerprint: the frame count is still checked
+    del old.info["frames_sha256"]
+    short = VOResult(old.world_from_cam[:40], old.status[:40], old.points, old.keyframes[old.keyframes < 40],
+                     info=old.info)
+    save_result(cache, short)
+    with pytest.raises(DatasetError, match=r"40 frames\) than .* \(51 frames\)"):
+        run_vo_cached(seq04, cache)
+    for bad in (b"", np.zeros(3)):
+        if isinstance(bad, bytes):
+            cache.write_bytes(bad)
+        else:
+            np.save(tmp_path / "vo.npy", bad)
+            cache = tmp_path / "vo.npy"
+        with pytest.raises(DatasetError, match="not a saved VO run"):
+            run_vo_cached(seq04, cache)

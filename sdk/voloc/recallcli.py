@@ -87,16 +87,36 @@ def true_centres(seq, qpcs) -> np.ndarray:
     return np.array([poses[q.centre_frame, :3, 3] + up for q in qpcs]).reshape(-1, 3)
 
 
+def frames_fingerprint(seq) -> str:
+    """SHA-256 of a sequence's frame count and its first and last images: what ties a VO cache to the frames
+    it was made from (two renders of one drive in different worlds share names and counts, not pixels)."""
+    import hashlib
+
+    h = hashlib.sha256(str(len(seq)).encode())
+    for i in sorted({0, len(seq) - 1}):
+        h.update(np.ascontiguousarray(seq.image(i)).tobytes())
+    return h.hexdigest()
+
+
 def run_vo_cached(seq, vo_cache=None, progress=None):
     """Our VO over a sequence on one thread, read from / written to ``vo_cache`` (``.npz``) when given.
-    ``progress(frame, frames)`` is called every 500 frames."""
+    ``progress(frame, frames)`` is called every 500 frames. A cache made from other frames (another frame count,
+    or other first / last images when it recorded them) is refused with ``DatasetError`` naming it."""
     import cv2
 
     from .vo import VisualOdometry, config_from_preset
     from .vo.io import load_result, save_result
 
     if vo_cache and Path(vo_cache).is_file():
-        return load_result(vo_cache)
+        result = load_result(vo_cache)
+        made_from = result.info.get("frames_sha256")
+        if len(result.world_from_cam) != len(seq) or (made_from is not None and made_from != frames_fingerprint(seq)):
+            from .errors import DatasetError
+
+            raise DatasetError(f"the VO cache holds a run over other frames ({len(result.world_from_cam)} frames"
+                               f"{'' if made_from is None else ', other images'}) than {seq.seq_dir} "
+                               f"({len(seq)} frames); delete it or name another --vo-cache", vo_cache)
+        return result
     cv2.setNumThreads(1)
     vo = VisualOdometry(seq.calib.K, config_from_preset("kitti"))
     for i in range(len(seq)):
@@ -105,6 +125,7 @@ def run_vo_cached(seq, vo_cache=None, progress=None):
             progress(i, len(seq))
     result = vo.result()
     if vo_cache:
+        result.info["frames_sha256"] = frames_fingerprint(seq)
         save_result(vo_cache, result)
     return result
 

@@ -266,6 +266,8 @@ def load_result(path: str | os.PathLike) -> VOResult:
 
     try:
         with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single array, not a saved run's .npz")
             up = z["up_world"]
             points = MapPoints(z["xyz"], z["observations"], z["reprojection_error"], z["reference_keyframe"])
             return VOResult(z["world_from_cam"], [FrameStatus(int(s)) for s in z["status"]], points, z["keyframes"],
@@ -273,5 +275,5 @@ def load_result(path: str | os.PathLike) -> VOResult:
                             timestamps=z["timestamps"] if len(z["timestamps"]) else None,
                             scale=None if np.isnan(z["scale"]) else float(z["scale"]),
                             info=json.loads(str(z["info"])))
-    except (OSError, KeyError, ValueError) as exc:
-        raise DatasetError(f"not a saved VO run: {exc}", path) from exc
+    except (OSError, KeyError, ValueError, EOFError, AttributeError, TypeError) as exc:
+        raise DatasetError(f"not a saved VO run: {exc or type(exc).__name__}", path) from exc
