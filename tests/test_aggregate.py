@@ -12,7 +12,7 @@ import pytest
 from voloc.aggregate import Aggregator, aggregator_input, default_aggregator_path, snap_to_map_grid
 from voloc.aggregate import reference_cloud as golden_input
 from voloc.errors import ModelError
-from voloc.recall import recall_at_k, wilson_interval
+from voloc.recall import nearest, recall_at_k, wilson_interval
 from voloc.scancontext import distances, rank, scan_context
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -258,6 +258,49 @@ def test_recall_with_an_external_ranking_and_bad_input():
         recall_at_k(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((1, 3)), np.zeros((1, 4)))
 
 
+def test_recall_refuses_input_that_would_score_plausibly_and_wrongly():
+    """Descriptors that do not match the positions (they broadcast), NaN descriptors (an index-order ranking
+    that still scores), rankings out of the database, and no answerable query at all (a real-looking 0 %)."""
+    db_pos = np.c_[np.arange(0, 100, 20.0), np.zeros(5), np.zeros(5)]
+    db_desc, q_pos = np.eye(5, 8), db_pos + 1.0
+    for db, q, named in ((db_desc, db_desc[:1], "query_descriptors"), (db_desc[:3], db_desc, "db_descriptors"),
+                         (db_desc, np.full((5, 8), np.nan), "NaN"), (db_desc, np.eye(5, 6), "8-d")):
+        with pytest.raises(ValueError, match=named):
+            recall_at_k(db_pos, db, q_pos, q)
+    for ranking, named in ((np.zeros((4, 3), int), "queries = 5"), (np.full((5, 2), 5), "outside"),
+                           (np.zeros((5, 2)), "indices")):
+        with pytest.raises(ValueError, match=named):
+            recall_at_k(db_pos, None, q_pos, None, ranking=ranking)
+    with pytest.raises(ValueError, match="none of the 5 queries has a database entry within 25 m"):
+        recall_at_k(db_pos, db_desc, q_pos + 1000.0, db_desc)
+    with pytest.raises(ValueError, match="query_positions holds NaN"):
+        recall_at_k(db_pos, db_desc, np.full((5, 3), np.nan), db_desc)
+
+
+def test_recall_from_a_ranking_narrower_than_k_reports_the_unknown_recalls_as_none():
+    """A ranking of 3 columns on a database of 1000 entries cannot say R@5 or R@1% (K = 10); on a database of 3,
+    R@5 is R@3 (the whole database)."""
+    rng = np.random.default_rng(0)
+    db_pos = np.c_[np.arange(1000) * 60.0, np.zeros(1000), np.zeros(1000)]
+    truth = rng.integers(0, 1000, 6)
+    ranking = np.c_[truth, rng.integers(0, 1000, (6, 2))]
+    ranking[0] = [1 if truth[0] != 1 else 2, 3 if truth[0] != 3 else 4, truth[0]]   # found at rank 3
+    r = recall_at_k(db_pos, None, db_pos[truth], None, ranking=ranking)
+    assert r["one_percent_k"] == 10 and r["recall_at_5"] is None and r["recall_at_1pct"] is None
+    assert len(r["curve"]) == 3 and r["curve"][2] == 100.0 and r["recall_at_1"] == pytest.approx(500 / 6)
+    small = recall_at_k(db_pos[:3], None, db_pos[:3], None, ranking=np.array([[2, 1, 0], [1, 0, 2], [2, 0, 1]]))
+    assert small["recall_at_5"] == 100.0 and small["recall_at_1"] == pytest.approx(200 / 3)
+
+
+def test_nearest_breaks_ties_by_row_for_any_k():
+    db = np.ones((300, 4), np.float32)
+    q = np.ones((1, 4), np.float32)
+    for k in (1, 25, 300):
+        np.testing.assert_array_equal(nearest(db, q, k)[0][0], np.arange(k))
+    db[7] = 2.0
+    assert 7 not in nearest(db, q, 299)[0][0] and nearest(db, q, 300)[0][0][-1] == 7
+
+
 # -------------------------------------------------------------------------------------------- Scan Context
 
 
@@ -281,6 +324,19 @@ def test_scan_context_finds_the_same_place_under_any_yaw():
     sc = scan_context(places[0])
     assert sc.shape == (20, 60) and sc.max() <= 15.0 and sc.min() >= 0.0
     assert distances(sc, sc[None])[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_scan_context_ranks_an_empty_query_nowhere():
+    """An empty window compares with nothing: its row is -1 (it counted as a hit on sub-map 0 in database order)."""
+    places = [street(s) for s in range(4)]
+    ranking = rank([np.zeros((0, 3)), places[2]], places, 3)
+    assert ranking[0].tolist() == [-1, -1, -1] and ranking[1, 0] == 2
+    assert np.isinf(distances(scan_context(np.zeros((0, 3))), np.stack([scan_context(p) for p in places]))).all()
+    pos = np.c_[np.arange(4) * 100.0, np.zeros(4), np.zeros(4)]
+    r = recall_at_k(pos, None, pos[[0, 2]], None, max_k=3, ranking=ranking)
+    assert r["hit_at_1"] == [False, True] and r["first_true_rank"] == [None, 1]
+    with pytest.raises(ValueError, match="at least one cloud"):
+        rank([places[0]], [], 3)
 
 
 # ---------------------------------------------------------------------------------------- the contract

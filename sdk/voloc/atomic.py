@@ -52,3 +52,11 @@ def _fsync_directory(directory: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def write_json(path: str | Path, value, **dumps) -> int:
+    """``value`` as indented JSON (``json.dumps`` keywords in ``dumps``) through :func:`write_atomic`: a failed
+    write keeps the old file whole."""
+    import json
+
+    return write_atomic(path, [(json.dumps(value, indent=2, **dumps) + "\n").encode("utf-8")])

@@ -21,13 +21,14 @@ LiDAR of the drive lives in another folder, e.g. the LiDAR twin of 07).
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from .atomic import write_json
 
 # The paper's query sizes (Table: data size per query), in MB.
 PAPER_QUERY_MB = {"DSO": 2.89, "VINS-Mono": 0.26, "ORB-SLAM3": 0.03, "LiDAR": 14.22}
@@ -233,7 +234,7 @@ def _cli(args) -> int:
     finally:
         close()
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, result)
     if args.plot:
         plot_bandwidth(result, args.plot)
     print(f"{result['queries']} queries, median bytes per query:")

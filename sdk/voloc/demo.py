@@ -32,6 +32,8 @@ from typing import Callable
 
 import numpy as np
 
+from .atomic import write_json
+
 log = logging.getLogger("voloc.demo")
 
 DEMO_SEED = 7
@@ -388,7 +390,7 @@ def run_demo(out_dir: Path, *, seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_
                "server": why_no_server or "loopback", "queries": len(queries),
                "truth": truth.round(2).tolist(), "localization": scores,
                "timings_s": {k: round(v, 3) for k, v in timings.items()}, "world_cached": world_cached}
-    (out_dir / "demo.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    write_json(out_dir / "demo.json", summary, default=float)
     files.append(out_dir / "demo.json")
     return DemoReport(rows, table, files, summary)
 

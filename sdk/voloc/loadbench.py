@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_json
 from .server import free_port  # noqa: F401  (re-exported for the benchmark's callers)
 
 log = logging.getLogger("voloc.loadbench")
@@ -397,7 +398,7 @@ def _cli(args) -> int:
                          f"--workers {args.workers} --client-procs {args.client_procs}"
                          + (f" --batch-window-ms {args.batch_window_ms:g}" if args.batch_window_ms is not None else "")
                          + (f" --map {args.map}" if args.map else f" --segments {args.segments}"))
-    Path(args.json).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, result)
     print(f"{result['requests']} requests in {result['duration_s']:g} s: {result['rps']:.0f} req/s, "
           f"p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, {result['errors']} errors "
           f"(load {result['machine']['loadavg_before'][0]} -> {result['machine']['loadavg_after'][0]}); "

@@ -18,16 +18,23 @@ TRUE_POSITIVE_RADIUS_M = 25.0
 
 
 def nearest(db_descriptors: np.ndarray, query_descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(Q, k) indices and distances of the k nearest database rows to each query row, nearest first."""
+    """(Q, k) indices and distances of the k nearest database rows to each query row, nearest first (ties by
+    row, whatever k)."""
     db = np.asarray(db_descriptors, np.float32)
     q = np.asarray(query_descriptors, np.float32)
     k = min(k, len(db))
     d2 = (q * q).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * q @ db.T
-    idx = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(db) else np.tile(np.arange(len(db)), (len(q), 1))
-    rows = np.arange(len(q))[:, None]
-    order = np.argsort(d2[rows, idx], axis=1, kind="stable")
-    idx = idx[rows, order]
-    return idx, np.sqrt(np.maximum(d2[rows, idx], 0.0))
+    if k < len(db):   # the rows up to the k-th smallest distance, ties included, in (distance, row) order
+        kth = np.partition(d2, k - 1, axis=1)[:, k - 1]
+        idx = np.array([_nearest_first(d, np.flatnonzero(d <= t))[:k] for d, t in zip(d2, kth)], np.intp)
+    else:
+        idx = np.argsort(d2, axis=1, kind="stable")
+    idx = idx.reshape(len(q), k)
+    return idx, np.sqrt(np.maximum(np.take_along_axis(d2, idx, axis=1), 0.0))
+
+
+def _nearest_first(d: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    return rows[np.argsort(d[rows], kind="stable")]
 
 
 def wilson_interval(hits: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -48,34 +55,77 @@ def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors
     ``first_true_rank`` gives each query's 1-based rank of its first true entry, None where the top k has none
     (``answerable`` says whether the database has one at all).
 
-    ``ranking`` (Q, >= max_k) database indices per query replaces the descriptor search (for baselines with their
-    own distance, such as Scan Context)."""
-    db_pos = np.asarray(db_positions, np.float64).reshape(-1, 3)
-    q_pos = np.asarray(query_positions, np.float64).reshape(-1, 3)
+    ``ranking`` (Q, W) database indices per query replaces the descriptor search (for baselines with their
+    own distance, such as Scan Context; -1 for no entry, after the ranked ones); a Recall@K with K > W that the database could answer (K <= N) is
+    unknown and reported as None (the curve stops at W). ``ValueError`` naming the argument for descriptors or a
+    ranking that do not fit the positions, non-finite descriptors or positions, and when no query has a database
+    entry within the radius (query positions and database in different frames: no recall to report)."""
+    db_pos = _positions(db_positions, "db_positions")
+    q_pos = _positions(query_positions, "query_positions")
     n_db = len(db_pos)
     if n_db == 0 or len(q_pos) == 0:
         raise ValueError(f"need a database and queries, got {n_db} database entries and {len(q_pos)} queries")
     one_pct = max(int(round(n_db / 100.0)), 1)
     k_max = min(max(max_k, one_pct), n_db)
     if ranking is None:
-        ranking, _ = nearest(db_descriptors, query_descriptors, k_max)
-    ranking = np.asarray(ranking)[:, :k_max]
+        ranking, _ = nearest(*_descriptors(db_descriptors, query_descriptors, n_db, len(q_pos)), k_max)
+    ranking = _ranking(ranking, len(q_pos), n_db)[:, :k_max]
+    k_max = ranking.shape[1]
     dist = np.linalg.norm(q_pos[:, None, :] - db_pos[None, :, :], axis=2)
     answerable = (dist <= radius_m).any(axis=1)
-    true_at = dist[np.arange(len(q_pos))[:, None], ranking] <= radius_m      # (Q, k_max)
+    n = int(answerable.sum())
+    if n == 0:
+        raise ValueError(f"none of the {len(q_pos)} queries has a database entry within {radius_m:g} m (nearest "
+                         f"{dist.min():.0f} m): are the query positions and the database in the same frame?")
+    true_at = (dist[np.arange(len(q_pos))[:, None], ranking] <= radius_m) & (ranking >= 0)      # (Q, k_max)
     ranks = np.where(true_at.any(axis=1), true_at.argmax(axis=1) + 1, k_max + 1)
     first_hit = ranks[answerable]
-    n = int(answerable.sum())
-    curve = [100.0 * float(np.mean(first_hit <= k)) if n else 0.0 for k in range(1, k_max + 1)]
+    curve = [100.0 * float(np.mean(first_hit <= k)) for k in range(1, k_max + 1)]
+
+    def at(k):   # Recall@k; K beyond the database is the whole database, beyond a narrow ranking unknown
+        k = min(k, n_db)
+        return curve[k - 1] if k <= k_max else None
+
     positives = (dist[answerable] <= radius_m).sum(axis=1)
     return {"n_database": n_db, "n_queries": n, "n_skipped": int(len(q_pos) - n),
-            "recall_at_1": curve[0], "recall_at_5": curve[min(5, k_max) - 1],
+            "recall_at_1": curve[0], "recall_at_5": at(5),
             "recall_at_1_ci95": list(wilson_interval(int(np.sum(first_hit <= 1)), n)),
-            "chance_recall_at_1": 100.0 * float(np.mean(positives / n_db)) if n else 0.0,
-            "recall_at_1pct": curve[one_pct - 1], "one_percent_k": one_pct,
+            "chance_recall_at_1": 100.0 * float(np.mean(positives / n_db)),
+            "recall_at_1pct": at(one_pct), "one_percent_k": one_pct,
             "curve": curve[:max_k], "hit_at_1": (true_at[:, 0] & answerable).tolist(),
             "answerable": answerable.tolist(),
             "first_true_rank": [int(r) if r <= k_max else None for r in ranks]}
+
+
+def _positions(values, name: str) -> np.ndarray:
+    pos = np.asarray(values, np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3), got shape {pos.shape}")
+    if not np.isfinite(pos).all():
+        raise ValueError(f"{name} holds NaN or inf (row {int(np.flatnonzero(~np.isfinite(pos).all(1))[0])})")
+    return pos
+
+
+def _descriptors(db, query, n_db: int, n_q: int) -> tuple[np.ndarray, np.ndarray]:
+    db, query = np.asarray(db, np.float32), np.asarray(query, np.float32)
+    for name, d, rows in (("db_descriptors", db, n_db), ("query_descriptors", query, n_q)):
+        if d.ndim != 2 or len(d) != rows:
+            raise ValueError(f"{name} must have one row per position ({rows}), got shape {d.shape}")
+        if not np.isfinite(d).all():
+            raise ValueError(f"{name} holds NaN or inf (row {int(np.flatnonzero(~np.isfinite(d).all(1))[0])})")
+    if db.shape[1] != query.shape[1]:
+        raise ValueError(f"db_descriptors are {db.shape[1]}-d, query_descriptors {query.shape[1]}-d")
+    return db, query
+
+
+def _ranking(ranking, n_q: int, n_db: int) -> np.ndarray:
+    r = np.asarray(ranking)
+    if r.ndim != 2 or len(r) != n_q or r.shape[1] == 0 or not np.issubdtype(r.dtype, np.integer):
+        raise ValueError(f"ranking must be (queries = {n_q}, >= 1) database indices, got {r.dtype} {r.shape}")
+    if r.min() < -1 or r.max() >= n_db:
+        raise ValueError(f"ranking holds indices outside the database's {n_db} rows ({r.min()}..{r.max()}; "
+                         "-1 is no entry)")
+    return r
 
 
 def plot_recall_curves(curves: dict[str, list[float]], path, title: str = "Recall@K") -> None:

@@ -12,13 +12,14 @@ DIR``, as written by ``tools/export/make_submaps.py``, else cut from ``--lidar``
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import write_json
 
 
 def register(subparsers) -> None:
@@ -220,7 +221,12 @@ def _eval_recall(args) -> int:
         q_int8.append(d)
         compressed_queries.append(compressed)
         q_fp32.append(fp32.describe(compressed[:, :3], compressed[:, 3:]))
-    main = recall_at_k(db_pos, db_desc, truth, np.array(q_int8))
+    try:
+        main = recall_at_k(db_pos, db_desc, truth, np.array(q_int8))
+    except ValueError as exc:   # e.g. no window near any sub-map: poses or map of another drive
+        from .errors import DatasetError
+
+        raise DatasetError(f"cannot score the queries against {args.map}: {exc}", args.queries) from exc
     fp = recall_at_k(db_pos, db_desc, truth, np.array(q_fp32))
     curves = {"ours (image query, int8)": main["curve"], "ours fp32": fp["curve"]}
     out = {"n_database": main["n_database"], "n_queries": main["n_queries"], "n_skipped": main["n_skipped"],
@@ -323,7 +329,7 @@ def _eval_recall(args) -> int:
         details.update(client["details"], client_seconds=round(time.perf_counter() - t, 1))
     out["details"] = details
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, out)
     if args.plot:
         plot_recall_curves(curves, args.plot, title=f"{Path(args.map).stem}: Recall@K, {main['n_queries']} queries")
 
@@ -331,12 +337,12 @@ def _eval_recall(args) -> int:
         return "-" if v is None else f"{v:.2f}"
 
     verified = (f"  verified (top {out['verify_k']}) R@1 {out['verified_recall_at_1']:.2f} R@5 "
-                f"{out['verified_recall_at_5']:.2f} in {out['verify_ms']:.0f} ms, with the sequence filter R@1 "
+                f"{pct(out['verified_recall_at_5'])} in {out['verify_ms']:.0f} ms, with the sequence filter R@1 "
                 f"{out['sequence_recall_at_1']:.2f}" if "verify_k" in out else "")
     lo, hi = main["recall_at_1_ci95"]
     print(f"{main['n_queries']} queries ({main['n_skipped']} skipped) against {main['n_database']} sub-maps: "
           f"R@1 {out['recall_at_1']:.2f} (95% {lo:.1f}-{hi:.1f}, chance {main['chance_recall_at_1']:.1f})  "
-          f"R@5 {out['recall_at_5']:.2f}  R@1% {out['recall_at_1pct']:.2f}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
+          f"R@5 {pct(out['recall_at_5'])}  R@1% {pct(out['recall_at_1pct'])}  fp32 R@1 {out['fp32_recall_at_1']:.2f}  "
           f"LiDAR R@1 {pct(out['lidar_query_recall_at_1'])}  Scan Context R@1 {pct(out['scan_context_recall_at_1'])}  "
           f"query {out['query_ms']:.1f} ms{verified}")
     verified_ranks = "verified_truth_rank" in details
@@ -554,7 +560,7 @@ def _bench_query(args) -> int:
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
            "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, out)
     _plot_stages(stages, args.png or str(Path(args.json).with_suffix(".png")))
     print(f"per query: refine {out['refine_ms_median']:.1f} ms, GPC {out['gpc_ms_median']:.1f} ms, aggregate "
           f"{out['aggregate_ms_median']:.1f} ms, total {out['total_ms_median']:.1f} ms (median of "

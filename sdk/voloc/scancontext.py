@@ -36,7 +36,8 @@ def _unit_columns(sc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def distances(query: np.ndarray, database: np.ndarray) -> np.ndarray:
-    """(S,) Scan Context distance of one (R, C) context to each of (S, R, C), minimised over column shifts."""
+    """(S,) Scan Context distance of one (R, C) context to each of (S, R, C), minimised over column shifts;
+    inf where no shift has a column non-empty in both (nothing to compare: an empty cloud matches nothing)."""
     q, q_ok = _unit_columns(np.asarray(query, np.float64))
     db, db_ok = _unit_columns(np.asarray(database, np.float64))
     best = np.full(len(db), np.inf)
@@ -45,16 +46,23 @@ def distances(query: np.ndarray, database: np.ndarray) -> np.ndarray:
         both = db_ok & qs_ok[None, :]
         sim = np.einsum("rc,src->sc", qs, db)
         n = both.sum(axis=1)
-        d = np.where(n > 0, ((1.0 - sim) * both).sum(axis=1) / np.maximum(n, 1), 1.0)
+        d = np.where(n > 0, ((1.0 - sim) * both).sum(axis=1) / np.maximum(n, 1), np.inf)
         best = np.minimum(best, d)
     return best
 
 
 def rank(queries: list[np.ndarray], database: list[np.ndarray], k: int) -> np.ndarray:
-    """(Q, k) database indices nearest first, for lists of clouds (each around its box centre)."""
+    """(Q, k) database indices nearest first, for lists of clouds (each around its box centre); -1 after the
+    entries a query can be compared with (all of an empty query's row: it is ranked nowhere, not in database
+    order). ``ValueError`` for an empty database."""
+    if len(database) == 0:
+        raise ValueError("Scan Context needs a database of at least one cloud")
     db = np.stack([scan_context(c) for c in database])
-    out = []
-    for c in queries:
+    k = min(k, len(db))
+    out = np.full((len(queries), k), -1, np.intp)
+    for i, c in enumerate(queries):
         d = distances(scan_context(c), db)
-        out.append(np.argsort(d, kind="stable")[:k])
-    return np.array(out)
+        order = np.argsort(d, kind="stable")[:k]
+        order = order[np.isfinite(d[order])]
+        out[i, :len(order)] = order
+    return out
