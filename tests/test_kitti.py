@@ -18,6 +18,7 @@ from voloc.kitti import (
     write_calib,
     write_poses,
     write_sequence_meta,
+    write_times,
     write_velodyne,
 )
 
@@ -178,6 +179,24 @@ def test_malformed_calib_line_names_line(tmp_path):
     path.write_text("P0 " + " ".join(["0"] * 12) + "\n")
     with pytest.raises(DatasetError, match=r"calib\.txt:1: "):
         read_calib(path)
+
+
+def test_singular_tr_and_non_finite_times_are_refused_where_they_are_made(tmp_path):
+    """A singular Tr failed in inv(Tr) with a LinAlgError when the LiDAR was put in the map frame (a camera-only
+    run still reads the calibration); NaN times were written and then refused by read_times."""
+    seq = tmp_path / "sequences" / "00"
+    (seq / "image_0").mkdir(parents=True)
+    cv2.imwrite(str(seq / "image_0" / "000000.png"), np.zeros((8, 8), np.uint8))
+    p0 = " ".join(f"{v:e}" for v in KITTI_P0.ravel())
+    (seq / "calib.txt").write_text(f"P0: {p0}\nTr: " + " ".join(["0"] * 12) + "\n")
+    write_poses(tmp_path / "poses.txt", np.eye(4)[None])
+    loaded = load_sequence(seq, poses=tmp_path / "poses.txt")
+    assert loaded.calib.K[0, 0] == KITTI_P0[0, 0]
+    with pytest.raises(DatasetError, match=r"calib\.txt.*Tr .* is singular"):
+        loaded.map_from_velo
+    with pytest.raises(ValueError, match="index 1"):
+        write_times(tmp_path / "times.txt", [0.0, np.nan])
+    assert not (tmp_path / "times.txt").exists()
 
 
 def test_missing_sequence_folder(tmp_path):

@@ -197,6 +197,8 @@ def read_times(path: PathLike) -> np.ndarray:
 def write_times(path: PathLike, times: np.ndarray) -> Path:
     """Write times.txt, one timestamp (s) per line."""
     times = np.asarray(times, dtype=np.float64).ravel()
+    if not np.all(np.isfinite(times)):
+        raise ValueError(f"times contain nan or inf (first at index {int(np.flatnonzero(~np.isfinite(times))[0])})")
     text = "".join(f"{t:.12e}\n" for t in times)
     return _atomic_write(path, text)
 
@@ -295,6 +297,10 @@ class KittiSequence:
     def _require_tr(self) -> np.ndarray:
         if self.calib.Tr is None:
             raise DatasetError("calibration has no Tr (velodyne -> camera 0)", self.seq_dir / "calib.txt")
+        det = float(np.linalg.det(self.calib.Tr[:3, :3]))
+        if abs(det) < 1e-6:   # checked where it is used (inverted for the map frame), not where a camera-only
+            raise DatasetError(f"Tr (velodyne -> camera 0) is singular: its rotation part has determinant {det:.3g}, "
+                               "a rotation's is 1", self.seq_dir / "calib.txt")   # run reads it
         return self.calib.Tr
 
 
