@@ -57,6 +57,39 @@ def test_batched_search_equals_one_query_at_a_time(index_data):
     assert batched == [index.search(q, k) for q, k in zip(queries, ks)]
 
 
+def test_a_batched_answer_does_not_depend_on_what_the_other_queries_ask_for():
+    """Near-duplicate rows tie in float32 and differ in float64: each query is shortlisted as deep as its own
+    top_k asks (it was the deepest of the batch), so its answer is that of ``search`` alone."""
+    for seed in (4, 5, 6):
+        rng = np.random.default_rng(seed)
+        base = rng.normal(size=64).astype(np.float32)
+        base /= np.linalg.norm(base)
+        dups = np.repeat(base[None], 30, axis=0)
+        for r in range(30):
+            cols = rng.integers(0, 64, 4)
+            dups[r, cols] = np.nextafter(dups[r, cols], np.float32(np.sign(rng.normal())) * np.inf)
+        index = DescriptorIndex(np.vstack([dups, rng.normal(size=(370, 64))]), np.zeros((400, 3)), np.arange(400))
+        alone = index.search(base, 1)
+        for other in (1, 22, 40):
+            assert index.search_many(np.stack([base, base]), [1, other])[0] == alone
+    with pytest.raises(ValueError, match="top_k must be"):
+        index.search_many(np.stack([base]), 5.0)
+
+
+def test_queries_far_from_unit_length_are_normalised_without_overflow(index_data):
+    """A float32 norm overflowed near 1e19 (the query became zeros and matched rows 0, 1, 2) and underflowed for
+    tiny queries (cosines of 3, or "all zeros")."""
+    desc, centers, ids = index_data
+    index = DescriptorIndex(desc, centers, ids)
+    want = index.search(desc[17], 3)
+    for scale in (3e19, 1e-23, 1e-30):
+        got = index.search(desc[17] * scale, 3)
+        assert [c.row for c in got] == [c.row for c in want]
+        assert got[0].score == pytest.approx(want[0].score, abs=1e-6) and got[0].score <= 1.0 + 1e-6
+    with pytest.raises(ValueError, match="float32's range"):
+        index.search(desc[17] * 1e39)
+
+
 def test_query_validation(index_data):
     desc, centers, ids = index_data
     index = DescriptorIndex(desc, centers, ids)

@@ -111,26 +111,39 @@ class DescriptorIndex:
         qs = np.asarray(queries, dtype=np.float32)
         if qs.ndim != 2:
             raise ValueError(f"queries must be (B, D), got shape {qs.shape}")
-        ks = [top_k] * len(qs) if isinstance(top_k, (int, np.integer)) else list(top_k)
+        if isinstance(top_k, (int, np.integer)):
+            ks = [top_k] * len(qs)
+        elif isinstance(top_k, (list, tuple, np.ndarray)):
+            ks = list(top_k)
+        else:
+            raise ValueError(f"top_k must be a positive integer or one per query, got {top_k!r}")
         if len(ks) != len(qs):
             raise ValueError(f"{len(qs)} queries but {len(ks)} top_k values")
         if not len(qs):
             return []
         qs = np.stack([self._check_query(q) for q in qs])
         ks = [_check_k(k) for k in ks]
+        out: list = [None] * len(qs)
+        for k in sorted(set(ks)):   # each query shortlisted as deep as ``search`` would (top_k + the margin)
+            js = [j for j, kj in enumerate(ks) if kj == k]
+            for j, result in zip(js, self._search_batch(qs[js], k)):
+                out[j] = result
+        return out
+
+    def _search_batch(self, qs: np.ndarray, k: int) -> list[list[Candidate]]:
         n = len(self._ids)
-        kk = min(max(ks) + RESCORE_MARGIN, n)
+        kk = min(k + RESCORE_MARGIN, n)
         if self._faiss is not None:
             sims, found = self._faiss.search(qs, kk)
-            return [self._finish(q, f.astype(np.int64), s, k) for q, f, s, k in zip(qs, found, sims, ks)]
+            return [self._finish(q, f.astype(np.int64), s, k) for q, f, s in zip(qs, found, sims)]
         scores = qs @ self._matrix.T  # (B, S): one row of scores per query
         if kk == n:
-            return [self._finish(q, None, scores[j], k) for j, (q, k) in enumerate(zip(qs, ks))]
+            return [self._finish(q, None, scores[j], k) for j, q in enumerate(qs)]
         # Shortlists of all queries in one partition; a query whose k-th score is tied with rows outside its
         # shortlist takes the careful path (ties by row), so the result stays that of ``search``.
         short = np.argpartition(scores, n - kk, axis=1)[:, n - kk:]  # (B, kk)
         out = []
-        for j, (q, k) in enumerate(zip(qs, ks)):
+        for j, q in enumerate(qs):
             row = scores[j]
             picked = row[short[j]]
             edge = picked.min()
@@ -172,15 +185,19 @@ class DescriptorIndex:
         return self._check_query(query)
 
     def _check_query(self, query) -> np.ndarray:
-        q = np.asarray(query, dtype=np.float32)
+        # normalised in float64: a float32 norm overflows for values near 1e19 (the query became zeros and
+        # matched rows 0, 1, 2) and underflows for tiny ones (cosines of 3)
+        q = np.asarray(query, dtype=np.float32)   # as it travels; beyond float32's range it is inf
         if q.ndim != 1 or q.shape[0] != self.dim:
             raise ValueError(f"descriptor has {q.size} values, this map's descriptors have {self.dim}")
         if not np.all(np.isfinite(q)):
-            raise ValueError("descriptor contains NaN or inf")
-        norm = float(np.linalg.norm(q))
-        if norm == 0:
+            raise ValueError("descriptor contains NaN or inf (or values beyond float32's range)")
+        q = q.astype(np.float64)
+        scale = np.abs(q).max()
+        if scale == 0:
             raise ValueError("descriptor is all zeros")
-        return q / np.float32(norm)
+        q = q / scale   # then the norm cannot overflow or underflow
+        return (q / np.linalg.norm(q)).astype(np.float32)
 
 
 def _check_k(top_k) -> int:
