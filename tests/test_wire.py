@@ -50,6 +50,22 @@ def test_descriptor_encoder_refuses_bad_input():
         wire.encode_descriptor_request([0.1, 0.2], dtype="int4")
 
 
+def test_encoders_refuse_what_the_wire_cannot_carry():
+    """Values finite in float64 but not as the float32 / float16 the wire sends: they raised a raw struct
+    OverflowError, or were sent and refused by the server as NaN / a zero radius."""
+    pts = np.zeros((40, 6), np.float32)
+    for prior in (((0, 0, 0), 1e39), ((1e39, 0, 0), 10.0), ((0, 0, 0), 1e-46)):
+        with pytest.raises(ValueError, match="as float32"):
+            wire.encode_descriptor_request([0.1, 0.2], prior=prior)
+        with pytest.raises(ValueError, match="as float32"):
+            wire.encode_qpc_request(pts, prior=prior)
+    with pytest.raises(ValueError, match="float16's range"):
+        wire.encode_descriptor_request([1e6, 0.2], dtype="float16")
+    with pytest.raises(ValueError, match="float32's range"):
+        wire.encode_descriptor_request([1e39, 0.2], dtype="float32")
+    assert wire.decode_descriptor_request(wire.encode_descriptor_request([1e6, 0.2])).descriptor.argmax() == 0
+
+
 def test_descriptor_decoder_names_what_is_wrong():
     good = wire.encode_descriptor_request(_unit(np.random.default_rng(2)), dtype="float32")
     cases = {

@@ -116,7 +116,8 @@ class Prior(NamedTuple):
 
 
 def make_prior(prior) -> Prior | None:
-    """A ``Prior`` from None, a Prior, or a ``(center, radius)`` pair; ValueError when not finite or radius <= 0."""
+    """A ``Prior`` from None, a Prior, or a ``(center, radius)`` pair; ValueError when not finite or radius <= 0,
+    also as the float32 values the wire sends (a radius beyond float32's range, or one that rounds to 0)."""
     if prior is None:
         return None
     try:
@@ -125,8 +126,11 @@ def make_prior(prior) -> Prior | None:
         r = float(radius)
     except (TypeError, ValueError, OverflowError):
         raise ValueError(f"prior must be (center [x, y, z], radius), got {prior!r}") from None
-    if not np.all(np.isfinite(c)) or not math.isfinite(r) or r <= 0:
-        raise ValueError(f"prior centre must be finite and radius positive, got centre {c.tolist()} radius {r}")
+    with np.errstate(over="ignore"):
+        sent = np.append(c, r).astype(np.float32)
+    if not np.all(np.isfinite(sent)) or not np.all(np.isfinite(c)) or not math.isfinite(r) or r <= 0 or sent[3] <= 0:
+        raise ValueError(f"prior centre must be finite and radius positive (as float32), got centre {c.tolist()} "
+                         f"radius {r}")
     return Prior(tuple(float(v) for v in c), r)
 
 
@@ -173,7 +177,12 @@ def encode_descriptor_request(descriptor, top_k: int = 5, prior=None, dtype: str
         codes, scale = _int8_codes(v)
         parts += [_SCALE.pack(scale), codes.tobytes()]
     else:
-        parts.append(v.astype(_ITEM[dtype]).tobytes())
+        with np.errstate(over="ignore"):
+            sent = v.astype(_ITEM[dtype])
+        if not np.all(np.isfinite(sent)):
+            raise ValueError(f"descriptor has values beyond {dtype}'s range (largest {np.abs(v).max():.3g}); "
+                             "send it as int8 or normalise it")
+        parts.append(sent.tobytes())
     return b"".join(parts)
 
 
