@@ -312,3 +312,218 @@ def test_a_vo_cache_is_reused_only_for_the_frames_it_was_made_from(seq04, tmp_pa
             cache = tmp_path / "vo.npy"
         with pytest.raises(DatasetError, match="not a saved VO run"):
             run_vo_cached(seq04, cache)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# bad settings and bad input
+
+
+@pytest.mark.parametrize("field, value", [
+    ("camera_height_m", 0.0), ("camera_height_m", -1.65), ("camera_height_m", float("nan")),
+    ("camera_height_m", float("inf")), ("scale_window", 0), ("ba_window", 0), ("ba_fixed", 0),
+    ("plane_keyframes", 0), ("keyframe_max_gap", 0), ("reinit_after_lost", 0), ("ba_every", 0),
+    ("ba_max_points", -1), ("min_pnp_inliers", 3), ("min_tracks", 4), ("klt_window", 2), ("klt_levels", -1),
+    ("min_pnp_inlier_ratio", 1.5), ("keyframe_tracked_ratio", -0.1), ("blur_ratio", float("nan")),
+    ("up_max_tilt_deg", 91.0), ("ransac_threshold_px", 0.0), ("seed", -1), ("ba_window", 2.5),
+    ("max_features", True), ("ba_iterations", "10")])
+def test_vo_config_refuses_out_of_range_values_by_field_name(field, value):
+    """A height of 0 collapsed the poses, a negative one made every frame LOST, scale_window=0 left the output in
+    VO units and ba_window=0 adjusted the whole segment, all without an error."""
+    from dataclasses import replace
+
+    from voloc.vo import VOConfig, config_from_preset
+
+    with pytest.raises(ValueError, match=rf"VOConfig\.{field} must be"):
+        VOConfig(**{field: value})
+    with pytest.raises(ValueError, match=rf"VOConfig\.{field}"):
+        config_from_preset("fast", **{field: value})
+    with pytest.raises(ValueError, match=rf"VOConfig\.{field}"):
+        replace(VOConfig(), **{field: value})
+    config = VOConfig()
+    setattr(config, field, value)   # set after the config was made: the tracker checks again
+    with pytest.raises(ValueError, match=rf"VOConfig\.{field}"):
+        VisualOdometry(np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]]), config)
+
+
+def test_every_preset_and_dict_round_trip_passes_the_config_checks():
+    from dataclasses import fields
+
+    from voloc.vo import PRESETS, VOConfig, config_from_preset
+    from voloc.vo.tracker import _LIMITS
+
+    numeric = {f.name for f in fields(VOConfig) if f.type in ("int", "float")}
+    assert numeric == set(_LIMITS)   # every numeric field has a range
+    for name in PRESETS:
+        config = config_from_preset(name)
+        assert VOConfig(**config.to_dict()) == config
+    assert config_from_preset("accurate").ba_max_points == 0   # 0 (all points) is valid
+    edge = VOConfig(camera_height_m=2, klt_levels=0, fast_threshold=0, ba_max_points=0, min_pnp_inliers=4,
+                    min_tracks=5, klt_window=3, min_pnp_inlier_ratio=1.0, up_max_tilt_deg=90.0, seed=0)
+    assert VOConfig(**edge.to_dict()) == edge
+    with pytest.raises(ValueError, match="unknown VO preset"):
+        config_from_preset("nope")
+
+
+def test_float_frames_outside_0_to_1_or_not_finite_are_refused_by_index(caplog):
+    """A float frame in 0..255 (as ``astype(np.float32)`` gives) was clipped to white: every frame BAD_IMAGE."""
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    good = rng.integers(0, 255, (240, 320), dtype=np.uint8)
+    with pytest.raises(FrameError, match=r"frame 0: .*up to 254.*0\.\.1") as info:
+        VisualOdometry(K).track(good.astype(np.float32))
+    assert info.value.index == 0
+    vo = VisualOdometry(K)
+    unit = good.astype(np.float64) / 255
+    vo.track(unit)
+    vo.track(np.clip(unit * 1.03, 0, None))   # an interpolation's overshoot above 1: clipped, as before
+    bad = unit.copy()
+    bad[10, 20] = np.nan
+    with pytest.raises(FrameError, match=r"frame 2: .*non-finite") as info:
+        vo.track(bad)
+    assert info.value.index == 2
+    bad[10, 20] = -np.inf
+    with pytest.raises(FrameError, match="non-finite"):
+        vo.track(bad)
+    # uint16 is read as 16-bit (>> 8); 12-bit data is warned about (not rescaled: results stay as they were).
+    with caplog.at_level("WARNING", logger="voloc.vo"):
+        VisualOdometry(K).track(good.astype(np.uint16) << 4)
+    assert "12-bit" in caplog.text
+
+
+def test_intrinsics_are_checked_after_normalising_by_k22():
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    flipped = K.copy()
+    flipped[2, 2] = -1.0   # passed the check, normalised to negative focal lengths
+    with pytest.raises(CalibrationError, match=r"intrinsics K .*K\[2, 2\]"):
+        VisualOdometry(flipped)
+    with pytest.raises(CalibrationError, match="intrinsics K"):
+        VisualOdometry(np.diag([500.0, 500.0, 0.0]))
+    np.testing.assert_allclose(VisualOdometry(2 * K).K, K)   # a scaled K is the same camera
+
+
+def _failing_fsync(monkeypatch):
+    import errno
+    import os
+
+    def full_disk(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full_disk)
+
+
+def test_tum_and_ply_writers_keep_the_old_file_when_a_write_fails(tmp_path, monkeypatch):
+    from voloc.vo.io import read_tum, write_ply, write_tum
+
+    small = MapPoints(np.zeros((5, 3)), np.ones(5, np.int64), np.zeros(5))
+    big = MapPoints(np.ones((2000, 3)), np.ones(2000, np.int64), np.zeros(2000))
+    write_ply(tmp_path / "m.ply", small)
+    write_ply(tmp_path / "a.ply", small, binary=False)
+    write_tum(tmp_path / "t.tum", np.arange(3.0), np.tile(np.eye(4), (3, 1, 1)))
+    _failing_fsync(monkeypatch)
+    with pytest.raises(OSError, match="No space"):
+        write_ply(tmp_path / "m.ply", big)
+    with pytest.raises(OSError, match="No space"):
+        write_ply(tmp_path / "a.ply", big, binary=False)
+    with pytest.raises(OSError, match="No space"):
+        write_tum(tmp_path / "t.tum", np.arange(500.0), np.tile(np.eye(4), (500, 1, 1)))
+    monkeypatch.undo()
+    assert len(read_ply(tmp_path / "m.ply")) == 5 and len(read_ply(tmp_path / "a.ply")) == 5
+    assert len(read_tum(tmp_path / "t.tum")[0]) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ply", "m.ply", "t.tum"]   # no temporary files left
+
+
+_PLY_HEAD = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+
+
+@pytest.mark.parametrize("data, message", [
+    (_PLY_HEAD + b"end_header\n1 2 3\n4 5 6\n", "2 vertices for the declared 3"),
+    (_PLY_HEAD + b"end_header\n1 2 3\n4 5\n7 8 9\n", "vertex 1 has 2 values for the 3 properties"),
+    (_PLY_HEAD + b"end_header\n1 2 3\n4 x 6\n7 8 9\n", "non-numeric value in vertex 1"),
+    (_PLY_HEAD.replace(b"vertex 3", b"vertex three") + b"end_header\n", r":3: expected 'element NAME COUNT'"),
+    (_PLY_HEAD.replace(b"vertex 3", b"vertex") + b"end_header\n", r":3: expected 'element NAME COUNT'"),
+    (_PLY_HEAD.replace(b"ascii", b"binary_little_endian") + b"end_header", "no newline after 'end_header'"),
+    (_PLY_HEAD.replace(b"format ascii 1.0", b"format") + b"end_header\n", ":2: 'format' line without a format"),
+    (_PLY_HEAD.replace(b"property float z", b"property float") + b"end_header\n", ":6: incomplete property"),
+], ids=["short", "short-row", "non-numeric", "count-word", "no-count", "no-newline", "bare-format", "bare-prop"])
+def test_malformed_ply_files_are_dataset_errors_naming_the_file(tmp_path, data, message):
+    from voloc.errors import DatasetError
+
+    path = tmp_path / "bad.ply"
+    path.write_bytes(data)
+    with pytest.raises(DatasetError, match=message) as info:
+        read_ply(path)
+    assert info.value.path == path and str(path) in str(info.value)
+
+
+def test_unreadable_tum_and_ply_paths_are_dataset_errors(tmp_path):
+    from voloc.errors import DatasetError
+    from voloc.vo.io import read_tum
+
+    latin1 = tmp_path / "latin1.tum"
+    latin1.write_bytes("# caf\xe9\n0 0 0 0 0 0 0 1\n".encode("latin-1"))
+    with pytest.raises(DatasetError, match="not UTF-8") as info:
+        read_tum(latin1)
+    assert info.value.path == latin1
+    with pytest.raises(DatasetError, match="is a folder") as info:
+        read_tum(tmp_path)
+    assert info.value.path == tmp_path
+    with pytest.raises(DatasetError, match="is a folder"):
+        read_ply(tmp_path)
+
+
+def test_bundle_adjust_returns_only_points_with_two_observations_among_the_keyframes():
+    """What the docstring says: a point seen by one of the given keyframes is left out of the adjustment and of
+    the returned points."""
+    from voloc.vo.bundle import bundle_adjust
+
+    rng = np.random.default_rng(0)
+    K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
+    poses = {i: np.eye(4) for i in range(3)}
+    for i in range(3):
+        poses[i][2, 3] = -0.5 * i
+    obs, pts = {}, {}
+    for p, x in enumerate(rng.uniform([-3, -2, 8], [3, 2, 15], (30, 3))):
+        seen = [0, 1, 2] if p < 29 else [2]
+        obs[p] = [(k, K[:2, :2] @ ((x + poses[k][:3, 3])[:2] / (x + poses[k][:3, 3])[2]) + K[:2, 2]) for k in seen]
+        pts[p] = x + rng.normal(0, 0.01, 3)
+    new_poses, new_points = bundle_adjust(K, (640, 480), poses, {2}, obs, pts)
+    assert set(new_poses) == {2} and set(new_points) == set(range(29))
+
+
+def test_eval_vo_refuses_bad_frames_preset_and_height_as_usage_errors(tmp_path, capsys):
+    from voloc.cli import main
+
+    out = tmp_path / "m.json"
+    base = ["eval-vo", str(tmp_path), "--poses", str(tmp_path / "p.txt"), "--json", str(out)]
+    for extra, option in [(["--frames", "1"], "--frames"), (["--frames", "0"], "--frames"),
+                          (["--frames", "ten"], "--frames"), (["--preset", "nope"], "--preset"),
+                          (["--camera-height", "0"], "--camera-height"),
+                          (["--camera-height", "nan"], "--camera-height")]:
+        with pytest.raises(SystemExit) as info:
+            main(base + extra)
+        assert info.value.code == 2
+        assert f"argument {option}" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@needs_kitti
+def test_eval_vo_keeps_the_old_metrics_file_when_the_write_fails(tmp_path, monkeypatch):
+    from voloc.cli import main
+
+    out = tmp_path / "m.json"
+    out.write_text('{"old": 1}\n')
+    _failing_fsync(monkeypatch)
+    with pytest.raises(OSError, match="No space"):
+        main(["eval-vo", str(SEQ04), "--poses", str(KITTI / "poses" / "04.txt"), "--json", str(out), "--frames", "4"])
+    assert json.loads(out.read_text()) == {"old": 1} and [p.name for p in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_bench_qpc_keeps_the_old_report_when_the_write_fails(tmp_path, monkeypatch):
+    from voloc.cli import main
+
+    out = tmp_path / "q.json"
+    out.write_text('{"old": 1}\n')
+    _failing_fsync(monkeypatch)
+    with pytest.raises(OSError, match="No space"):
+        main(["bench", "qpc", "--json", str(out), "--points", "2000", "--repeat", "1"])
+    assert json.loads(out.read_text()) == {"old": 1} and [p.name for p in tmp_path.iterdir()] == ["q.json"]

@@ -19,7 +19,9 @@ def bundle_adjust(K: np.ndarray, image_size: tuple[int, int], poses: dict[int, n
 
     ``poses``: keyframe id -> 4x4 ``cam_from_world``; ``variable``: the ids whose pose may move (the others are
     constant); ``observations``: point id -> [(keyframe id, uv)]; ``points``: point id -> xyz. Returns the
-    refined (poses of the variable keyframes, all points).
+    refined (poses of the variable keyframes, points). Only the points with at least two observations in
+    keyframes of ``poses`` enter the adjustment and the returned points; the others are left out of both (not
+    returned unchanged), so a caller that needs every point keeps its own copies of those.
     """
     width, height = image_size
     rec = pycolmap.Reconstruction()
@@ -36,7 +38,7 @@ def bundle_adjust(K: np.ndarray, image_size: tuple[int, int], poses: dict[int, n
             if kf in per_image:
                 elements.append((kf, len(per_image[kf])))
                 per_image[kf].append(uv)
-        if len(elements) >= 2:
+        if len(elements) >= 2:  # fewer: not constrained, left out (and not returned)
             point_elements[pid] = elements
     image_id = {kf: i + 1 for i, kf in enumerate(sorted(poses))}
     for kf, cam_from_world in poses.items():

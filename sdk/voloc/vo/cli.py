@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import time
 from dataclasses import replace
@@ -10,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_atomic
 from ..benchcli import bench_subparsers
+from .tracker import PRESETS
 
 
 def register(subparsers) -> None:
@@ -19,9 +23,9 @@ def register(subparsers) -> None:
     p.add_argument("--poses", required=True, help="KITTI pose file (its first len(sequence) poses are used)")
     p.add_argument("--json", required=True, metavar="OUT", help="write the metrics here")
     p.add_argument("--plot", metavar="PNG", help="trajectory vs ground truth, top view")
-    p.add_argument("--frames", type=int, help="only the first N frames")
-    p.add_argument("--preset", default="kitti", help="VO preset (kitti, fast, accurate)")
-    p.add_argument("--camera-height", type=float, default=1.65, help="camera height above the road, m")
+    p.add_argument("--frames", type=_at_least_two, help="only the first N frames (N >= 2)")
+    p.add_argument("--preset", default="kitti", choices=sorted(PRESETS), help="VO preset (default kitti)")
+    p.add_argument("--camera-height", type=_positive_float, default=1.65, help="camera height above the road, m")
     p.add_argument("--tum", metavar="FILE", help="also write the trajectory (TUM format)")
     p.add_argument("--ply", metavar="FILE", help="also write the map points (PLY)")
     p.set_defaults(func=_eval_vo)
@@ -33,6 +37,28 @@ def register(subparsers) -> None:
     q.add_argument("--repeat", type=int, default=11, help="timed calls (after one untimed warm-up call)")
     q.add_argument("--seq", metavar="SEQ_DIR", help="also run the VO on this sequence and report its QPCs")
     q.set_defaults(func=_bench_qpc)
+
+
+def _at_least_two(text: str) -> int:
+    """``--frames``: a whole number of at least 2 (the VO needs two frames), else argparse's usage error."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of frames, got {text!r}") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"the VO needs at least 2 frames, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    """``--camera-height``: a finite number above 0, else argparse's usage error."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite height above 0 m, got {text!r}")
+    return value
 
 
 def _eval_vo(args) -> int:
@@ -75,7 +101,7 @@ def _eval_vo(args) -> int:
                       "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
                       "config": config.to_dict()}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    write_atomic(args.json, [(json.dumps(out, indent=2) + "\n").encode("utf-8")])
     if args.plot:
         plot_trajectory(result.world_from_cam, seq.poses[:n], args.plot, title=f"KITTI {seq.name}: VO vs ground truth")
     if args.tum or args.ply:
@@ -101,7 +127,8 @@ def synthetic_street_cloud(n: int, rng: np.random.Generator, outlier_fraction: f
     road = rng.uniform([-20, -6, 0], [20, 6, 0], (n_in // 3, 3))
     parts.append(road)
     for side in (-8.0, 8.0):
-        wall = np.column_stack([rng.uniform(-20, 20, n_in // 4), np.full(n_in // 4, side), rng.uniform(0, 10, n_in // 4)])
+        wall = np.column_stack([rng.uniform(-20, 20, n_in // 4), np.full(n_in // 4, side),
+                                rng.uniform(0, 10, n_in // 4)])
         parts.append(wall)
     rest = n_in - sum(len(p) for p in parts)
     poles = np.column_stack([rng.choice(np.arange(-18, 19, 6), rest) + rng.normal(0, 0.1, rest),
@@ -163,7 +190,7 @@ def _bench_qpc(args) -> int:
             if shown[2] == "synthetic street cloud":
                 shown = (None, q.points, f"KITTI {seq.name} QPC, frames {q.frames[0]}-{q.frames[1]}")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    write_atomic(args.json, [(json.dumps(report, indent=2) + "\n").encode("utf-8")])
     _plot_qpc(shown, args.png or str(Path(args.json).with_suffix(".png")))
     s = report["synthetic"]
     print(f"refine {s['points_before']} -> {s['points_after']} points in {s['refine_ms']:.1f} ms on {s['threads']} "

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_atomic
 from ..errors import DatasetError
 from .result import FrameStatus, MapPoints, VOResult
 
@@ -62,9 +63,13 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(timestamps (n,), world_from_cam (n, 4, 4))."""
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        lines = path.read_bytes().decode("utf-8").splitlines()
     except FileNotFoundError:
         raise DatasetError("file not found", path) from None
+    except IsADirectoryError:
+        raise DatasetError("is a folder, not a TUM trajectory file", path) from None
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"not UTF-8 text (byte {exc.start}): not a TUM trajectory file", path) from None
     stamps, poses = [], []
     for number, line in enumerate(lines, start=1):
         text = line.split("#", 1)[0].strip()
@@ -96,7 +101,8 @@ def write_tum(path: str | os.PathLike, timestamps: np.ndarray, world_from_cam: n
             continue
         q = matrix_to_quaternion(T[:3, :3])
         rows.append(" ".join(f"{v:.9f}" for v in [t, *T[:3, 3], *q]))
-    path.write_text("# timestamp tx ty tz qx qy qz qw (world_from_cam)\n" + "\n".join(rows) + "\n", encoding="utf-8")
+    text = "# timestamp tx ty tz qx qy qz qw (world_from_cam)\n" + "\n".join(rows) + "\n"
+    write_atomic(path, [text.encode("utf-8")])
     return path
 
 
@@ -105,6 +111,8 @@ def write_tum(path: str | os.PathLike, timestamps: np.ndarray, world_from_cam: n
 
 
 def write_ply(path: str | os.PathLike, points: MapPoints, binary: bool = True) -> Path:
+    """The points as a PLY file (binary little-endian or ascii), written atomically: a failed write keeps the old
+    file."""
     path = Path(path)
     n = len(points)
     header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", f"element vertex {n}",
@@ -116,14 +124,13 @@ def write_ply(path: str | os.PathLike, points: MapPoints, binary: bool = True) -
     data["x"], data["y"], data["z"] = points.xyz.T
     data["observations"] = points.observations
     data["reprojection_error"] = points.reprojection_error
-    with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        if binary:
-            f.write(data.tobytes())
-        else:
-            for r in data:
-                f.write(f"{r['x']:.9g} {r['y']:.9g} {r['z']:.9g} {r['observations']} {r['reprojection_error']:.6g}\n"
-                        .encode("ascii"))
+    parts = [("\n".join(header) + "\n").encode("ascii")]
+    if binary:
+        parts.append(data.tobytes())
+    else:
+        parts += [f"{r['x']:.9g} {r['y']:.9g} {r['z']:.9g} {r['observations']} {r['reprojection_error']:.6g}\n"
+                  .encode("ascii") for r in data]
+    write_atomic(path, parts)
     return path
 
 
@@ -134,10 +141,15 @@ def read_ply(path: str | os.PathLike) -> MapPoints:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise DatasetError("file not found", path) from None
+    except IsADirectoryError:
+        raise DatasetError("is a folder, not a PLY file", path) from None
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise DatasetError("not a PLY file (no 'ply' magic or 'end_header')", path)
-    body_start = raw.index(b"\n", end) + 1
+    newline = raw.find(b"\n", end)
+    if newline < 0:
+        raise DatasetError("no newline after 'end_header' (truncated header)", path)
+    body_start = newline + 1
     header = raw[:end].decode("ascii", errors="replace").splitlines()
     fmt, elements, current = None, [], None
     for number, line in enumerate(header, start=1):
@@ -145,13 +157,20 @@ def read_ply(path: str | os.PathLike) -> MapPoints:
         if not f or f[0] in ("comment", "obj_info", "ply"):
             continue
         if f[0] == "format":
+            if len(f) < 2:
+                raise DatasetError("'format' line without a format", path, number)
             fmt = f[1]
         elif f[0] == "element":
+            if len(f) != 3 or not f[2].isdigit():
+                raise DatasetError(f"expected 'element NAME COUNT' with a whole-number count, got {line.strip()!r}",
+                                   path, number)
             current = (f[1], int(f[2]), [])
             elements.append(current)
         elif f[0] == "property":
             if current is None:
                 raise DatasetError("property before any element", path, number)
+            if len(f) < (5 if f[1:2] == ["list"] else 3):
+                raise DatasetError(f"incomplete property line {line.strip()!r}", path, number)
             if f[1] == "list":
                 current[2].append((f[-1], None))
             else:
@@ -170,14 +189,19 @@ def read_ply(path: str | os.PathLike) -> MapPoints:
         if axis not in names:
             raise DatasetError(f"vertex has no {axis!r} property", path)
     if fmt == "ascii":
-        lines = raw[body_start:].decode("ascii", errors="replace").split("\n")[:n]
-        try:
-            table = np.array([[float(v) for v in line.split()[:len(names)]] for line in lines], dtype=np.float64)
-        except ValueError:
-            raise DatasetError("non-numeric vertex value", path) from None
-        table = table.reshape(-1, len(names))
-        if len(table) != n:
-            raise DatasetError(f"{len(table)} vertices for the declared {n}", path)
+        lines = [line for line in raw[body_start:].decode("ascii", errors="replace").split("\n")[:n] if line.strip()]
+        if len(lines) != n:
+            raise DatasetError(f"{len(lines)} vertices for the declared {n}", path)
+        rows = []
+        for k, line in enumerate(lines):
+            values = line.split()[:len(names)]
+            if len(values) != len(names):
+                raise DatasetError(f"vertex {k} has {len(values)} values for the {len(names)} properties", path)
+            try:
+                rows.append([float(v) for v in values])
+            except ValueError:
+                raise DatasetError(f"non-numeric value in vertex {k}: {line.strip()[:60]!r}", path) from None
+        table = np.array(rows, dtype=np.float64).reshape(-1, len(names))
         col = {name: table[:, i] for i, name in enumerate(names)}
     else:
         order = "<" if fmt == "binary_little_endian" else ">"
@@ -244,8 +268,6 @@ def save_result(path: str | os.PathLike, result: VOResult) -> Path:
     ``.npz``, atomically, so a long VO run can be reused without re-running it."""
     import io as _io
     import json
-
-    from ..atomic import write_atomic
 
     buf = _io.BytesIO()
     np.savez_compressed(

@@ -3,7 +3,7 @@ triangulation, windowed bundle adjustment, metric scale from the camera height.
 
 The frame loop (:meth:`VisualOdometry.track`), per frame:
 
-1. check the frame (size, dtype; colour to grey); black or blurred frames get BAD_IMAGE and are skipped;
+1. check the frame (size, dtype, value range; colour to grey); black or blurred frames get BAD_IMAGE and are skipped;
 2. follow the live corners from the last good frame with pyramidal KLT;
 3. not initialised: once the corners have moved enough, essential matrix (USAC MAGSAC) + recoverPose between the
    reference frame and this one, triangulate, and accept if the parallax is large enough;
@@ -22,6 +22,8 @@ metric scale measured at each and returns metric poses and points. No ground tru
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import time
 from dataclasses import asdict, dataclass
 
@@ -39,7 +41,10 @@ log = logging.getLogger("voloc.vo")
 
 @dataclass
 class VOConfig:
-    """Tracker settings. ``camera_height_m`` is the camera's height above the road (KITTI: 1.65 m)."""
+    """Tracker settings. ``camera_height_m`` is the camera's height above the road (KITTI: 1.65 m).
+
+    Checked when made (and by :class:`VisualOdometry`): a numeric field out of its range (``_LIMITS``) raises
+    ValueError naming the field."""
 
     camera_height_m: float = 1.65
     max_features: int = 1000
@@ -77,8 +82,69 @@ class VOConfig:
     reinit_after_lost: int = 3
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first numeric field that is not a finite number in its range (see
+        ``_LIMITS``): a zero or negative camera height or window would otherwise run and quietly give wrong or
+        unscaled poses."""
+        for name, (integer, low, high, low_allowed) in _LIMITS.items():
+            value = getattr(self, name)
+            number = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
+            if not (number and math.isfinite(value) and (value >= low if low_allowed else value > low)
+                    and (high is None or value <= high)):
+                if high is None:
+                    where = f"{'>=' if low_allowed else '>'} {low}"
+                else:
+                    where = f"in {'[' if low_allowed else '('}{low}, {high}]"
+                kind = "an integer" if integer else "a finite number"
+                raise ValueError(f"VOConfig.{name} must be {kind} {where}, got {value!r}")
+
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+# The valid range of each numeric VOConfig field: (integer, low, high (None: no bound), low itself allowed).
+# The lower bounds of the counts are what the solvers need: PnP four points, the essential matrix five
+# correspondences, KLT a window of at least 3 pixels; a window, gap or count of 0 would slice the whole history.
+_LIMITS: dict[str, tuple[bool, float, float | None, bool]] = {
+    "camera_height_m": (False, 0, None, False),
+    "max_features": (True, 1, None, True),
+    "grid_rows": (True, 1, None, True),
+    "grid_cols": (True, 1, None, True),
+    "fast_threshold": (True, 0, None, True),
+    "klt_window": (True, 3, None, True),
+    "klt_levels": (True, 0, None, True),
+    "init_min_flow_px": (False, 0, None, True),
+    "init_min_parallax_deg": (False, 0, 180, True),
+    "init_min_points": (True, 1, None, True),
+    "ransac_threshold_px": (False, 0, None, False),
+    "pnp_threshold_px": (False, 0, None, False),
+    "min_pnp_inliers": (True, 4, None, True),
+    "min_pnp_inlier_ratio": (False, 0, 1, True),
+    "klt_max_error": (False, 0, None, False),
+    "min_tracks": (True, 5, None, True),
+    "keyframe_max_gap": (True, 1, None, True),
+    "keyframe_min_flow_px": (False, 0, None, True),
+    "keyframe_tracked_ratio": (False, 0, 1, True),
+    "min_triangulation_deg": (False, 0, 180, True),
+    "max_reprojection_px": (False, 0, None, False),
+    "ba_window": (True, 1, None, True),
+    "ba_fixed": (True, 1, None, True),
+    "ba_iterations": (True, 1, None, True),
+    "ba_outlier_px": (False, 0, None, False),
+    "ba_max_points": (True, 0, None, True),
+    "ba_every": (True, 1, None, True),
+    "scale_window": (True, 1, None, True),
+    "plane_keyframes": (True, 1, None, True),
+    "up_max_tilt_deg": (False, 0, 90, True),
+    "min_brightness": (False, 0, 255, True),
+    "min_contrast": (False, 0, 255, True),
+    "blur_ratio": (False, 0, 1, True),
+    "reinit_after_lost": (True, 1, None, True),
+    "seed": (True, 0, None, True),
+}
 
 
 PRESETS: dict[str, dict] = {
@@ -118,6 +184,11 @@ class _Segment:
     anchor_frame: int                   # last good frame before the segment (-1: none; the world origin)
 
 
+# Float frames hold grey levels in 0..1; values a little above 1 (an interpolation's overshoot) are clipped to 1,
+# beyond this the frame is taken for 0..255 data (any 0..255 frame bright enough to be used reaches far higher).
+_FLOAT_FRAME_MAX = 1.5
+
+
 def _inv(T: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     R = T[:3, :3]
@@ -140,11 +211,15 @@ class VisualOdometry:
         if K is None:
             raise CalibrationError("camera intrinsics K are missing")
         K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] == 0:
-            raise CalibrationError(f"camera intrinsics must be a finite 3x3 matrix with positive focal lengths, "
+        # The focal lengths are checked after the normalisation by K[2, 2] (a K[2, 2] of -1 flips their signs).
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 2] == 0 or K[0, 0] / K[2, 2] <= 0 \
+                or K[1, 1] / K[2, 2] <= 0:
+            raise CalibrationError(f"camera intrinsics K must be a finite 3x3 matrix with positive focal lengths "
+                                   f"K[0, 0] / K[2, 2] and K[1, 1] / K[2, 2], "
                                    f"got {K.tolist() if K.size <= 16 else K.shape}")
         self.K = K / K[2, 2]
         self.config = config or VOConfig()
+        self.config.validate()  # again: fields may have been set after the config was made
         self.progress = progress
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
@@ -189,7 +264,15 @@ class VisualOdometry:
     # the frame loop
 
     def track(self, image: np.ndarray) -> FrameStatus:
-        """Process the next frame; returns its status."""
+        """Process the next frame; returns its status.
+
+        ``image``: (H, W) grey or (H, W, 3|4) BGR(A), of the first frame's size and dtype: uint8 (0..255); uint16
+        over the full 16-bit range (shifted right by 8 bits: 12-bit data in 0..4095 must be shifted left by 4
+        first, or it comes out nearly black and every frame is BAD_IMAGE); float32/float64 with grey levels in
+        0..1 (a little above 1, an interpolation's overshoot, is clipped; above 1.5, taken for 0..255 data, or
+        non-finite values raise FrameError: divide 0..255 data by 255). Unusable input raises FrameError naming
+        the frame index.
+        """
         t0 = time.perf_counter()
         index = len(self.frames)
         grey = self._check_frame(image, index)
@@ -259,9 +342,19 @@ class VisualOdometry:
         elif image.dtype != self._dtype:
             raise FrameError(f"dtype {image.dtype} differs from the first frame's {self._dtype}", index)
         if image.dtype == np.uint16:
+            if index == 0 and int(image.max()) < 4096:
+                log.warning("frame 0: uint16 values all below 4096 (12-bit data?); uint16 frames are read as "
+                            "16-bit, so these come out nearly black: shift them to 16 bits (<< 4) first")
             image = (image >> 8).astype(np.uint8)
         elif image.dtype in (np.float32, np.float64):
-            image = np.clip(np.nan_to_num(image) * 255.0, 0, 255).astype(np.uint8)
+            low, high = float(image.min()), float(image.max())
+            if not (math.isfinite(low) and math.isfinite(high)):
+                raise FrameError("float frame with non-finite values (NaN or inf); float frames must hold grey "
+                                 "levels in 0..1", index)
+            if high > _FLOAT_FRAME_MAX:
+                raise FrameError(f"float frame with values up to {high:g}; float frames must hold grey levels in "
+                                 f"0..1 (divide 0..255 data by 255)", index)
+            image = np.clip(image * 255.0, 0, 255).astype(np.uint8)
         if image.ndim == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
         return np.ascontiguousarray(image)
@@ -293,7 +386,8 @@ class VisualOdometry:
         nxt, st, err = cv2.calcOpticalFlowPyrLK(self._prev, grey, self._pts.reshape(-1, 1, 2), None, **self._klt)
         nxt = nxt.reshape(-1, 2)
         h, w = grey.shape
-        ok = (st.reshape(-1) == 1) & (err.reshape(-1) < self.config.klt_max_error) & (nxt[:, 0] >= 0) & (nxt[:, 0] < w - 1) & (nxt[:, 1] >= 0) & (nxt[:, 1] < h - 1)
+        ok = (st.reshape(-1) == 1) & (err.reshape(-1) < self.config.klt_max_error)
+        ok &= (nxt[:, 0] >= 0) & (nxt[:, 0] < w - 1) & (nxt[:, 1] >= 0) & (nxt[:, 1] < h - 1)
         return nxt[ok], self._tid[ok], self._pid[ok]
 
     def _commit(self, grey, pts, tid, pid) -> None:
