@@ -99,10 +99,24 @@ def test_view_cloud_is_reproducible_and_box_local():
 
 
 @pytest.mark.parametrize("field, value", [("every_m", 0.0), ("levels", (8, 4)), ("keep_off_ground", 1.5),
-                                          ("max_range_m", 0.5)])
+                                          ("max_range_m", 0.5), ("depth_noise", float("nan")), ("depth_noise", -0.1),
+                                          ("camera_below_centre_m", float("nan")), ("voxel_m", -0.1),
+                                          ("voxel_m", 0.0), ("footprint", float("nan")), ("half_window_m", np.inf),
+                                          ("every_m", float("nan")), ("max_range_m", float("nan")),
+                                          ("ground_band_m", float("nan")), ("keep_off_ground", float("nan")),
+                                          ("grid_px", 2.5), ("grid_px", float("inf")), ("seed", -1),
+                                          ("levels", (4, float("nan"))), ("levels", (4, 8.5)), ("levels", ()),
+                                          ("depth_noise", "0.004")])
 def test_bad_view_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         ViewConfig(**{field: value})
+
+
+def test_drive_neighbours_refuse_a_link_length_that_is_no_distance():
+    """A NaN max_link_m linked nothing (every view empty), silently."""
+    for bad in (float("nan"), -1.0, None):
+        with pytest.raises(ValueError, match="max_link_m"):
+            drive_neighbours(["a", "a"], [0, 1], [[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]], max_link_m=bad)
 
 
 def test_build_map_describes_camera_views(tmp_path, caplog):

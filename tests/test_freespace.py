@@ -73,3 +73,34 @@ def test_free_space_is_read_at_its_own_cell_size():
     assert coarse_score == pytest.approx(fine_score, abs=0.05)
     with pytest.raises(ValueError, match="free_weight"):
         VerifyConfig(free_weight=-0.1)
+
+
+@pytest.mark.parametrize("field,value", [("cell_m", 0.0), ("cell_m", -0.5), ("cell_m", float("nan")),
+                                         ("half_m", float("nan")), ("half_m", -5.0), ("half_m", None),
+                                         ("margin_m", -1.0), ("margin_m", float("nan")),
+                                         ("min_z_m", float("nan")), ("min_z_m", "-3.5")])
+def test_bad_raster_settings_name_the_parameter(field, value):
+    """No ZeroDivisionError or numpy shape error, and no silently empty raster (a NaN height drops every ray)."""
+    with pytest.raises(ValueError, match=f"free_raster's {field} must"):
+        free_raster(np.array([[10.0, 0.0, 0.0]]), np.zeros((1, 3)), **{field: value})
+
+
+@pytest.mark.parametrize("cell", [0.0, -0.5, float("nan"), float("inf")])
+def test_a_raster_is_read_at_a_positive_cell_size_only(cell):
+    """A negative cell mirrored the free space through the box centre, zero put it all there, NaN dropped it."""
+    free = np.zeros((80, 80), bool)
+    free[60:70, 40] = True
+    with pytest.raises(ValueError, match="cell_m must"):
+        raster_centres(free, cell)
+    with pytest.raises(ValueError, match="free_cell_m must"):
+        BevVerifier().query(np.zeros((0, 3)), free=free, free_cell_m=cell)
+
+
+@pytest.mark.parametrize("cell", [0.5, 0.25, 0.1])
+def test_a_ray_frees_every_cell_it_runs_along_at_fine_cells_too(cell):
+    """Samples at most half a cell apart: a ray along a row of cells frees all of them up to its margin (at 0.1 m
+    cells the fixed 0.25 m step freed 32 of the 80); at the default 0.5 m cells the step is 0.25 m as before."""
+    free = free_raster(np.array([[10.0, 0.05, 0.0]]), np.array([[0.0, 0.05, 0.0]]), cell_m=cell)
+    side = free.shape[0]
+    i, j = np.nonzero(free)
+    assert set(j) == {side // 2} and sorted(i - side // 2) == list(range(int(np.ceil(8.0 / cell))))

@@ -97,6 +97,28 @@ def test_bad_route_settings_name_the_field(field, value):
         VerifyConfig(**{field: value})
 
 
+@pytest.mark.parametrize("field,value", [("max_link_m", float("nan")), ("max_link_m", -1.0), ("max_link_m", 0.0),
+                                         ("max_link_m", None), ("smooth", -3), ("smooth", 0), ("smooth", 2.7),
+                                         ("smooth", float("nan")), ("end_reach_m", float("nan"))])
+def test_bad_route_building_settings_name_the_parameter(field, value):
+    """A NaN max_link_m chained every gap (here 420 m) into the route; negative or fractional settings passed."""
+    rows = [("a", i, 20.0 * i, 0.0) for i in range(4)] + [("a", 9, 500.0, 0.0)]
+    with pytest.raises(ValueError, match=f"{field} must"):
+        Route.from_segments(segments(*rows), **{field: value})
+    assert len(Route.from_segments(segments(*rows), smooth=2.0)) == 3 * 2 + 1 + 1   # 2 pieces a link, reach, point
+
+
+def test_near_of_no_points_is_empty_and_reach_must_be_a_distance():
+    r = Route.from_segments(segments(*[("a", i, 20.0 * i, 0.0) for i in range(4)]))
+    for route in (r, Route.from_segments([])):
+        for reach in (np.inf, 30.0, 0.0):
+            dist, direction = route.near(np.zeros((0, 2)), reach_m=reach)
+            assert dist.shape == direction.shape == (0,)
+    for reach in (float("nan"), -1.0, None):
+        with pytest.raises(ValueError, match="reach_m"):
+            r.near([[0.0, 0.0]], reach_m=reach)
+
+
 def test_route_gate_keeps_the_copy_the_route_passes_and_its_heading():
     """The candidate (box centre at (100, 0)) holds a block at x = 85 and its copy at x = 115."""
     query, candidate = repeated_block()

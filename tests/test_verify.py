@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from voloc.index import Candidate
-from voloc.verify import BevVerifier, VerifyConfig
+from voloc.verify import BevVerifier, SequenceFilter, VerifyConfig, verified_answers
 
 from towns import GROUND, crop, repeated_block, town  # noqa: E402  (tests/ is on sys.path, as for loopback)
 
@@ -82,10 +82,80 @@ def test_road_alone_is_not_structure():
 @pytest.mark.parametrize("field,value", [("cell_m", 0.0), ("yaw_step_deg", -5.0), ("max_shift_m", float("nan")),
                                          ("top_k", 2.5), ("dilate_cells", -1), ("screen_k", -1),
                                          ("screen_cell_m", 0.0), ("screen_yaw_step_deg", float("inf")),
-                                         ("descriptor_weight", -0.1), ("descriptor_weight", float("nan"))])
+                                         ("descriptor_weight", -0.1), ("descriptor_weight", float("nan")),
+                                         ("min_z_m", float("nan")), ("min_z_m", None), ("top_k", float("inf")),
+                                         ("top_k", float("nan")), ("screen_k", None), ("peaks", float("inf")),
+                                         ("peaks", True), ("dilate_cells", None), ("dilate_cells", 1.5),
+                                         ("route_heading_deg", "30"), ("route_heading_deg", float("nan")),
+                                         ("route_gate_m", None), ("free_weight", float("inf")), ("cell_m", "1"),
+                                         ("box_half_m", float("nan")), ("max_shift_m", "22"),
+                                         ("yaw_step_deg", 7.0), ("yaw_step_deg", 25.0), ("yaw_step_deg", 720.0),
+                                         ("screen_yaw_step_deg", 25.0), ("screen_yaw_step_deg", 360.0 / 7 + 1e-6)])
 def test_bad_config_names_the_field(field, value):
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(ValueError, match=f"VerifyConfig.{field} must"):
         VerifyConfig(**{field: value})
+
+
+def test_yaw_steps_that_go_round_evenly_and_whole_counts_are_accepted():
+    """A step that divides 360 gives 360 / step equally spaced yaws (the step from the last back to 0 one of them);
+    a count given as a whole float is that integer (it slices the shortlist)."""
+    for step in (5.0, 7.5, 10.0, 15.0, 22.5, 360.0 / 7):
+        yaws = np.rad2deg(BevVerifier(VerifyConfig(yaw_step_deg=step, screen_k=0)).yaws)
+        assert len(yaws) == round(360 / step)
+        np.testing.assert_allclose(np.diff(np.append(yaws, 360.0)), step)
+    config = VerifyConfig(top_k=3.0, screen_k=np.int64(0), peaks=2.0, dilate_cells=1.0)
+    assert (config.top_k, config.screen_k, config.peaks, config.dilate_cells) == (3, 0, 2, 1)
+    assert all(type(v) is int for v in (config.top_k, config.screen_k, config.peaks, config.dilate_cells))
+    world = town()
+    hits = [Candidate(i, i, (40.0 * i, 0.0, 4.0), 1.0) for i in range(5)]
+    ranked, rest = BevVerifier(config).verify(crop(world, (0.0, 0.0)), hits, lambda row: crop(world, (40.0 * row, 0.0)))
+    assert len(ranked) == 3 and len(rest) == 2 and ranked[0][0].row == 0
+
+
+def test_a_fit_with_nothing_to_align_aligns_nothing():
+    """A query with nothing above min_z (road, kerbs, cars), or a structured query on a candidate with nothing
+    above it (an open field), has no fit: no placement beats the mean one. It aligns nothing (not the corner of
+    the shifts, -22 m in x and y, that the argmax of a flat volume picks): score 0, the candidate's centre,
+    and its answer entry has no aligned position, so a client reads it as unverified."""
+    from voloc.client import Match
+
+    rng = np.random.default_rng(5)
+    low = np.column_stack([rng.uniform(-15, 15, (3000, 2)), rng.uniform(-4.2, -3.6, 3000)]).astype(np.float32)
+    world = crop(town(), (0.0, 0.0))
+    v = BevVerifier(VerifyConfig(screen_k=0))
+    centre = (100.0, 200.0, 4.0)
+    for query, candidate in ((low, world), (world, low), (low, low), (np.zeros((0, 3)), world)):
+        a = v.align(v.query(query), v.candidate(candidate), centre)
+        assert not a.aligned and a.score == 0.0
+        assert a.position == centre and a.shift == (0.0, 0.0) and a.yaw_rad == 0.0
+        assert a.peaks == ((0.0, 100.0, 200.0, 0.0),)    # no hypothesis for the SequenceFilter
+    cands = [Candidate(7, 0, centre, 0.9), Candidate(8, 1, (300.0, 200.0, 4.0), 0.8)]
+    points = {0: world, 1: low}
+    ranked, rest = v.verify(world, cands, points.__getitem__)   # the first fits; the second has nothing to fit
+    assert [c.row for c, _ in ranked] == [0, 1] and ranked[0][1].aligned and not ranked[1][1].aligned
+    answers = verified_answers(ranked, rest)
+    assert answers[0]["aligned_position"] == pytest.approx([100.0, 200.0, 4.0], abs=1.5)
+    assert answers[0]["verify_score"] > 0.5 and answers[0]["aligned_peaks"]
+    assert (answers[1]["aligned_position"], answers[1]["aligned_yaw"], answers[1]["aligned_peaks"],
+            answers[1]["verify_score"]) == (None, None, [], 0.0)
+    match = Match.from_dict(answers[1])
+    assert match.aligned_position is None and match.aligned_yaw is None and match.aligned_peaks == ()
+    for c, a in v.verify(low, cands, points.__getitem__)[0]:    # a flat query: nothing anywhere
+        assert not a.aligned
+    order, values, winner = SequenceFilter().rank([a.peaks for _, a in v.rerank(low, cands, points.__getitem__)])
+    assert list(order) == [0, 1] and (values == -np.inf).all() and winner[0] == (0.0, 100.0, 200.0, 0.0)
+
+
+@pytest.mark.parametrize("field,value", [("position_tol_m", float("nan")), ("yaw_tol_deg", float("nan")),
+                                         ("position_tol_m", float("inf")), ("yaw_tol_deg", "15"),
+                                         ("tol_growth", float("nan")), ("tol_growth", float("inf")),
+                                         ("memory", float("inf")), ("memory", float("nan")), ("memory", 2.5),
+                                         ("decay", float("nan")), ("gamma", float("nan")), ("gamma", None)])
+def test_sequence_filter_refuses_non_finite_settings(field, value):
+    """A NaN tolerance would agree with nothing and turn the filter off silently; an infinite memory raised an
+    OverflowError."""
+    with pytest.raises(ValueError, match=field):
+        SequenceFilter(**{field: value})
 
 
 def test_bad_cloud_shape_is_a_clear_error():

@@ -50,6 +50,7 @@ views of wrong places crowd out the right ones (36.4 / 24.4).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -82,22 +83,45 @@ class ViewConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if not (self.half_window_m > 0 and self.every_m > 0 and self.grid_px >= 1 and self.max_range_m > 1):
-            raise ValueError(f"ViewConfig: half_window_m, every_m, grid_px and max_range_m must be positive "
-                             f"(max_range_m > 1), got {self.half_window_m}, {self.every_m}, {self.grid_px}, "
-                             f"{self.max_range_m}")
-        if not self.levels or any(int(c) < 1 for c in self.levels) or list(self.levels) != sorted(self.levels):
-            raise ValueError(f"ViewConfig.levels must be increasing cell sizes >= 1 px, got {self.levels!r}")
-        if not 0.0 <= self.keep_off_ground <= 1.0:
-            raise ValueError(f"ViewConfig.keep_off_ground must be in [0, 1], got {self.keep_off_ground!r}")
+        def bad(name: str, rule: str):
+            raise ValueError(f"ViewConfig.{name} must be {rule}, got {getattr(self, name)!r}")
+
+        for name in ("half_window_m", "every_m", "footprint", "voxel_m"):
+            if not _finite(getattr(self, name)) or getattr(self, name) <= 0:
+                bad(name, "a positive number")
+        if not _finite(self.max_range_m) or self.max_range_m <= 1:
+            bad("max_range_m", "a number > 1 (metres)")
+        for name in ("camera_below_centre_m", "ground_band_m"):   # NaN: no point would be kept
+            if not _finite(getattr(self, name)):
+                bad(name, "a finite number (metres)")
+        if not _finite(self.depth_noise) or self.depth_noise < 0:
+            bad("depth_noise", "a finite number >= 0 (0: exact depths)")
+        if not _finite(self.keep_off_ground) or not 0.0 <= self.keep_off_ground <= 1.0:
+            bad("keep_off_ground", "in [0, 1]")
+        for name, low in (("grid_px", 1), ("seed", 0)):
+            value = getattr(self, name)
+            if not _finite(value) or int(value) != value or value < low:
+                bad(name, f"an integer >= {low}")
+        levels = tuple(self.levels) if isinstance(self.levels, (tuple, list)) else ()
+        if (not levels or not all(_finite(c) and int(c) == c and c >= 1 for c in levels)
+                or list(levels) != sorted(levels)):
+            bad("levels", "increasing whole cell sizes >= 1 px")
 
     def to_dict(self) -> dict:
         return {**asdict(self), "levels": list(self.levels)}
 
 
+def _finite(value) -> bool:
+    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
+    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
 def drive_neighbours(sequences, frames, centres, max_link_m: float = MAX_LINK_M) -> list[tuple[int, int]]:
     """For each sub-map, the indices of the key positions before and after it on its drive (-1: none): the same
     sequence, the neighbours in frame order, at most ``max_link_m`` away (``voloc.route``'s rule)."""
+    if not _finite(max_link_m) or max_link_m <= 0:
+        raise ValueError(f"drive_neighbours' max_link_m must be a positive number (metres), got {max_link_m!r}")
     centres = np.asarray(centres, np.float64).reshape(-1, 3)
     out = [(-1, -1)] * len(centres)
     by_sequence: dict[str, list[int]] = {}

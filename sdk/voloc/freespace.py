@@ -14,18 +14,30 @@ stops ``margin_m`` short of its point (the point's own cell and the VO's depth n
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 FREE_CELL_M = 0.5      # raster cell
 FREE_MARGIN_M = 2.0    # a ray stops this far short of its point
 FREE_MIN_Z_M = -3.5    # rays to points above this height in the box frame (the box centre is camera + 4 m)
-RAY_STEP_M = 0.25      # samples along a ray (half a cell: no cell it crosses is skipped)
+RAY_STEP_M = 0.25      # samples along a ray, at most half a cell apart (free_raster): no cell the ray runs through
+#                        for half a cell or more is skipped (one whose corner it clips may be)
 
 
 def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL_M,
                 margin_m: float = FREE_MARGIN_M, min_z_m: float = FREE_MIN_Z_M) -> np.ndarray:
     """(side, side) bool raster, side = 2 * half_m / cell_m, of the cells crossed by the rays from ``origins``
-    (N, 3) to ``points`` (N, 3), both in the box frame, each ray stopped ``margin_m`` short of its point."""
+    (N, 3) to ``points`` (N, 3), both in the box frame, each ray stopped ``margin_m`` short of its point and
+    sampled every ``RAY_STEP_M`` or half a cell, whichever is shorter (0.25 m at the default 0.5 m cells)."""
+    for name, value in (("half_m", half_m), ("cell_m", cell_m)):
+        if not _finite(value) or value <= 0:
+            raise ValueError(f"free_raster's {name} must be a positive number (metres), got {value!r}")
+    if not _finite(margin_m) or margin_m < 0:
+        raise ValueError(f"free_raster's margin_m must be a finite number >= 0 (metres), got {margin_m!r}")
+    if not _finite(min_z_m):
+        raise ValueError(f"free_raster's min_z_m must be a finite height (metres, box frame), got {min_z_m!r}")
+    step = min(RAY_STEP_M, cell_m / 2)
     p, o = np.asarray(points, np.float64).reshape(-1, 3), np.asarray(origins, np.float64).reshape(-1, 3)
     if p.shape != o.shape:
         raise ValueError(f"points {p.shape} and ray origins {o.shape} must pair up")
@@ -35,11 +47,11 @@ def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL
     out = np.zeros((side, side), bool)
     d = p - o
     length = np.linalg.norm(d, axis=1)
-    n = np.maximum(np.ceil((length - margin_m) / RAY_STEP_M).astype(np.int64), 0)   # samples short of the margin
+    n = np.maximum(np.ceil((length - margin_m) / step).astype(np.int64), 0)   # samples short of the margin
     if not n.sum():
         return out
     ray = np.repeat(np.arange(len(p)), n)
-    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * RAY_STEP_M
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * step
     xy = o[ray] + d[ray] * (t / length[ray])[:, None]
     ij = np.floor(xy / cell_m).astype(np.int64) + side // 2
     ok = ((ij >= 0) & (ij < side)).all(axis=1)
@@ -48,10 +60,18 @@ def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL
 
 
 def raster_centres(free: np.ndarray, cell_m: float = FREE_CELL_M) -> np.ndarray:
-    """(M, 2) float32 box-frame centres of a raster's set cells."""
+    """(M, 2) float32 box-frame centres of a raster's set cells (``cell_m`` metres)."""
+    if not _finite(cell_m) or cell_m <= 0:
+        raise ValueError(f"a free-space raster's cell_m must be a positive number (metres), got {cell_m!r}")
     free = np.asarray(free, bool)
     if free.ndim != 2 or free.shape[0] != free.shape[1]:
         raise ValueError(f"a free-space raster must be square (side, side), got shape {free.shape}")
     i, j = np.nonzero(free)
     side = free.shape[0]
     return np.column_stack([(i - side // 2 + 0.5) * cell_m, (j - side // 2 + 0.5) * cell_m]).astype(np.float32)
+
+
+def _finite(value) -> bool:
+    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
+    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            and math.isfinite(value))

@@ -12,6 +12,7 @@ along either: ``Route.within`` keeps every nearby link's direction, not only the
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import OrderedDict
 
@@ -51,8 +52,13 @@ class Route:
         and that sub-map's box holds the road there: without the reach, the gate refused every right fit of
         the drive's last window, whose camera runs past the last centre (the twin of 10's window 44). A centre
         chained to neither neighbour stays as a point (a zero-length link)."""
-        if not np.isfinite(end_reach_m) or end_reach_m < 0:
+        if not _finite(end_reach_m) or end_reach_m < 0:
             raise ValueError(f"a route's end_reach_m must be >= 0 (0: none), got {end_reach_m!r}")
+        if not _finite(max_link_m) or max_link_m <= 0:   # NaN would chain every gap, however long
+            raise ValueError(f"a route's max_link_m must be a positive number (metres), got {max_link_m!r}")
+        if not _finite(smooth) or int(smooth) != smooth or smooth < 1:
+            raise ValueError(f"a route's smooth must be an integer >= 1 (1: the chords), got {smooth!r}")
+        smooth = int(smooth)
         by_sequence: dict[str, list] = {}
         for s in segments:
             by_sequence.setdefault(s.sequence, []).append((s.frame, np.asarray(s.center[:2], dtype=np.float64)))
@@ -137,8 +143,13 @@ class Route:
     def near(self, xy, reach_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         """For points ``xy`` (P, 2): the distance to the nearest link and that link's direction (radians; NaN
         for a lone key position). Only links that come within ``reach_m`` of the points' bounding box are
-        searched (farther points get ``inf``)."""
+        searched (farther points get ``inf``). No points: two empty arrays."""
+        if isinstance(reach_m, bool) or not isinstance(reach_m, (int, float, np.integer, np.floating)) \
+                or not reach_m >= 0:
+            raise ValueError(f"Route.near's reach_m must be a number >= 0 (inf: every link), got {reach_m!r}")
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if not len(xy):
+            return np.zeros(0), np.zeros(0)
         a, b, direction = self.starts, self.ends, self._direction
         if np.isfinite(reach_m) and len(a):
             lo, hi = xy.min(axis=0) - reach_m, xy.max(axis=0) + reach_m
@@ -149,6 +160,12 @@ class Route:
         dist = _link_distance(xy[:, None], a[None], (b - a)[None])   # (P, L)
         nearest = dist.argmin(axis=1)
         return dist[np.arange(len(xy)), nearest], direction[nearest]
+
+
+def _finite(value) -> bool:
+    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
+    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            and math.isfinite(value))
 
 
 def _link_distance(xy: np.ndarray, start: np.ndarray, delta: np.ndarray) -> np.ndarray:

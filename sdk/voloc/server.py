@@ -17,8 +17,9 @@ Endpoints (JSON answers; errors are ``{"detail": message, "error": code}``):
   and also carry ``verify_score`` (0..1), ``aligned_position`` (the query box centre so aligned, map frame),
   ``aligned_yaw`` (the query box frame's yaw in the map frame, radians) and ``aligned_peaks`` (the candidate's
   best distinct fits, ``[[score, x, y, yaw], ...]``, best first: what a client session's sequence filter weighs;
-  a client asks for ``top_k`` >= ``verify_k`` to receive them all).
-  503 when no aggregator is loaded.
+  a client asks for ``top_k`` >= ``verify_k`` to receive them all). A fit with nothing to align (no structure in
+  the query or on the candidate) has ``verify_score`` 0, ``aligned_position`` and ``aligned_yaw`` null and
+  ``aligned_peaks`` ``[]``: a client reads it as unverified. 503 when no aggregator is loaded.
 - ``GET /v1/maps``: ``{"maps": [manifest, ...]}``; ``GET /v1/maps/{id}``: the manifest ``{"id", "version",
   "size", "sha256", "segments", "descriptor_dim", "created", "format_version", "models", "file"}``.
 - ``GET|HEAD /v1/maps/{id}/file``: the map file; ``ETag`` is its quoted SHA-256, a single ``Range: bytes=``

@@ -120,28 +120,30 @@ class VerifyConfig:
     descriptor_weight: float = 0.0     # > 0: verified candidates ranked by fit score + this x descriptor cosine
 
     def __post_init__(self):
+        def bad(name: str, rule: str):
+            raise ValueError(f"VerifyConfig.{name} must be {rule}, got {getattr(self, name)!r}")
+
         for name in ("cell_m", "yaw_step_deg", "box_half_m", "screen_cell_m", "screen_yaw_step_deg"):
-            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
-                raise ValueError(f"VerifyConfig.{name} must be a positive number, got {getattr(self, name)!r}")
-        if not np.isfinite(self.max_shift_m) or self.max_shift_m < 0:
-            raise ValueError(f"VerifyConfig.max_shift_m must be >= 0, got {self.max_shift_m!r}")
-        for name in ("top_k", "screen_k"):
+            if not _finite(getattr(self, name)) or getattr(self, name) <= 0:
+                bad(name, "a positive number")
+        for name in ("yaw_step_deg", "screen_yaw_step_deg"):   # the step from the last yaw back to 0 is one step too
+            if not _divides_circle(getattr(self, name)):
+                bad(name, "a whole fraction of 360 degrees (the yaws go round in equal steps, e.g. 10 or 15)")
+        if not _finite(self.min_z_m):
+            bad("min_z_m", "a finite height (metres, box frame)")
+        if not _finite(self.max_shift_m) or self.max_shift_m < 0:
+            bad("max_shift_m", ">= 0")
+        for name, low in (("top_k", 0), ("screen_k", 0), ("dilate_cells", 0), ("peaks", 1)):
             value = getattr(self, name)
-            if int(value) != value or value < 0:
-                raise ValueError(f"VerifyConfig.{name} must be an integer >= 0, got {value!r}")
-        if int(self.dilate_cells) != self.dilate_cells or self.dilate_cells < 0:
-            raise ValueError(f"VerifyConfig.dilate_cells must be an integer >= 0, got {self.dilate_cells!r}")
-        if int(self.peaks) != self.peaks or self.peaks < 1:
-            raise ValueError(f"VerifyConfig.peaks must be an integer >= 1, got {self.peaks!r}")
-        if not np.isfinite(self.route_gate_m) or self.route_gate_m < 0:
-            raise ValueError(f"VerifyConfig.route_gate_m must be >= 0 (0: no gate), got {self.route_gate_m!r}")
-        if not np.isfinite(self.free_weight) or self.free_weight < 0:
-            raise ValueError(f"VerifyConfig.free_weight must be >= 0 (0: no free-space term), got {self.free_weight!r}")
-        if not np.isfinite(self.descriptor_weight) or self.descriptor_weight < 0:
-            raise ValueError(f"VerifyConfig.descriptor_weight must be >= 0 (0: fit score alone), got "
-                             f"{self.descriptor_weight!r}")
-        if not 0 < self.route_heading_deg <= 180:
-            raise ValueError(f"VerifyConfig.route_heading_deg must be in (0, 180], got {self.route_heading_deg!r}")
+            if not _finite(value) or int(value) != value or value < low:
+                bad(name, f"an integer >= {low}")
+            object.__setattr__(self, name, int(value))   # 50.0 is 50 (it slices the shortlist)
+        for name, zero in (("route_gate_m", "no gate"), ("free_weight", "no free-space term"),
+                           ("descriptor_weight", "fit score alone")):
+            if not _finite(getattr(self, name)) or getattr(self, name) < 0:
+                bad(name, f">= 0 (0: {zero})")
+        if not _finite(self.route_heading_deg) or not 0 < self.route_heading_deg <= 180:
+            bad("route_heading_deg", "in (0, 180]")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -160,13 +162,18 @@ class Alignment:
     so the query box centre in the map frame. ``peaks``: the ``VerifyConfig.peaks`` best distinct fits on this
     candidate as (score, x, y, yaw) in the map frame, this one first (others at least ``PEAK_SEPARATION`` apart
     on the grid's steps, each yaw then refined like this one's): on a grid of streets the right fit is often the
-    second or third, and the ``SequenceFilter`` picks it out by its agreement with the previous windows."""
+    second or third, and the ``SequenceFilter`` picks it out by its agreement with the previous windows.
+    ``aligned`` False: there was nothing to align (no structure above ``min_z_m`` in the query or on the
+    candidate, or no placement anywhere beats the mean one): score 0, no shift, yaw 0, ``position`` the
+    candidate's centre (where an unverified answer stands) and ``peaks`` that one fit at score 0, which the
+    ``SequenceFilter`` takes for no hypothesis; ``verified_answers`` gives it no aligned position."""
 
     score: float
     yaw_rad: float
     shift: tuple[float, float]
     position: tuple[float, float, float]
     peaks: tuple[tuple[float, float, float, float], ...] = ()
+    aligned: bool = True
 
 
 PEAK_SEPARATION = (4.0, 15.0)   # metres, degrees: two fits closer than both are one peak
@@ -202,6 +209,8 @@ class BevVerifier:
         """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's,
         ``QPC.stats["heading_box_rad"]`` and ``QPC.path``) feed the route gate; ``free`` (``QPC.free``, a square
         bool raster of ``free_cell_m`` cells centred on the box) the free-space term (``free_weight``)."""
+        if free is not None and (not _finite(free_cell_m) or free_cell_m <= 0):
+            raise ValueError(f"the query's free_cell_m must be a positive number (metres), got {free_cell_m!r}")
         if heading is not None and not np.isfinite(heading):
             raise ValueError(f"the query's camera heading must be a finite angle in radians, got {heading!r}")
         if path is not None:
@@ -241,7 +250,9 @@ class BevVerifier:
     def align(self, query: QueryGrids, candidate: np.ndarray, centre=(0.0, 0.0, 0.0), route=None) -> Alignment:
         """Best yaw and shift of ``query`` on a candidate whose box centre (map frame) is ``centre``. With the
         map's ``route`` (``voloc.route.Route``) and ``route_gate_m`` > 0, only fits the route allows count; a
-        candidate on which it allows none keeps its best fit at score 0 (last among the verified)."""
+        candidate on which it allows none keeps its best fit at score 0 (last among the verified). A query or
+        candidate with no structure, or one on which no placement beats the mean, aligns nothing
+        (``Alignment.aligned`` False)."""
         n, r, cell = self.n, self.radius, self.config.cell_m
         spectrum = query.spectra * (candidate if candidate.ndim == 2 else candidate[0])[None]
         if query.free is not None and candidate.ndim == 3:   # minus the map's structure where the camera saw through
@@ -261,6 +272,9 @@ class BevVerifier:
         i, j = np.unravel_index(int(peaks[y]), match.shape[1:])
         shift = ((i - r) * cell, (j - r) * cell)
         norm = 1.0 / query.cells if query.cells else 0.0
+        if _score(excess[y], norm) == 0.0 and _score(flat.max(), norm) == 0.0:   # nothing to align, anywhere
+            return Alignment(0.0, 0.0, (0.0, 0.0), (float(c[0]), float(c[1]), float(c[2])),
+                             ((0.0, float(c[0]), float(c[1]), 0.0),), aligned=False)
         score = 0.0 if refused else _score(excess[y], norm)
         e = excess if allowed is None else np.where(np.isfinite(excess), excess, flat[:, peaks[y]])
         yaw = self._refined_yaw(y, e[y - 1], e[y], e[(y + 1) % len(e)])
@@ -456,12 +470,30 @@ class CandidateSpectra:
 
 def verified_answers(ranked, rest=()) -> list[dict]:
     """The answer entries of a re-ranked shortlist (``rerank``'s output), in its order, each
-    ``Candidate.to_dict()`` plus ``verify_score``, ``aligned_position``, ``aligned_yaw`` and ``aligned_peaks``;
+    ``Candidate.to_dict()`` plus ``verify_score``, ``aligned_position``, ``aligned_yaw`` and ``aligned_peaks``
+    (None, None and [] where the fit aligned nothing, ``Alignment.aligned``: a client reads it as unverified);
     then the unverified ``rest`` of the shortlist as they were (the offline client and the QPC endpoint answer
     alike)."""
-    return ([dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad,
-                  aligned_peaks=[[pk[0], round(pk[1], 3), round(pk[2], 3), round(pk[3], 5)] for pk in a.peaks])
-             for c, a in ranked] + [h.to_dict() for h in rest])
+    def entry(c, a: Alignment) -> dict:
+        if not a.aligned:
+            return dict(c.to_dict(), verify_score=a.score, aligned_position=None, aligned_yaw=None, aligned_peaks=[])
+        return dict(c.to_dict(), verify_score=a.score, aligned_position=list(a.position), aligned_yaw=a.yaw_rad,
+                    aligned_peaks=[[pk[0], round(pk[1], 3), round(pk[2], 3), round(pk[3], 5)] for pk in a.peaks])
+
+    return [entry(c, a) for c, a in ranked] + [h.to_dict() for h in rest]
+
+
+def _finite(value) -> bool:
+    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
+    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _divides_circle(step_deg: float) -> bool:
+    """Whether a positive yaw step (degrees) goes round 360 in a whole number of steps, as many as
+    ``np.arange(0, 360, step)`` makes (the step from the last yaw back to 0 is as long as the others)."""
+    steps = round(360.0 / step_deg)
+    return steps >= 1 and abs(steps * step_deg - 360.0) <= 1e-9 * 360.0 and math.ceil(360.0 / step_deg) == steps
 
 
 def _score(excess, norm: float) -> float:
@@ -505,13 +537,16 @@ class SequenceFilter:
 
     def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0,
                  memory: int = 10, decay: float = 0.9, tol_growth: float = 0.3):
-        if not 0.0 <= gamma < 1.0:
+        if not _finite(gamma) or not 0.0 <= gamma < 1.0:
             raise ValueError(f"SequenceFilter gamma must be in [0, 1), got {gamma!r}")
-        if position_tol_m <= 0 or yaw_tol_deg <= 0:
-            raise ValueError(f"SequenceFilter tolerances must be > 0, got {position_tol_m!r} m, {yaw_tol_deg!r} deg")
-        if int(memory) != memory or memory < 1 or not 0.0 < decay <= 1.0 or tol_growth < 0:
-            raise ValueError(f"SequenceFilter needs memory >= 1 windows, decay in (0, 1] and tol_growth >= 0, got "
-                             f"{memory!r}, {decay!r}, {tol_growth!r}")
+        for name, value in (("position_tol_m", position_tol_m), ("yaw_tol_deg", yaw_tol_deg)):
+            if not _finite(value) or value <= 0:   # a NaN tolerance agrees with nothing: the filter would be off
+                raise ValueError(f"SequenceFilter tolerances must be finite and > 0, got {name}={value!r}")
+        if not _finite(memory) or int(memory) != memory or memory < 1:
+            raise ValueError(f"SequenceFilter needs memory >= 1 windows (an integer), got memory={memory!r}")
+        if not _finite(decay) or not 0.0 < decay <= 1.0 or not _finite(tol_growth) or tol_growth < 0:
+            raise ValueError(f"SequenceFilter needs decay in (0, 1] and a finite tol_growth >= 0, got "
+                             f"decay={decay!r}, tol_growth={tol_growth!r}")
         self.gamma, self.position_tol_m, self.yaw_tol = gamma, position_tol_m, np.deg2rad(yaw_tol_deg)
         self.memory, self.decay, self.tol_growth = int(memory), decay, tol_growth
         self._past = []            # the last windows, oldest first: (positions (H, 2), yaws (H,), values (H,), travel)
