@@ -56,8 +56,8 @@ def recall_at_k(db_positions, db_descriptors, query_positions, query_descriptors
     (``answerable`` says whether the database has one at all).
 
     ``ranking`` (Q, W) database indices per query replaces the descriptor search (for baselines with their
-    own distance, such as Scan Context; -1 for no entry, after the ranked ones); a Recall@K with K > W that the database could answer (K <= N) is
-    unknown and reported as None (the curve stops at W). ``ValueError`` naming the argument for descriptors or a
+    own distance, such as Scan Context; -1 for no entry, after the ranked ones); a Recall@K with K > W that the
+    database could answer (K <= N) is unknown and reported as None (the curve stops at W). ``ValueError`` naming the argument for descriptors or a
     ranking that do not fit the positions, non-finite descriptors or positions, and when no query has a database
     entry within the radius (query positions and database in different frames: no recall to report)."""
     db_pos = _positions(db_positions, "db_positions")
