@@ -98,6 +98,20 @@ def test_serve_refuses_a_bad_descriptor_weight(tmp_path, capsys):
         assert "--descriptor-weight must be >= 0" in capsys.readouterr().err
 
 
+def test_serve_with_several_workers_refuses_a_bad_map_before_starting_them(tmp_path, capsys, monkeypatch):
+    """The workers opened the maps themselves, and uvicorn restarted each failed one for ever: the command never
+    ended. Now the maps and the model are opened once here first; --max-body-bytes below 1 is refused too."""
+    uvicorn = pytest.importorskip("uvicorn")
+    pytest.importorskip("fastapi")
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **k: pytest.fail("uvicorn started with a bad map"))
+    (tmp_path / "m.vlmap").write_bytes(b"not a map" * 200)
+    assert main(["serve", str(tmp_path / "m.vlmap"), "--workers", "2", "--aggregator", "none"]) == 1
+    assert "m.vlmap" in capsys.readouterr().err
+    for value in ("0", "-1"):
+        assert main(["serve", str(tmp_path / "m.vlmap"), "--max-body-bytes", value]) == 1
+        assert "--max-body-bytes must be >= 1" in capsys.readouterr().err
+
+
 def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
     from voloc.gpccli import _folder_config
 

@@ -67,6 +67,9 @@ def _serve(args) -> int:
         if not os.path.isfile(path):
             print(f"voloc: error: map file not found: {path}", file=sys.stderr)
             return 1
+    if args.max_body_bytes is not None and args.max_body_bytes < 1:
+        print(f"voloc: error: --max-body-bytes must be >= 1, got {args.max_body_bytes}", file=sys.stderr)
+        return 1
     max_body = args.max_body_bytes or DEFAULT_MAX_BODY_BYTES
     try:
         keys = read_api_keys(args.api_key_file) if args.api_key_file else None
@@ -80,7 +83,15 @@ def _serve(args) -> int:
             return 1
     agg_arg = None if (args.aggregator or "").lower() == "none" else (args.aggregator or "default")
     options = dict(host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    aggregator = aggregator_from_arg(agg_arg)
+    app = create_app(args.maps, api_keys=keys, max_body_bytes=max_body, aggregator=aggregator,
+                     batch_window=args.batch_window_ms / 1000, verify_k=args.verify_k,
+                     screen_k=args.screen_k, descriptor_weight=args.descriptor_weight)
     if args.workers > 1:
+        # The app above only checked the maps and the model here, where a bad one ends the command (in the
+        # workers it would fail, and uvicorn restart them, for ever).
+        for served in app.state.maps.values():
+            served.close()
         # Several processes need the app by import path; they read their configuration from the environment.
         config = {"maps": [os.path.abspath(p) for p in args.maps], "api_key_file": args.api_key_file and
                   os.path.abspath(args.api_key_file), "max_body_bytes": max_body,
@@ -90,10 +101,6 @@ def _serve(args) -> int:
         os.environ["VOLOC_SERVE_CONFIG"] = json.dumps(config)
         uvicorn.run("voloc.server:app_from_env", factory=True, workers=args.workers, **options)
         return 0
-    aggregator = aggregator_from_arg(agg_arg)
-    app = create_app(args.maps, api_keys=keys, max_body_bytes=max_body, aggregator=aggregator,
-                     batch_window=args.batch_window_ms / 1000, verify_k=args.verify_k,
-                     screen_k=args.screen_k, descriptor_weight=args.descriptor_weight)
     maps = app.state.maps
     qpc = "on" if aggregator is not None else "off (no aggregator)"
     print(f"voloc serve: {len(maps)} map(s) ({', '.join(sorted(maps))}) on http://{args.host}:{args.port}"
