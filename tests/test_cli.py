@@ -112,6 +112,46 @@ def test_serve_with_several_workers_refuses_a_bad_map_before_starting_them(tmp_p
         assert "--max-body-bytes must be >= 1" in capsys.readouterr().err
 
 
+def _submap_folder(folder, n=3, empty=None, nan=None, absolute=None, frames=True):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    folder.mkdir(parents=True)
+    for i in range(n):
+        p = np.c_[rng.uniform(-19, 19, (3000, 2)), rng.uniform(-5, 5, 3000)].astype(np.float32)
+        p = p[:0] if i == empty else p + (np.float32([100, 0, 0]) if i == absolute else 0)
+        if i == nan:
+            p[5, 0] = np.nan
+        np.savez(folder / f"{i:05d}.npz", points=p, center=np.array([20.0 * i, 0, 0]), sequence="s",
+                 **({"frame": 10 * i} if frames else {}))
+    return folder
+
+
+def test_build_map_from_sub_maps_skips_empty_ones_and_refuses_absolute_points_by_file(tmp_path, capsys):
+    """Empty or NaN sub-maps stopped the run part-way with an error naming no file, absolute points were refused
+    only after every sub-map was encoded, a missing frame (-1) was refused at the very end, and an --out folder
+    that did not exist failed at the end naming a temporary file."""
+    from voloc.mapfile import MapFile
+
+    for kind, extra in (("empty", {"empty": 1}), ("nan", {"nan": 1})):
+        out = tmp_path / "new" / f"{kind}.vlmap"
+        assert main(["build-map", "--submaps", str(_submap_folder(tmp_path / kind, **extra)), "--out", str(out),
+                     "--no-descriptors", "--no-progress"]) == 0
+        assert "skipped sub-map 1" in capsys.readouterr().err
+        with MapFile.open(out) as m:
+            assert [s.id for s in m.segments] == [0, 2]
+    out = tmp_path / "noframe.vlmap"
+    assert main(["build-map", "--submaps", str(_submap_folder(tmp_path / "noframe", frames=False)), "--out",
+                 str(out), "--no-descriptors", "--no-progress"]) == 0
+    with MapFile.open(out) as m:
+        assert [s.frame for s in m.segments] == [0, 1, 2]   # the files' order
+    assert main(["build-map", "--submaps", str(_submap_folder(tmp_path / "abs", absolute=2)), "--out",
+                 str(tmp_path / "abs.vlmap"), "--no-descriptors", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "00002.npz" in err and "outside the 40 x 40 x 15 m box" in err
+    assert not (tmp_path / "abs.vlmap").exists()
+
+
 def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
     from voloc.gpccli import _folder_config
 

@@ -127,6 +127,7 @@ def _build_map(args) -> int:
     out = Path(args.out)
     if out.exists() and not args.force:
         raise OutputExistsError(f"{out} exists (use --force to overwrite)")
+    out.parent.mkdir(parents=True, exist_ok=True)   # not found only when the file is written, after all the work
     encoder_path = Path(args.encoder) if args.encoder else default_encoder_path()
     if not encoder_path.is_file():
         raise ModelError(f"GPC encoder not found at {encoder_path}; pass --encoder PATH "

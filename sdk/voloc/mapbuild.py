@@ -336,7 +336,9 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
     descriptors, or None for a map without them. Each sub-map is (1) compressed by the encoder, (2) its features
     snapped to ``feature_levels`` (0 or 1: left to the file's 8-bit coding), (3) described by the aggregator from
     the points as the file will hold them (xyz on its ``xyz_step`` grid), then all are written in segment-id
-    order. ``on_submap(count)`` is called after each sub-map. ``DatasetError`` when ``items`` yields nothing.
+    order. ``on_submap(count)`` is called after each sub-map. A sub-map with no points, or with NaN / inf, is
+    skipped before it is encoded, with a warning that names it, and listed in ``report.skipped``. ``DatasetError``
+    when ``items`` yields nothing usable.
 
     ``views`` (a :class:`voloc.camview.ViewConfig`) describes each sub-map by its camera view instead (what a
     camera driving the map's route would triangulate of it, compressed and described as a query is): the
@@ -356,9 +358,16 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
                                                      feature_levels if feature_levels > 1 else 256))
 
     rows = []  # (segment, compressed points, descriptor or None, raw points)
+    skipped = []  # (segment id, reason): sub-maps left out before encoding
     t_encode = t_describe = 0.0
     with tempfile.TemporaryDirectory(prefix="voloc-views-") as kept:
         for segment, points in items:
+            reason = _unusable(points)
+            if reason is not None:
+                log.warning("skipping sub-map %s (sequence %s, frame %s): %s", segment.id, segment.sequence,
+                            segment.frame, reason)
+                skipped.append((segment.id, reason))
+                continue
             t0 = time.perf_counter()
             xyz, features = encoder.encode(points)
             t_encode += time.perf_counter() - t0
@@ -381,7 +390,9 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
     if not rows:
         from .errors import DatasetError
 
-        raise DatasetError("no sub-maps to build a map from", (meta or {}).get("source") or (meta or {}).get("submaps"))
+        why = f" ({len(skipped)} skipped: no points, or NaN)" if skipped else ""
+        raise DatasetError(f"no sub-maps to build a map from{why}",
+                           (meta or {}).get("source") or (meta or {}).get("submaps"))
     rows.sort(key=lambda row: row[0].id)
     raw_points = [r[3] for r in rows]
     meta = {**(meta or {}), "feature_levels": feature_levels or None,
@@ -397,7 +408,18 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
                        descriptors=np.stack([r[2] for r in rows]) if aggregator is not None else None,
                        map_id=map_id, models=models, meta=meta, xyz_step=xyz_step or None, point_order="sorted",
                        feature_levels=feature_levels if feature_levels > 1 else None)
+    report.skipped[:0] = skipped
     return BuiltMap(report, sum(raw_points), t_encode, t_describe)
+
+
+def _unusable(points) -> str | None:
+    """Why a sub-map's points cannot be encoded (None: they can)."""
+    points = np.asarray(points)
+    if len(points) == 0:
+        return "no points"
+    if not np.isfinite(points).all():
+        return "points contain NaN or inf"
+    return None
 
 
 def _describe_views(rows: list, kept: Path, encoder, describe, views, on_view) -> list:

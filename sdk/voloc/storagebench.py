@@ -72,7 +72,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DatasetError, require
-from .mapfile import MapFile, Segment
+from .mapfile import DEFAULT_BOX_SIZE, MapFile, Segment
 
 log = logging.getLogger("voloc.storagebench")
 
@@ -89,9 +89,15 @@ EncodeFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # points (N, 3
 # ------------------------------------------------------------------------------------------ original sub-maps
 
 
+_HALF_BOX = np.asarray(DEFAULT_BOX_SIZE, np.float32) / 2
+
+
 def submap_folder(folder: str | os.PathLike) -> Iterator[tuple[Segment, np.ndarray]]:
-    """The sub-maps of a folder of ``*.npz`` files (``points``, ``center``, ``frame``, ``sequence``) in file-name
-    order, as ``(Segment, points (N, 3) float32)``; the id is the file's integer stem (else its rank)."""
+    """The sub-maps of a folder of ``*.npz`` files (``points`` relative to the box centre, ``center``, ``frame``,
+    ``sequence``) in file-name order, as ``(Segment, points (N, 3) float32)``; the id is the file's integer stem
+    (else its rank), a missing ``frame`` the file's rank (the drive's order, which the map's route follows), a
+    missing ``sequence`` the folder's name. ``DatasetError`` naming the file when it cannot be read or its points
+    lie outside the 40 x 40 x 15 m box around its centre (absolute coordinates, most often)."""
     folder = Path(folder)
     files = sorted(folder.glob("*.npz"))
     if not files:
@@ -102,12 +108,18 @@ def submap_folder(folder: str | os.PathLike) -> Iterator[tuple[Segment, np.ndarr
             with np.load(f, allow_pickle=False) as d:
                 points = np.asarray(d["points"], dtype=np.float32)
                 center = np.asarray(d["center"], dtype=np.float64).reshape(3)
-                frame = int(d["frame"]) if "frame" in d.files else -1
+                frame = int(d["frame"]) if "frame" in d.files else rank
                 sequence = str(d["sequence"]) if "sequence" in d.files else folder.name
         except (OSError, KeyError, ValueError) as exc:
             raise DatasetError(f"unreadable sub-map: {exc}", f) from None
         if points.ndim != 2 or points.shape[1] < 3:
             raise DatasetError(f"points must be (N, 3), got {points.shape}", f)
+        with np.errstate(invalid="ignore"):
+            excess = float(np.max(np.abs(points[:, :3]) - _HALF_BOX, initial=0.0, where=np.isfinite(points[:, :3])))
+        if excess > 0.05:   # build_map refused it only when writing, after every sub-map was encoded
+            box = " x ".join(f"{v:g}" for v in 2 * _HALF_BOX)
+            raise DatasetError(f"points lie up to {excess:.1f} m outside the {box} m box around the centre (sub-map "
+                               "points must be relative to their box centre)", f)
         yield Segment(id=int(f.stem) if numeric else rank, sequence=sequence, frame=frame,
                       center=tuple(center)), points[:, :3]
 
