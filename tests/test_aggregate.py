@@ -390,6 +390,20 @@ def test_int8_and_fp32_models_agree_on_real_like_clouds():
         int8.describe(np.full((5, 3), np.nan), np.zeros((5, 3)))
 
 
+def test_features_must_pair_with_the_points_and_fit_the_model():
+    """(350, 6) features for 700 points were reshaped into (700, 3) and described; 2 features per point gave a raw
+    onnxruntime error."""
+    agg = Aggregator(default_aggregator_path(int8=True))
+    xyz, feat = golden_input(700, 3)
+    assert agg.n_features == 3
+    with pytest.raises(ValueError, match=r"features must be \(700, F\)"):
+        agg.describe(xyz, feat.reshape(350, 6))
+    with pytest.raises(ValueError, match="takes 3 features per point, got 2"):
+        agg.describe(xyz, feat[:, :2])
+    with pytest.raises(ValueError, match=r"xyz must be \(N, 3\)"):
+        agg.describe(xyz.reshape(-1, 6), feat)
+
+
 def _street(rng, width, n=900):
     """A street along x: a road plane 5.6 m below the box centre and two facades ``width`` m to either side."""
     road = np.c_[rng.uniform(-18, 18, n // 2), rng.uniform(-width, width, n // 2), np.full(n // 2, -5.6)]

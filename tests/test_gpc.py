@@ -150,6 +150,15 @@ def test_runtime_rejects_missing_or_wrong_models(tmp_path):
         gpc.GPCDecoder(junk)
 
 
+def test_decoder_refuses_features_of_another_width_by_name():
+    """The shipped decoder takes 3 features per point; 2 gave a raw onnxruntime InvalidArgument."""
+    from pathlib import Path
+
+    decoder = gpc.GPCDecoder(Path(__file__).resolve().parents[1] / "models" / "gpc_decoder.onnx")
+    with pytest.raises(ValueError, match="takes 3 features per point, got 2"):
+        decoder.decode(np.zeros((4, 3), np.float32), np.zeros((4, 2), np.float32))
+
+
 # ------------------------------------------------------------------------------- ONNX (needs torch to export)
 
 

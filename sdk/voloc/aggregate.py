@@ -38,9 +38,15 @@ def default_aggregator_path(int8: bool = True) -> Path:
 
 
 def aggregator_input(xyz: np.ndarray, features: np.ndarray) -> np.ndarray:
-    """(N, 6) float32: xyz / box half-size, then the features. The one normalisation of the aggregator."""
-    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
-    features = np.asarray(features, dtype=np.float32).reshape(len(xyz), -1)
+    """(N, 3 + F) float32: xyz / box half-size, then the features. The one normalisation of the aggregator.
+    ``ValueError`` unless xyz is (N, 3) and features (N, F): a (350, 6) array for 700 points was reshaped into
+    (700, 3) and paired with the wrong points."""
+    xyz = np.asarray(xyz, dtype=np.float32)
+    features = np.asarray(features, dtype=np.float32)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"xyz must be (N, 3), got shape {xyz.shape}")
+    if features.ndim != 2 or len(features) != len(xyz):
+        raise ValueError(f"features must be ({len(xyz)}, F) for {len(xyz)} points, got shape {features.shape}")
     return np.concatenate([xyz / BOX_HALF_M, features], axis=1)
 
 
@@ -92,6 +98,8 @@ class Aggregator:
         names = [i.name for i in self._session.get_inputs()]
         if names != ["points"]:
             raise ModelError(f"{self.path}: inputs {names}, expected ['points']")
+        width = self._session.get_inputs()[0].shape[-1]
+        self.n_features = width - 3 if isinstance(width, int) else None   # per point, after xyz
         self.sha256 = file_sha256(self.path)
 
     def describe(self, xyz: np.ndarray, features: np.ndarray) -> np.ndarray:
@@ -99,6 +107,8 @@ class Aggregator:
         if len(xyz) == 0:
             raise ValueError("cannot describe an empty cloud (no compressed points)")
         x = aggregator_input(xyz, features)
+        if self.n_features is not None and x.shape[1] != 3 + self.n_features:
+            raise ValueError(f"{self.path.name} takes {self.n_features} features per point, got {x.shape[1] - 3}")
         if not np.isfinite(x).all():
             raise ValueError("compressed points contain NaN or inf")
         (d,) = self._session.run(["descriptor"], {"points": x[None]})

@@ -122,7 +122,7 @@ def build_pyramid(points: np.ndarray, config: PyramidConfig | None = None) -> Py
     c2 = np.floor_divide(c1, r2)
     half = 1 << (coord_bits - 1)
     if c2.max() >= half or c2.min() < -half:
-        raise ValueError(f"points span more than +-{half * g[2]:.0f} m; recentre the cloud")
+        raise ValueError(f"points lie more than {half * g[2]:.0f} m from the origin; recentre the cloud")
     sub = c0 - r1 * c1
     octant = c1 - r2 * c2
     k2 = c2 + half
@@ -252,7 +252,7 @@ def decoder_neighbors(xyz: np.ndarray, grid: float = GRID_SIZES[-1]) -> np.ndarr
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Symmetric chamfer distance in metres (not squared): mean over both directions of the nearest distance,
     ``(mean_a min_b |a - b| + mean_b min_a |a - b|) / 2``."""
-    cKDTree = require("scipy.spatial", "test", "scipy").cKDTree
+    cKDTree = require("scipy.spatial", "bench", "scipy").cKDTree
     a = _check_points(a).astype(np.float64)
     b = _check_points(b).astype(np.float64)
     if len(a) == 0 or len(b) == 0:
@@ -335,6 +335,9 @@ class GPCDecoder:
         features = np.ascontiguousarray(features, dtype=np.float32)
         if features.ndim != 2 or len(features) != len(xyz):
             raise ValueError(f"features must be ({len(xyz)}, F), got shape {features.shape}")
+        width = {i.name: i.shape for i in self._session.get_inputs()}["features"][-1]
+        if isinstance(width, int) and features.shape[1] != width:
+            raise ValueError(f"{self.path.name} takes {width} features per point, got {features.shape[1]}")
         if len(xyz) == 0:
             return np.zeros((0, 3), dtype=np.float32)
         feeds = {"xyz": xyz, "features": features, "neighbors": decoder_neighbors(xyz)}
