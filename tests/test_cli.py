@@ -152,6 +152,43 @@ def test_build_map_from_sub_maps_skips_empty_ones_and_refuses_absolute_points_by
     assert not (tmp_path / "abs.vlmap").exists()
 
 
+def test_build_map_records_its_sources_as_absolute_paths(kitti_root, tmp_path, monkeypatch):
+    """meta.source / meta.poses were stored as typed, so `bench storage` run from another folder could not find
+    the originals."""
+    from pathlib import Path
+
+    from voloc.mapfile import MapFile
+
+    monkeypatch.chdir(kitti_root)
+    out = tmp_path / "m.vlmap"
+    assert main(["build-map", "sequences/04", "--poses", "poses/04.txt", "--out", str(out), "--no-descriptors",
+                 "--no-progress"]) == 0
+    with MapFile.open(out) as m:
+        meta = m.header["meta"]
+    assert Path(meta["source"]) == (kitti_root / "sequences" / "04").resolve()
+    assert Path(meta["poses"]) == (kitti_root / "poses" / "04.txt").resolve()
+
+
+def test_bench_limits_and_durations_below_one_are_usage_errors(tmp_path, capsys):
+    for argv in (["bench", "storage", "m.vlmap", "--json", "s.json", "--limit", "0"],
+                 ["bench", "bandwidth", "--json", "b.json", "--limit", "0"],
+                 ["bench", "load", "--json", "l.json", "--duration", "0"],
+                 ["bench", "load", "--json", "l.json", "--clients", "-1"]):
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        assert info.value.code == 2 and "must be" in capsys.readouterr().err
+
+
+def test_json_reports_are_written_atomically_into_new_folders(tmp_path):
+    import json
+
+    from voloc.atomic import write_json
+
+    path = tmp_path / "new" / "dir" / "r.json"
+    write_json(path, {"a": 1.5})
+    assert json.loads(path.read_text()) == {"a": 1.5} and sorted(p.name for p in path.parent.iterdir()) == ["r.json"]
+
+
 def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
     from voloc.gpccli import _folder_config
 

@@ -55,8 +55,9 @@ def _fsync_directory(directory: Path) -> None:
 
 
 def write_json(path: str | Path, value, **dumps) -> int:
-    """``value`` as indented JSON (``json.dumps`` keywords in ``dumps``) through :func:`write_atomic`: a failed
-    write keeps the old file whole."""
+    """``value`` as indented JSON (``json.dumps`` keywords in ``dumps``) through :func:`write_atomic`, creating
+    its folder: a failed write keeps the old file whole (a report, so a missing folder is made, not an error)."""
     import json
 
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     return write_atomic(path, [(json.dumps(value, indent=2, **dumps) + "\n").encode("utf-8")])

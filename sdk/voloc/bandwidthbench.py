@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .atomic import write_json
+from .benchcli import positive_int
 
 # The paper's query sizes (Table: data size per query), in MB.
 PAPER_QUERY_MB = {"DSO": 2.89, "VINS-Mono": 0.26, "ORB-SLAM3": 0.03, "LiDAR": 14.22}
@@ -57,7 +58,7 @@ def run_bandwidth(seq_dir=None, map_path=None, *, lidar_dir=None, poses=None, vo
     cached); ``lidar_dir`` defaults to ``seq_dir`` (it needs ``velodyne/``); ``limit`` keeps the first N queries.
     ``progress(stage, done, total)`` reports the slow steps."""
     from . import wire
-    from .aggregate import PlaceEncoder
+    from .aggregate import PlaceEncoder, map_grid
     from .kitti import load_sequence
     from .mapbuild import window_cloud
     from .mapfile import MapFile
@@ -79,7 +80,9 @@ def run_bandwidth(seq_dir=None, map_path=None, *, lidar_dir=None, poses=None, vo
     t0 = time.perf_counter()
     seq, _, qpcs, truth = query_windows(seq_dir, poses, vo_cache)
     vo_s = time.perf_counter() - t0
-    if limit:
+    if limit is not None:
+        if limit < 1:
+            raise ValueError(f"limit must be >= 1 query window, got {limit}")
         qpcs, truth = qpcs[:limit], truth[:limit]
     if not qpcs:
         raise DatasetError("the VO made no query windows from the drive", seq_dir)
@@ -88,7 +91,8 @@ def run_bandwidth(seq_dir=None, map_path=None, *, lidar_dir=None, poses=None, vo
         raise DatasetError("no LiDAR scans (velodyne/) for the LiDAR-query baseline; pass --lidar", lidar.seq_dir)
 
     # 2. Per window, every way of asking, encoded as it would be sent.
-    encoder = PlaceEncoder()
+    with MapFile.open(map_path) as m:   # queries snapped to the map's own grid, as the client snaps them
+        encoder = PlaceEncoder(grid=map_grid(m.header))
     frame_jpeg: dict[int, int] = {}
     rows = {k: [] for k in QUERY_KEYS}
     points = []
@@ -210,7 +214,7 @@ def register(subparsers) -> None:
     p.add_argument("--lidar", metavar="SEQ_DIR", help="the drive's LiDAR (velodyne/) when not in SEQ_DIR")
     p.add_argument("--poses", metavar="FILE", help="pose file of the drive (default: SEQ_DIR/../../poses/XX.txt)")
     p.add_argument("--vo-cache", metavar="FILE.npz", help="reuse (or write) the VO run of the sequence")
-    p.add_argument("--limit", type=int, metavar="N", help="only the first N query windows")
+    p.add_argument("--limit", type=positive_int, metavar="N", help="only the first N query windows")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cli)
 

@@ -154,7 +154,8 @@ def _build_map(args) -> int:
         name = seq.name
         update, close, postfix = _progress_bar(len(seq), not args.no_progress)
         items = submaps(seq, config, progress=update)
-    meta = {"source": str(args.seq_dir) if args.seq_dir else None, "poses": str(args.poses) if args.poses else None,
+    meta = {"source": str(Path(args.seq_dir).resolve()) if args.seq_dir else None,   # found from any folder later
+            "poses": str(Path(args.poses).resolve()) if args.poses else None,
             "submaps": str(Path(args.submaps).resolve()) if args.submaps else None,
             "submap_config": config.to_dict() if args.seq_dir else _folder_config(Path(args.submaps))}
 

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json
+from .benchcli import positive_float, positive_int
 from .server import free_port  # noqa: F401  (re-exported for the benchmark's callers)
 
 log = logging.getLogger("voloc.loadbench")
@@ -365,13 +366,15 @@ def register(bench) -> None:
     parser.add_argument("--json", required=True, metavar="OUT", help="JSON file to write")
     parser.add_argument("--png", "--plot", dest="png", metavar="PNG", help="latency histogram")
     parser.add_argument("--map", metavar="MAP.vlmap", help="map to serve (default: a random 10,000-segment map)")
-    parser.add_argument("--segments", type=int, default=10_000, help="segments of the random map (default 10000)")
-    parser.add_argument("--clients", type=int, default=16, help="concurrent clients (default 16)")
-    parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="measured seconds (default 10)")
-    parser.add_argument("--workers", type=int, default=2, help="server worker processes (default 2: one per core "
-                                                              "of a 2-core machine)")
-    parser.add_argument("--client-procs", type=int, default=2, help="processes the clients are spread over")
-    parser.add_argument("--top-k", type=int, default=5)
+    parser.add_argument("--segments", type=positive_int, default=10_000,
+                        help="segments of the random map (default 10000)")
+    parser.add_argument("--clients", type=positive_int, default=16, help="concurrent clients (default 16)")
+    parser.add_argument("--duration", type=positive_float, default=10.0, metavar="S",
+                        help="measured seconds (default 10)")
+    parser.add_argument("--workers", type=positive_int, default=2,
+                        help="server worker processes (default 2: one per core of a 2-core machine)")
+    parser.add_argument("--client-procs", type=positive_int, default=2, help="processes the clients are spread over")
+    parser.add_argument("--top-k", type=positive_int, default=5)
     parser.add_argument("--batch-window-ms", type=float, default=None, metavar="MS",
                         help="the server's batching window (default: voloc serve's, 1 ms)")
     parser.set_defaults(func=_cli)

@@ -31,7 +31,8 @@ def register(subparsers) -> None:
     p.add_argument("--plot", metavar="PNG", help="Recall@K curves (K = 1..25) of the method and the baselines")
     p.add_argument("--lidar", metavar="SEQ_DIR", help="LiDAR of the same drive (velodyne/) for the baselines")
     p.add_argument("--submaps", metavar="DIR", help="uncompressed sub-maps (*.npz) for Scan Context")
-    p.add_argument("--vo-cache", metavar="FILE.npz", help="reuse (or write) the VO run of the query sequence")
+    p.add_argument("--vo-cache", metavar="FILE.npz", help="reuse (or write) the VO run of the query sequence (a "
+                                                           "run over other frames is refused)")
     p.add_argument("--unrefined", action="store_true", help="skip the QPC refinement (ablation)")
     p.add_argument("--aggregator", help="int8 aggregator (default: models/aggregator.int8.onnx)")
     p.add_argument("--aggregator-fp32", help="fp32 aggregator (default: models/aggregator.onnx)")

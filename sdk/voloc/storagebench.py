@@ -71,6 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .benchcli import positive_int
 from .errors import DatasetError, require
 from .mapfile import DEFAULT_BOX_SIZE, MapFile, Segment
 
@@ -154,7 +155,8 @@ def load_originals(mf: MapFile, ids: list[int], submaps: str | None = None,
         from .kitti import load_sequence
         from .mapbuild import submaps as cut
 
-        poses = meta.get("poses") if source == meta.get("source") else None
+        same = meta.get("source") and Path(source).resolve() == Path(meta["source"]).resolve()
+        poses = meta.get("poses") if same else None   # the recorded poses belong to the recorded sequence
         items = cut(load_sequence(source, poses=poses), _config_from_meta(meta))
     for segment, points in items:
         if segment.id in wanted:
@@ -442,7 +444,7 @@ def register(bench) -> None:
     parser.add_argument("--encoder", metavar="PATH", help="GPC encoder ONNX for the encode timing (default: the "
                                                           "map's encoder file name beside the decoder, else the "
                                                           "shipped one)")
-    parser.add_argument("--limit", type=int, metavar="N", help="only the first N segments")
+    parser.add_argument("--limit", type=positive_int, metavar="N", help="only the first N segments")
     parser.add_argument("--no-draco", action="store_true", help="skip the Draco comparison")
     parser.set_defaults(func=_cli)
 
