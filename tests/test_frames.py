@@ -52,6 +52,25 @@ def test_wide_integer_frames_are_scaled_not_clipped():
     assert unit.dtype == np.uint8 and int(unit[0, 0]) == 127
 
 
+def test_float_frames_follow_the_vo_rule_and_odd_layouts_are_read():
+    """One pixel at 1.2 in a [0, 1] frame took the whole frame for 0..255 (black); NaN gave a black frame with a
+    RuntimeWarning; an (H, W, 1) frame was refused; the error said "frame 0: frame 0:"."""
+    unit = np.full((8, 10), 0.5)
+    unit[0, 0] = 1.2
+    (grey,) = open_frames([unit])[0]
+    assert int(grey[1, 1]) == 127 and int(grey[0, 0]) == 255
+    (wide,) = open_frames([np.full((8, 10), 200.0)])[0]   # 0..255 floats, as documented
+    assert int(wide[0, 0]) == 200
+    (single,) = open_frames([np.full((8, 10, 1), 77, np.uint8)])[0]
+    assert single.shape == (8, 10) and int(single[0, 0]) == 77
+    bad = unit.copy()
+    bad[3] = np.nan
+    with pytest.raises(FrameError, match="^frame 1: float frame with NaN"):
+        list(open_frames([unit, bad])[0])
+    with pytest.raises(FrameError, match=r"^frame 0: expected a grey or colour image, got shape \(8, 10, 2\)$"):
+        list(open_frames([np.zeros((8, 10, 2), np.uint8)])[0])
+
+
 def test_an_iterator_of_frames_is_read_as_the_drive_goes():
     taken = []
 

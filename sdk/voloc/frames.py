@@ -6,7 +6,9 @@ KITTI-layout sequence folder (``image_0/`` + ``calib.txt``, whose P0 gives the i
 images, the 3x3 K or None, and a name for logs. Images are read one at a time, and an iterator of frames is
 consumed as the drive goes, so a long drive never sits in memory. A folder's images go in the natural order of
 their names (``frame_2`` before ``frame_10``). Integer frames wider than 8 bits are scaled by their type's
-range (uint16: ``>> 8``), floating ones in [0, 1] by 255; others are clipped to [0, 255].
+range (uint16: ``>> 8``); floating ones whose values stay within [0, 1.5] hold grey levels in [0, 1] (as the VO
+reads floats: scaled by 255, a little overshoot clipped), larger ones are taken for 0..255 and clipped; NaN or
+inf is a ``FrameError`` naming the frame.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 
 from .errors import DatasetError, FrameError
 
+_FLOAT_UNIT_MAX = 1.5   # as voloc.vo's tracker: float frames up to this hold grey levels in [0, 1]
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 
@@ -29,17 +32,22 @@ def _grey(image: np.ndarray, index: int) -> np.ndarray:
     import cv2
 
     image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
     if image.ndim == 3 and image.shape[2] in (3, 4):
         image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
     if image.ndim != 2:
-        raise FrameError(f"frame {index}: expected a grey or colour image, got shape {image.shape}", index)
+        raise FrameError(f"expected a grey or colour image, got shape {image.shape}", index)
     if image.dtype != np.uint8:
         if np.issubdtype(image.dtype, np.unsignedinteger) and image.dtype.itemsize > 1:   # 16-bit sensors
             image = image >> (8 * image.dtype.itemsize - 8)
         elif np.issubdtype(image.dtype, np.signedinteger) and image.dtype.itemsize > 1:
             image = image.astype(np.float64) * (255.0 / np.iinfo(image.dtype).max)
-        elif np.issubdtype(image.dtype, np.floating) and image.size and image.max() <= 1.0:
-            image = image * 255.0
+        elif np.issubdtype(image.dtype, np.floating):
+            if not np.isfinite(image).all():
+                raise FrameError("float frame with NaN or inf values", index)
+            if image.size and image.max() <= _FLOAT_UNIT_MAX:   # grey levels in [0, 1]: one bright pixel at 1.2
+                image = image * 255.0                            # no longer turns the frame black
         image = np.clip(image, 0, 255).astype(np.uint8)
     return image
 
@@ -74,7 +82,7 @@ def _video(path: Path) -> Iterator[np.ndarray]:
 def _paths(items) -> Iterator[np.ndarray]:
     for i, f in enumerate(items):
         if not isinstance(f, (str, os.PathLike)):
-            raise FrameError(f"frame {i}: a list of image paths holds a {type(f).__name__}", i)
+            raise FrameError(f"a list of image paths holds a {type(f).__name__}", i)
         yield _read(Path(f), i)
 
 
