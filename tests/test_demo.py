@@ -169,6 +169,14 @@ def test_bandwidth_benchmark(short_drive, tmp_path):
     assert main(["bench", "bandwidth", "--seq", str(seq), "--json", str(out)]) == 2  # --seq needs --map
 
 
+def test_each_demo_world_has_its_own_cache_folder(monkeypatch, tmp_path):
+    from voloc.demo import DEMO_LAPS, DEMO_LOOP_M, DEMO_SEED, demo_world_root
+
+    monkeypatch.setenv("VOLOC_CACHE", str(tmp_path))
+    assert demo_world_root().name == f"loop-{DEMO_SEED}-300m-{DEMO_LAPS:g}laps" and DEMO_LOOP_M == 300.0
+    assert demo_world_root(7, 300.9, 1.25) != demo_world_root(7, 300.0, 1.25)   # int(300.9) reused the 300 m one
+
+
 def test_jpeg_bytes_grow_with_quality():
     from voloc.bandwidthbench import jpeg_bytes
 

@@ -56,7 +56,7 @@ def cache_dir() -> Path:
 
 def demo_world_root(seed: int = DEMO_SEED, loop_m: float = DEMO_LOOP_M, laps: float = DEMO_LAPS) -> Path:
     """Where the demo's world (KITTI layout: ``sequences/loop``, ``poses/loop.txt``) and its maps are cached."""
-    return cache_dir() / "demo" / f"loop-{seed}-{int(loop_m)}m-{laps:g}laps"
+    return cache_dir() / "demo" / f"loop-{seed}-{loop_m:g}m-{laps:g}laps"   # (300.9 m is not the 300 m world)
 
 
 @dataclass
