@@ -117,9 +117,11 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
         VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=-1))
     with pytest.raises(ValueError, match="descriptor_weight"):
         VOLocClient(real04_map, mode="offline", config=ClientConfig(descriptor_weight=float("nan")))
-    with VOLocClient(real04_map, mode="offline", config=ClientConfig(descriptor_weight=0.2)) as weighted:
+    with VOLocClient(real04_map, mode="offline") as weighted:   # the tie-breaker is on by default (0.2)
         assert weighted.verifier.config.descriptor_weight == 0.2
         assert weighted.verifier.screener.config.descriptor_weight == 0.0   # the coarse screen: fits alone
+    with VOLocClient(real04_map, mode="offline", config=ClientConfig(descriptor_weight=0)) as plain:
+        assert plain.verifier.config.descriptor_weight == 0.0
     with pytest.raises(MapNotFoundError):
         VOLocClient(tmp_path / "missing.vlmap", mode="offline")
 

@@ -363,9 +363,10 @@ def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
 
     a, _, _ = make_map(tmp_path / "a.vlmap", 5, seed=1, map_id="a")
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None, "verify_k": 3,
-                                                         "screen_k": 7, "descriptor_weight": 0.2}))
+                                                         "screen_k": 7, "descriptor_weight": 0.5}))
     localizer = app_from_env().state.localizer
     assert localizer.verify_k == 3 and localizer.verifier.config.screen_k == 7
-    assert localizer.verifier.config.descriptor_weight == 0.2
+    assert localizer.verifier.config.descriptor_weight == 0.5
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None}))
     assert app_from_env().state.localizer.verify_k == DEFAULT_TOP_K   # the verifier's default (50)
+    assert app_from_env().state.localizer.verifier.config.descriptor_weight == 0.2   # and its tie-breaker

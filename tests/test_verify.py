@@ -39,7 +39,8 @@ def test_rerank_puts_the_true_place_first_among_distractors(yaw_step, margin):
     query = query[rng.random(len(query)) < 0.25]
     order = rng.permutation(len(centres))                  # the descriptor's (here random) ranking
     cands = [Candidate(i, i, (*centres[i], 4.0), 1.0 - 0.01 * k) for k, i in enumerate(order)]
-    ranked = BevVerifier(VerifyConfig(yaw_step_deg=yaw_step)).rerank(query, cands, lambda row: crop(world, centres[row]))
+    ranked = BevVerifier(VerifyConfig(yaw_step_deg=yaw_step, descriptor_weight=0)).rerank(   # the fit alone
+        query, cands, lambda row: crop(world, centres[row]))
     assert ranked[0][0].row == truth
     assert ranked[0][1].score > ranked[1][1].score + margin
     best = ranked[0][1].position
@@ -58,7 +59,7 @@ def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
     cosine = rng.uniform(0.0, 1.0, len(centres))
     cands = [Candidate(i, i, (*centres[i], 4.0), float(cosine[i])) for i in rng.permutation(len(centres))]
     points = lambda row: crop(world, centres[row])   # noqa: E731
-    plain = BevVerifier(VerifyConfig(screen_k=0)).rerank(query, cands, points)
+    plain = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0)).rerank(query, cands, points)
     for w in (0.0, 0.2, 5.0):
         ranked = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=w)).rerank(query, cands, points)
         fused = [a.score + w * c.score for c, a in ranked]
@@ -68,6 +69,7 @@ def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
         query, cands, points)] == [c.row for c, _ in plain]
     heavy = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=5.0)).rerank(query, cands, points)
     assert [c.row for c, _ in heavy] != [c.row for c, _ in plain]   # the weight does re-order
+    assert VerifyConfig().descriptor_weight == 0.2   # on by default since session 21
 
 
 def test_road_alone_is_not_structure():

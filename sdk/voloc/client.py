@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CalibrationError, FrameError
-from .verify import DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers, wrap_angle
+from .verify import DEFAULT_DESCRIPTOR_WEIGHT, DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers, \
+    wrap_angle
 
 log = logging.getLogger("voloc.client")
 
@@ -108,8 +109,8 @@ class ClientConfig:
     #                                       session asks it for this many answers, for its sequence filter
     screen_k: int = DEFAULT_SCREEN_K      # offline: > verify_k: the descriptor's top screen_k are screened by a
     #                                       coarse verification and its best verify_k verified (voloc.verify)
-    descriptor_weight: float = 0.0        # offline: verified candidates ranked by fit score + this x descriptor
-    #                                       cosine (VerifyConfig.descriptor_weight; 0: the fit alone)
+    descriptor_weight: float = DEFAULT_DESCRIPTOR_WEIGHT   # offline: verified candidates ranked by fit score +
+    #                                       this x descriptor cosine (VerifyConfig.descriptor_weight; 0: the fit alone)
     sequence_filter: bool = True          # sessions: verified windows agree with the previous ones (verify.py)
     descriptor_dtype: str = "int8"        # "int8", "float16" or "float32" on the wire
     camera_height_m: float = 1.65         # metric scale of the VO (KITTI: 1.65 m)

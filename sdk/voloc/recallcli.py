@@ -50,7 +50,7 @@ def register(subparsers) -> None:
                    "(voloc.freespace; default: VerifyConfig's; 0: off)")
     p.add_argument("--descriptor-weight", type=float, default=None, metavar="W",
                    help="verification ranks its candidates by fit score + W x descriptor cosine (a tie-breaker; "
-                   "default: VerifyConfig's, 0)")
+                   "default: VerifyConfig's, 0.2; 0: the fit alone)")
     p.add_argument("--client", action="store_true",
                    help="also run what an app gets: VOLocClient offline on the map, the frames streamed through a "
                    "session (each window's cloud holds only what the VO had when it closed), with and without the "

@@ -62,7 +62,7 @@ from .freespace import FREE_CELL_M
 from .index import DescriptorIndex
 from . import wire
 from .mapfile import MapFile
-from .verify import DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers
+from .verify import DEFAULT_DESCRIPTOR_WEIGHT, DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers
 
 log = logging.getLogger("voloc.server")
 
@@ -156,7 +156,7 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, aggregator=None, *, index_backend: str = "auto",
                blas_threads: int | None = 1, fast_path: bool = True,
                batch_window: float = DEFAULT_BATCH_WINDOW_S, verify_k: int = DEFAULT_VERIFY_K,
-               screen_k: int = DEFAULT_SCREEN_K, descriptor_weight: float = 0.0):
+               screen_k: int = DEFAULT_SCREEN_K, descriptor_weight: float = DEFAULT_DESCRIPTOR_WEIGHT):
     """The ASGI application serving ``map_paths``.
 
     ``api_keys``: accepted keys (None or empty: no authentication). ``max_body_bytes``: largest request body.
@@ -325,7 +325,7 @@ class _Localizer:
     (batched, see ``_Batcher``), and answer JSON bytes; errors are ``_HTTPError``."""
 
     def __init__(self, maps: dict[str, ServedMap], aggregator, batch_window: float = 0.0, verify_k: int = 0,
-                 screen_k: int = 0, descriptor_weight: float = 0.0):
+                 screen_k: int = 0, descriptor_weight: float = DEFAULT_DESCRIPTOR_WEIGHT):
         self.maps = maps
         self.aggregator = aggregator
         self.verify_k = verify_k
@@ -721,7 +721,7 @@ def app_from_env():
                       batch_window=config.get("batch_window", DEFAULT_BATCH_WINDOW_S),
                       verify_k=config.get("verify_k", DEFAULT_VERIFY_K),
                       screen_k=config.get("screen_k", DEFAULT_SCREEN_K),
-                      descriptor_weight=config.get("descriptor_weight", 0.0))
+                      descriptor_weight=config.get("descriptor_weight", DEFAULT_DESCRIPTOR_WEIGHT))
 
 
 def aggregator_from_arg(arg: str | None):

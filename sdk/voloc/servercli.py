@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from .verify import DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K
+from .verify import DEFAULT_DESCRIPTOR_WEIGHT, DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K
 
 
 def register(subparsers) -> None:
@@ -35,9 +35,9 @@ def register(subparsers) -> None:
     serve.add_argument("--screen-k", type=int, default=DEFAULT_SCREEN_K, metavar="K",
                        help="verify the best --verify-k of the descriptor's top K by a coarse verification first "
                             f"(default {DEFAULT_SCREEN_K}; 0 or <= --verify-k: no screen)")
-    serve.add_argument("--descriptor-weight", type=float, default=0.0, metavar="W",
+    serve.add_argument("--descriptor-weight", type=float, default=DEFAULT_DESCRIPTOR_WEIGHT, metavar="W",
                        help="rank a query cloud's verified candidates by fit score + W x descriptor cosine (a "
-                            "tie-breaker; default 0: the fit alone)")
+                            f"tie-breaker; default {DEFAULT_DESCRIPTOR_WEIGHT:g}; 0: the fit alone)")
     serve.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
     serve.set_defaults(func=_serve)
 

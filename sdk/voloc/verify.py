@@ -99,6 +99,9 @@ from .route import direction_bits
 
 DEFAULT_TOP_K = 50   # candidates verified per query (session 9: at 10-degree yaws 50 cost what 25 did at 5)
 DEFAULT_SCREEN_K = 400   # descriptor candidates screened coarsely for the top_k verified (session 16: 8 km of road)
+# The descriptor's cosine as the fit score's tie-breaker (session 21): chosen on five twins the aggregator never
+# saw (05, 08, 09, 07 and 10 along their drives in world seed 7): verified R@1 +15 points summed, never lower on one.
+DEFAULT_DESCRIPTOR_WEIGHT = 0.2
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,7 @@ class VerifyConfig:
     screen_k: int = DEFAULT_SCREEN_K   # > top_k: the descriptor's top screen_k are screened, the best top_k verified
     screen_cell_m: float = 1.5         # the screen's grid cell ...
     screen_yaw_step_deg: float = 15.0  # ... and yaw step (the same verification, ~1/3 the cost a candidate)
-    descriptor_weight: float = 0.0     # > 0: verified candidates ranked by fit score + this x descriptor cosine
+    descriptor_weight: float = DEFAULT_DESCRIPTOR_WEIGHT   # verified ranked by fit + this x descriptor cosine
 
     def __post_init__(self):
         def bad(name: str, rule: str):
