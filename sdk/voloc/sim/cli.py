@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
+from ..atomic import write_json
 from ..errors import DatasetError
 
 
@@ -69,12 +69,15 @@ def kitti_data_root() -> Path | None:
 
 
 def _run(spec, args, name: str) -> int:
-    from .twin import write_sequence
+    from .twin import check_spec, write_sequence
 
+    check_spec(spec)  # before the progress bar shows
     bar = _progress_bar(len(spec.frame_indices), f"sim {name}")
-    summary = write_sequence(spec, args.out, name, overwrite=args.overwrite, workers=args.workers,
-                             progress=lambda done, total: bar.update(1))
-    bar.close()
+    try:
+        summary = write_sequence(spec, args.out, name, overwrite=args.overwrite, workers=args.workers,
+                                 progress=lambda done, total: bar.update(1))
+    finally:
+        bar.close()
     print(f"wrote {args.out / 'sequences' / name} ({summary['frames']} frames, {summary['frames_per_s']:.1f} frames/s, "
           f"world: {summary['world']['triangles']} triangles, {summary['world']['buildings']} buildings)")
     return 0
@@ -132,9 +135,7 @@ def _bench(args) -> int:
 
 def _write_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_json(path, obj)
 
 
 def _progress_bar(total: int, desc: str):

@@ -7,6 +7,8 @@ the first scan. KITTI pose files hold ``world_from_cam`` where the world is the 
 
 from __future__ import annotations
 
+import math
+import operator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +33,18 @@ KITTI_TR = np.array(
     ]
 )
 VELODYNE_HEIGHT = 1.73  # metres above the road (KITTI setup); the camera sits 1.65 m above it
+
+
+def check_seed(seed) -> int:
+    """``seed`` as an int, or DatasetError naming --seed: a world or loop is reproducible only from a whole number
+    >= 0 (numpy's seeding refuses negative ones, and None would give a random, unrepeatable one)."""
+    try:
+        value = operator.index(seed)
+    except TypeError:
+        raise DatasetError(f"--seed must be a whole number >= 0, got {seed!r}") from None
+    if value < 0:
+        raise DatasetError(f"--seed must be a whole number >= 0, got {value}")
+    return value
 
 
 def kitti_camera(sequence: str) -> tuple[np.ndarray, tuple[int, int]]:
@@ -84,7 +98,10 @@ def kitti_twin_trajectory(pose_file: str | Path, name: str | None = None, level:
     pose_file = Path(pose_file)
     if not pose_file.is_file():
         raise DatasetError("pose file not found", pose_file)
-    traj = from_kitti_poses(read_poses(pose_file), name or pose_file.stem)
+    poses = read_poses(pose_file)
+    if not len(poses):
+        raise DatasetError("pose file has no poses", pose_file)
+    traj = from_kitti_poses(poses, name or pose_file.stem)
     return level_revisits(traj) if level else traj
 
 
@@ -170,8 +187,14 @@ def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_
     """A closed, wobbly road loop driven ``laps`` times, so its start is revisited.
 
     The loop is a smooth closed curve through random control points around a circle; the drive advances
-    ``step_m`` metres per frame (10 m/s at KITTI's 10 Hz) with a gentle hill profile.
+    ``step_m`` metres per frame (10 m/s at KITTI's 10 Hz) with a gentle hill profile. Raises DatasetError for a
+    seed that is not a whole number >= 0, a length, laps or step that is not a finite number > 0, or a drive of
+    fewer than 2 frames.
     """
+    seed = check_seed(seed)
+    for option, value in (("--length", length_m), ("--laps", laps), ("step_m", step_m)):
+        if not (isinstance(value, (int, float, np.integer, np.floating)) and math.isfinite(value) and value > 0):
+            raise DatasetError(f"{option} must be a finite number > 0, got {value!r}")
     rng = np.random.default_rng(seed)
     radius = length_m / (2 * np.pi)
     n_ctrl = 9
@@ -192,6 +215,9 @@ def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_
     loop_len = s_dense[-1]
     closed = np.concatenate([dense, dense[:1]])
     s = np.arange(0, laps * loop_len, step_m)
+    if len(s) < 2:
+        raise DatasetError(f"a loop of --length {length_m:g} m driven --laps {laps:g} times is {laps * loop_len:.2f} "
+                           f"m long: {len(s)} frame at {step_m:g} m per frame, and a drive needs at least 2")
     s_mod = s % loop_len
     xy = np.stack([np.interp(s_mod, s_dense, closed[:, k]) for k in range(2)], 1)
     # Hills as a function of the place on the loop, so a revisit is at the same height.

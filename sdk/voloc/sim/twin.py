@@ -13,8 +13,10 @@ import logging
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import time
 from dataclasses import dataclass, field
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Callable
 
@@ -22,9 +24,9 @@ import cv2
 import numpy as np
 
 from .. import __version__
-from ..errors import OutputExistsError
+from ..errors import DatasetError, OutputExistsError
 from ..kitti import Calib, frame_paths, write_sequence_meta
-from .trajectory import Trajectory, kitti_camera
+from .trajectory import Trajectory, check_seed, kitti_camera
 from .world import World, build_world
 
 log = logging.getLogger("voloc.sim")
@@ -49,18 +51,45 @@ class SimSpec:
 
 
 def parse_frames(text: str | None) -> slice:
-    """'0:500' -> slice(0, 500); '100:' -> slice(100, None); None -> everything."""
+    """'0:500' -> slice(0, 500); '100:' -> slice(100, None); None -> everything. DatasetError for anything else."""
     if not text:
         return slice(None)
     parts = text.split(":")
-    if len(parts) != 2:
-        raise ValueError(f"--frames must look like START:STOP, got {text!r}")
-    start, stop = (int(p) if p.strip() else None for p in parts)
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        start, stop = (int(p) if p.strip() else None for p in parts)
+    except ValueError:
+        raise DatasetError(f"--frames must look like START:STOP with whole numbers (e.g. 0:500 or 100:), "
+                           f"got {text!r}") from None
     return slice(start, stop)
+
+
+def _frames_text(frames: slice) -> str:
+    return ":".join("" if v is None else str(v) for v in (frames.start, frames.stop))
+
+
+def check_spec(spec: SimSpec) -> None:
+    """DatasetError, naming the option, for a spec that would write an empty or unreproducible sequence: a seed
+    that is not a whole number >= 0, neither camera nor LiDAR, or a frame range with no frame of the trajectory."""
+    check_seed(spec.seed)
+    if not (spec.camera or spec.lidar):
+        raise DatasetError("--no-camera and --no-lidar together leave nothing to render: drop one of them")
+    if not len(spec.frame_indices):
+        n = len(spec.trajectory)
+        raise DatasetError(f"--frames {_frames_text(spec.frames)} selects no frame of trajectory "
+                           f"{spec.trajectory.name!r}, which has {n} poses (frames 0:{n})")
 
 
 # Worker state: set in the parent before the pool forks (or rebuilt in a spawned worker).
 _STATE: dict = {}
+
+
+def _init_pool_worker(*args):
+    # Ctrl-C reaches the whole process group: the parent handles it (and terminates the pool), so a worker
+    # must not die of it mid-task, which would leave its task unfinished and the pool waiting for it forever.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(*args)
 
 
 def _init_worker(spec: SimSpec, world: World | None, tmp_root: str, name: str):
@@ -113,16 +142,21 @@ def write_sequence(
 ) -> dict:
     """Render ``spec`` into ``out_root/sequences/<name>`` and ``out_root/poses/<name>.txt``.
 
-    Raises OutputExistsError if the sequence exists and ``overwrite`` is false. Returns a summary dict
-    (frames, seconds, frames_per_s, per-stage seconds per frame, world counts), also written to
-    ``sequences/<name>/sim.json``.
+    Raises DatasetError for a spec :func:`check_spec` refuses and OutputExistsError if the sequence (or its pose
+    file) exists and ``overwrite`` is false, both before anything is written. Returns a summary dict (frames,
+    seconds, frames_per_s, per-stage seconds per frame, world counts), also written to
+    ``sequences/<name>/sim.json``. The temporary folders of earlier runs of ``name`` that were killed (their
+    process is gone) are removed.
     """
+    check_spec(spec)
     out_root = Path(out_root)
     seq_dir = out_root / "sequences" / name
     pose_file = out_root / "poses" / f"{name}.txt"
-    if (seq_dir.exists() or pose_file.exists()) and not overwrite:
-        raise OutputExistsError(f"{seq_dir} already exists (pass overwrite=True / --overwrite to replace it)")
+    existing = next((p for p in (seq_dir, pose_file) if p.exists()), None)
+    if existing is not None and not overwrite:
+        raise OutputExistsError(f"{existing} already exists (pass overwrite=True / --overwrite to replace it)")
     out_root.mkdir(parents=True, exist_ok=True)
+    _remove_stale_incomplete(out_root, name)
     tmp_root = out_root / f".{name}.incomplete-{os.getpid()}"
     if tmp_root.exists():
         shutil.rmtree(tmp_root)
@@ -181,6 +215,28 @@ def write_sequence(
     return summary
 
 
+def _pid_alive(pid: int) -> bool:
+    if os.name != "posix":  # os.kill(pid, 0) would send CTRL_C_EVENT on Windows: assume it is alive
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: alive, another user's
+        return True
+    return True
+
+
+def _remove_stale_incomplete(out_root: Path, name: str) -> None:
+    """Remove ``.NAME.incomplete-PID`` folders left by runs that were killed (no process PID any more)."""
+    prefix = f".{name}.incomplete-"
+    for path in out_root.glob(f"{glob_escape(prefix)}*"):
+        pid = path.name[len(prefix):]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            log.info("removing %s, left by a run that was killed", path)
+            shutil.rmtree(path, ignore_errors=True)
+
+
 def _render_all(spec, world, tmp_root, name, indices, workers, progress) -> dict:
     # One worker more than cores: each worker idles between frames (handing results back, writing files),
     # and the spare one fills those gaps (5.0 -> 5.7 frames/s on 2 cores).
@@ -188,32 +244,38 @@ def _render_all(spec, world, tmp_root, name, indices, workers, progress) -> dict
     jobs = list(enumerate(indices))
     per_stage: dict[str, list[float]] = {}
     t0 = time.perf_counter()
-    if workers == 1 or len(jobs) < 4:
-        _init_worker(spec, world, str(tmp_root), name)
-        results = map(_render_frame, jobs)
-        pool = None
-    else:
-        fork = "fork" in mp.get_all_start_methods()
-        ctx = mp.get_context("fork" if fork else "spawn")
-        world_arg = world if fork else None  # spawned workers rebuild it
-        # Stop OpenCV's thread pool before forking: a child must not inherit a pool whose threads it lacks.
-        threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        try:
-            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(spec, world_arg, str(tmp_root), name))
-        finally:
-            cv2.setNumThreads(threads)
-        results = pool.imap_unordered(_render_frame, jobs, chunksize=1)
+    threads = cv2.getNumThreads()  # _init_worker sets 1 in this process where it renders here: restored after
+    pool = None
+    finished = False
     try:
+        if workers == 1 or len(jobs) < 4:
+            _init_worker(spec, world, str(tmp_root), name)
+            results = map(_render_frame, jobs)
+        else:
+            fork = "fork" in mp.get_all_start_methods()
+            ctx = mp.get_context("fork" if fork else "spawn")
+            world_arg = world if fork else None  # spawned workers rebuild it
+            # Stop OpenCV's thread pool before forking: a child must not inherit a pool whose threads it lacks.
+            cv2.setNumThreads(1)
+            pool = ctx.Pool(workers, initializer=_init_pool_worker, initargs=(spec, world_arg, str(tmp_root), name))
+            cv2.setNumThreads(threads)
+            results = pool.imap_unordered(_render_frame, jobs, chunksize=1)
         for done, (_, timing) in enumerate(results, 1):
             for k, v in timing.items():
                 per_stage.setdefault(k, []).append(v)
             if progress:
                 progress(done, len(jobs))
+        finished = True
     finally:
+        # On any failure (a worker's exception, Ctrl-C, a failing progress callback) stop the workers now rather
+        # than wait for every queued frame.
         if pool is not None:
-            pool.close()
+            if finished:
+                pool.close()
+            else:
+                pool.terminate()
             pool.join()
+        cv2.setNumThreads(threads)
     per_stage_out: dict = dict(per_stage)
     per_stage_out["wall_s"] = time.perf_counter() - t0
     per_stage_out["workers"] = workers

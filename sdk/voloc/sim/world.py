@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .trajectory import VELODYNE_HEIGHT, Trajectory
+from ..errors import DatasetError
+from .trajectory import VELODYNE_HEIGHT, Trajectory, check_seed
 
 log = logging.getLogger("voloc.sim")
 
@@ -29,6 +30,7 @@ MATERIAL_NAMES = ["ground", "curb", "facade", "roof", "wall", "fence", "foliage"
 RASTER_RES = 0.1  # m per cell of the road-surface rasters
 GROUND_STEP = 1.5  # m between vertices of the ground mesh
 MARGIN = 130.0  # m of world around the trajectory (LiDAR range is 120 m)
+MIN_ROAD_M = 120.0  # a shorter drive's road is extended beyond both of its ends to this length
 N_PARAMS = 8
 
 
@@ -147,6 +149,19 @@ def _centerline(traj: Trajectory, rng: np.random.Generator) -> Centerline:
         p0 = traj.positions[0]
         p = np.stack([p0 + heading * d for d in (-60.0, 60.0)])
         s = np.array([0.0, 120.0])
+    elif s[-1] < MIN_ROAD_M:
+        # A short drive: extend its road straight (and level) beyond both ends, along the direction of the
+        # drive over its first and last 5 m, so that the world around it has room for frontage.
+        extra = (MIN_ROAD_M - s[-1]) / 2
+        ends = []
+        for end, inner, sign in ((p[0], 5.0, -1.0), (p[-1], s[-1] - 5.0, 1.0)):
+            out = end[:2] - np.array([np.interp(inner, s, p[:, k]) for k in range(2)])
+            if np.linalg.norm(out) < 1.0:  # the drive curls up: follow the vehicle's heading at that end
+                out = sign * traj.map_from_velo[0 if sign < 0 else -1, :2, 0]
+            out = out / (np.linalg.norm(out) + 1e-12)
+            ends.append(np.array([*(end[:2] + out * extra), end[2]]))
+        p = np.concatenate([ends[0][None], p, ends[1][None]])
+        s = np.concatenate([[0.0], s + extra, [s[-1] + 2 * extra]])
     s_new = np.arange(0, s[-1] + 1e-9, 1.0)
     xyz = np.stack([np.interp(s_new, s, p[:, k]) for k in range(3)], 1)
     tangent = np.gradient(xyz[:, :2], axis=0)
@@ -269,7 +284,11 @@ class _Mesh:
 
 
 def build_world(seed: int, traj: Trajectory) -> World:
-    """Generate the world of ``seed`` around ``traj``. Deterministic: same inputs, same world."""
+    """Generate the world of ``seed`` around ``traj``. Deterministic: same inputs, same world. Raises DatasetError
+    for a seed that is not a whole number >= 0 or a trajectory without poses."""
+    seed = check_seed(seed)
+    if not len(traj):
+        raise DatasetError(f"trajectory {traj.name!r} has no poses: a world needs at least one")
     rng = np.random.default_rng([seed, 0x5EED])
     cl = _centerline(traj, rng)
     lo = np.minimum(cl.xy.min(0), traj.positions[:, :2].min(0)) - MARGIN
