@@ -100,7 +100,7 @@ from .route import direction_bits
 DEFAULT_TOP_K = 50   # candidates verified per query (session 9: at 10-degree yaws 50 cost what 25 did at 5)
 DEFAULT_SCREEN_K = 400   # descriptor candidates screened coarsely for the top_k verified (session 16: 8 km of road)
 # The descriptor's cosine as the fit score's tie-breaker (session 21): chosen on five twins the aggregator never
-# saw (05, 08, 09, 07 and 10 along their drives in world seed 7): verified R@1 +15 points summed, never lower on one.
+# saw (05, 08, 09, 07 and 10 along their drives in world seed 7): verified R@1 +14 points summed, never lower on one.
 DEFAULT_DESCRIPTOR_WEIGHT = 0.2
 
 
