@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .atomic import write_json
-from .benchcli import positive_int
+from .argtypes import positive_int
 
 # The paper's query sizes (Table: data size per query), in MB.
 PAPER_QUERY_MB = {"DSO": 2.89, "VINS-Mono": 0.26, "ORB-SLAM3": 0.03, "LiDAR": 14.22}

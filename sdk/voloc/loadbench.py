@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json
-from .benchcli import positive_float, positive_int
+from .argtypes import positive_float, positive_int
 from .server import free_port  # noqa: F401  (re-exported for the benchmark's callers)
 
 log = logging.getLogger("voloc.loadbench")

@@ -71,7 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .benchcli import positive_int
+from .argtypes import positive_int
 from .errors import DatasetError, require
 from .mapfile import DEFAULT_BOX_SIZE, MapFile, Segment
 

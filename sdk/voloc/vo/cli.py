@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import os
 import time
 from dataclasses import replace
@@ -12,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..argtypes import positive_float, whole_number_at_least
 from ..atomic import write_atomic
 from ..benchcli import bench_subparsers
 from .tracker import PRESETS
@@ -23,9 +22,9 @@ def register(subparsers) -> None:
     p.add_argument("--poses", required=True, help="KITTI pose file (its first len(sequence) poses are used)")
     p.add_argument("--json", required=True, metavar="OUT", help="write the metrics here")
     p.add_argument("--plot", metavar="PNG", help="trajectory vs ground truth, top view")
-    p.add_argument("--frames", type=_at_least_two, help="only the first N frames (N >= 2)")
+    p.add_argument("--frames", type=whole_number_at_least(2), help="only the first N frames (N >= 2: the VO needs two)")
     p.add_argument("--preset", default="kitti", choices=sorted(PRESETS), help="VO preset (default kitti)")
-    p.add_argument("--camera-height", type=_positive_float, default=1.65, help="camera height above the road, m")
+    p.add_argument("--camera-height", type=positive_float, default=1.65, help="camera height above the road, m")
     p.add_argument("--tum", metavar="FILE", help="also write the trajectory (TUM format)")
     p.add_argument("--ply", metavar="FILE", help="also write the map points (PLY)")
     p.set_defaults(func=_eval_vo)
@@ -37,28 +36,6 @@ def register(subparsers) -> None:
     q.add_argument("--repeat", type=int, default=11, help="timed calls (after one untimed warm-up call)")
     q.add_argument("--seq", metavar="SEQ_DIR", help="also run the VO on this sequence and report its QPCs")
     q.set_defaults(func=_bench_qpc)
-
-
-def _at_least_two(text: str) -> int:
-    """``--frames``: a whole number of at least 2 (the VO needs two frames), else argparse's usage error."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of frames, got {text!r}") from None
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"the VO needs at least 2 frames, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    """``--camera-height``: a finite number above 0, else argparse's usage error."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite height above 0 m, got {text!r}")
-    return value
 
 
 def _eval_vo(args) -> int:
