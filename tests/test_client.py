@@ -105,7 +105,7 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
     with VOLocClient(real04_map, mode="offline") as client:
         with pytest.raises(CalibrationError, match="intrinsics"):
             client.localize(frames)
-        with pytest.raises(FrameError, match="frame 1"):
+        with pytest.raises(FrameError, match=r"^frame 1: size \(120, 90\) differs"):   # once, not "frame 1: frame 1:"
             client.localize([np.zeros((100, 120), np.uint8), np.zeros((90, 120), np.uint8)], camera=K)
         short = client.localize(frames, camera=K)
     assert short.status is LocalizationStatus.NO_QUERY and "window" in short.reason
@@ -115,6 +115,9 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
         VOLocClient(real04_map, mode="telepathy")
     with pytest.raises(ValueError, match="verify_k"):
         VOLocClient(real04_map, mode="offline", config=ClientConfig(verify_k=-1))
+    for top_k in (0, -1, 2.5):   # 0 answered OK with no answer, -1 dropped the last match, 2.5 failed after the VO
+        with pytest.raises(ValueError, match="ClientConfig.top_k must be an integer >= 1"):
+            VOLocClient(real04_map, mode="offline", config=ClientConfig(top_k=top_k))
     with pytest.raises(ValueError, match="descriptor_weight"):
         VOLocClient(real04_map, mode="offline", config=ClientConfig(descriptor_weight=float("nan")))
     with VOLocClient(real04_map, mode="offline") as weighted:   # the tie-breaker is on by default (0.2)

@@ -150,8 +150,10 @@ class VOLocClient:
         self.map_url = str(map_url)
         self._encoder, self._grid = None, None   # online: the server's maps are built with the defaults
         self._index = self._transport = self._map = self._verifier = self._spectra = self._route = None
-        if int(self.config.verify_k) != self.config.verify_k or self.config.verify_k < 0:
-            raise ValueError(f"ClientConfig.verify_k must be an integer >= 0, got {self.config.verify_k!r}")
+        for name, low in (("verify_k", 0), ("top_k", 1)):   # top_k 0 answered OK with no answer, -1 dropped one
+            value = getattr(self.config, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"ClientConfig.{name} must be an integer >= {low}, got {value!r}")
         from .verify import VerifyConfig
 
         VerifyConfig(descriptor_weight=self.config.descriptor_weight)   # checked now, not at the first query
@@ -236,7 +238,8 @@ class VOLocClient:
         return results
 
     def localize(self, frames, camera=None) -> LocalizationResult:
-        """Where the drive ends up: the result of its last complete window (NO_QUERY if it made none)."""
+        """Where the drive ends up: the result of its last window that found a place (the last, partial window
+        included when half full, as in :meth:`localize_all`; NO_QUERY if it made none)."""
         results = self.localize_all(frames, camera)
         matched = [r for r in results if r.ok]
         if matched:
@@ -355,8 +358,8 @@ class LocalizationSession:
         if self._shape is None:
             self._shape = image.shape
         elif image.shape != self._shape:
-            raise FrameError(f"frame {self._frames}: size {image.shape[::-1]} differs from the first frame's "
-                             f"{self._shape[::-1]}", self._frames)
+            raise FrameError(f"size {image.shape[::-1]} differs from the first frame's {self._shape[::-1]}",
+                             self._frames)
         self._frames += 1
         t0 = time.perf_counter()
         qpc = self._stream.add(image)

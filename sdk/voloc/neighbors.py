@@ -71,8 +71,9 @@ def resolve_threads(threads: int) -> int:
 
 def search_blocks(rows: int, threads: int) -> int:
     """The row blocks (threads) a query of ``rows`` points is searched in with ``threads`` (0: the available
-    cores): one per thread, but none under ``_MIN_ROWS_PER_THREAD`` rows."""
-    return max(1, min(resolve_threads(threads), rows // _MIN_ROWS_PER_THREAD))
+    cores): one per thread, but none under ``_MIN_ROWS_PER_THREAD`` rows, and at most ``_MAX_THREADS`` (the shared
+    pool's workers and the caller: more would only queue)."""
+    return max(1, min(resolve_threads(threads), _MAX_THREADS, rows // _MIN_ROWS_PER_THREAD))
 
 
 def _search_pool() -> ThreadPoolExecutor:
