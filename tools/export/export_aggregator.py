@@ -7,8 +7,10 @@ Writes ``OUT/aggregator.onnx`` (fp32; input ``points`` (1, N, 6) with a dynamic 
 channel; the attention matmuls between two activations stay float), ``OUT/aggregator_golden.json`` (the
 descriptors of both files on a fixed seeded input, pinned by the tests) and the ``## Aggregator`` section of
 ``OUT/MODEL_CARD.md`` (files, bytes, SHA-256, parameters, training record, parity). With ``--cache``, parity is
-measured on real compressed clouds (sub-maps and query clouds of 07 and 10): the cosine between torch, fp32 and
-int8 descriptors.
+measured on real compressed clouds (sub-maps and query clouds of 07 and 10; a cache without any is refused): the
+cosine between torch, fp32 and int8 descriptors. Everything is made and checked in a temporary folder beside
+``OUT`` and renamed into ``OUT`` only once the parity check and the golden descriptors are done, so a failed
+export leaves ``OUT`` as it was.
 
     python tools/export/export_aggregator.py --checkpoint R/s0/last.pt R/s1/last.pt R/s2/last.pt --out models
 
@@ -20,7 +22,7 @@ than the effects measured on them (session 19), averaged into one graph of the s
 
 re-quantizes the fp32 graph already in ``OUT`` (no checkpoint, no torch model): a new int8 file, its golden
 descriptor, ``aggregator_parity.json`` (fp32 vs int8, on the compressed sub-maps of the given maps, or on the
-seeded clouds) and the int8 lines of the model card's section.
+seeded clouds) and the int8 lines of the model card's section (which says which clouds), staged the same way.
 
 Weights (session 13; int8 queries against fp32 descriptors of the same clouds, query windows of 03 / 05 / 08):
 QInt8 with ``reduce_range`` (7-bit weights, per tensor; shipped until then) gave cosines >= 0.9987 and a
@@ -45,12 +47,16 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
+from export_files import card_span, publish, staged, torch_bytes, with_card_section  # noqa: E402
 
 from voloc.aggregate import Aggregator as OnnxAggregator  # noqa: E402
 from voloc.aggregate import aggregator_input, reference_cloud as golden_input  # noqa: E402
+from voloc.atomic import write_atomic  # noqa: E402
 from voloc.gpc import file_sha256  # noqa: E402
 
 OPSET = 17
+CARD_HEADING = "## Aggregator"
+PARITY_FILES = ("map-07", "map-10", "eval/qref-07", "eval/qref-10")   # --cache clouds of the parity check
 
 
 @contextlib.contextmanager
@@ -94,16 +100,22 @@ def quantize(fp32_path: Path, int8_path: Path) -> Path:
 
 
 def parity_clouds(cache: Path | None) -> list[np.ndarray]:
+    """Seeded clouds (no cache), or up to 6 clouds of each of ``cache``'s PARITY_FILES present; a cache without
+    any of them is refused, naming ``--cache``."""
     if cache is None:
         return [np.c_[golden_input(n, seed)] for n, seed in ((300, 1), (1500, 2), (2500, 3))]
     from aggregator_data import CloudSet
 
     clouds = []
-    for name in ("map-07", "map-10", "eval/qref-07", "eval/qref-10"):
+    for name in PARITY_FILES:
         path = cache / f"{name}.npz"
         if path.is_file():
             cs = CloudSet(path)
             clouds += [cs.cloud(i) for i in range(0, len(cs), max(len(cs) // 6, 1))]
+    if not clouds:
+        raise SystemExit(f"export_aggregator: --cache {cache} holds none of the parity clouds "
+                         f"({', '.join(n + '.npz' for n in PARITY_FILES)}; aggregator_data.py writes them) "
+                         "or they are empty: pass the aggregator_data.py cache, or leave --cache out for seeded clouds")
     return clouds
 
 
@@ -132,33 +144,39 @@ def golden_record(fp32: OnnxAggregator, int8: OnnxAggregator) -> dict:
 
 
 def requantize(out: Path, maps) -> dict:
-    """A new int8 file from ``out``'s fp32 graph; its golden descriptor, parity and the card's int8 lines."""
+    """A new int8 file from ``out``'s fp32 graph; its golden descriptor, parity and the card's int8 lines. Made in a
+    temporary folder and renamed into ``out`` once all of them are."""
     fp32_path = out / "aggregator.onnx"
     if not fp32_path.is_file():
         raise SystemExit(f"export_aggregator: --requantize needs {fp32_path} (the fp32 graph to quantize)")
-    int8_path = quantize(fp32_path, out / "aggregator.int8.onnx")
-    fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
-    clouds = map_clouds(maps) if maps else parity_clouds(None)
-    report = dict(int8_parity(fp32, int8, clouds), clouds_from=[Path(m).name for m in maps] or "seeded clouds")
-    _write(out / "aggregator_golden.json", json.dumps(golden_record(fp32, int8), indent=1) + "\n")
-    _write(out / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
-    card = out / "MODEL_CARD.md"
-    text = card.read_text() if card.is_file() else ""
-    start, end = _aggregator_span(text)
-    if start < end:
-        lines = text[start:end].splitlines()
-        for k, line in enumerate(lines):
-            if line.startswith("| `aggregator.int8.onnx` |"):
-                lines[k] = f"| `aggregator.int8.onnx` | {int8_path.stat().st_size} | `{file_sha256(int8_path)}` |"
-            elif line.startswith("Parameters: ") and "int8 = onnxruntime" in line:
-                lines[k] = line[:line.index("int8 = onnxruntime")] + f"int8 = onnxruntime {QUANTIZATION}."
-            elif line.startswith("Parity on ") and ("torch vs int8" in line or "and, re-quantized" in line):
-                cut = line.index("torch vs int8" if "torch vs int8" in line else "and, re-quantized")
-                lines[k] = (line[:cut] + f"and, re-quantized "
-                            f"{dt.date.today().isoformat()}, fp32 vs int8 on {report['clouds']} compressed "
-                            f"sub-maps >= {report['cosine_fp32_int8_min']:.5f} (mean "
-                            f"{report['cosine_fp32_int8_mean']:.6f}).")
-        _write(card, text[:start] + "\n".join(lines) + "\n" + text[end:])
+    with staged(out) as tmp:
+        int8_path = quantize(fp32_path, tmp / "aggregator.int8.onnx")
+        fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
+        clouds = map_clouds(maps) if maps else parity_clouds(None)
+        report = dict(int8_parity(fp32, int8, clouds), clouds_from=[Path(m).name for m in maps] or "seeded clouds")
+        names = ["aggregator.int8.onnx", "aggregator_golden.json", "aggregator_parity.json"]
+        _write(tmp / "aggregator_golden.json", json.dumps(golden_record(fp32, int8), indent=1) + "\n")
+        _write(tmp / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
+        card = out / "MODEL_CARD.md"
+        text = card.read_text() if card.is_file() else ""
+        start, end = _aggregator_span(text)
+        if start < end:
+            clouds_text = "compressed sub-maps" if maps else "seeded clouds (voloc.aggregate.reference_cloud)"
+            lines = text[start:end].splitlines()
+            for k, line in enumerate(lines):
+                if line.startswith("| `aggregator.int8.onnx` |"):
+                    lines[k] = f"| `aggregator.int8.onnx` | {int8_path.stat().st_size} | `{file_sha256(int8_path)}` |"
+                elif line.startswith("Parameters: ") and "int8 = onnxruntime" in line:
+                    lines[k] = line[:line.index("int8 = onnxruntime")] + f"int8 = onnxruntime {QUANTIZATION}."
+                elif line.startswith("Parity on ") and ("torch vs int8" in line or "and, re-quantized" in line):
+                    cut = line.index("torch vs int8" if "torch vs int8" in line else "and, re-quantized")
+                    lines[k] = (line[:cut] + f"and, re-quantized "
+                                f"{dt.date.today().isoformat()}, fp32 vs int8 on {report['clouds']} {clouds_text} "
+                                f">= {report['cosine_fp32_int8_min']:.5f} (mean "
+                                f"{report['cosine_fp32_int8_mean']:.6f}).")
+            _write(tmp / "MODEL_CARD.md", text[:start] + "\n".join(lines) + "\n" + text[end:])
+            names.append("MODEL_CARD.md")
+        publish(tmp, out, names)
     return report
 
 
@@ -197,10 +215,8 @@ def checkpoint_from_onnx(onnx_path: Path, out: Path, config: dict | None = None)
         w = shipped[k]
         state[name] = torch.from_numpy((w.reshape(v.shape) if np.array_equal(a.reshape(v.shape), v) else w.T).copy())
     model.load_state_dict(state)
-    tmp = out.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "step": 0, "config": model.config, "history": [],
-                "args": {"from_onnx": str(onnx_path)}}, tmp)
-    tmp.replace(out)
+    write_atomic(out, [torch_bytes({"model": model.state_dict(), "step": 0, "config": model.config, "history": [],
+                                    "args": {"from_onnx": str(onnx_path)}})])
     return out
 
 
@@ -222,10 +238,8 @@ def average_checkpoints(paths: list[Path]) -> dict:
 
 
 def _write(path: Path, text: str) -> None:
-    """Write through a temporary file and a rename: a reader never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    """Write through a temporary file and a rename (``write_atomic``): a reader never sees half a file."""
+    write_atomic(path, [text.encode()])
 
 
 def parity(model: Aggregator, fp32: OnnxAggregator, int8: OnnxAggregator, clouds) -> dict:
@@ -241,18 +255,42 @@ def parity(model: Aggregator, fp32: OnnxAggregator, int8: OnnxAggregator, clouds
 
 def _aggregator_span(text: str) -> tuple[int, int]:
     """Where the model card's ``## Aggregator`` section lies in ``text``: (start, end), empty when it has none."""
-    start = text.find("## Aggregator")
-    if start < 0:
-        return len(text), len(text)
-    end = text.find("\n## ", start + 1)
-    return start, len(text) if end < 0 else end + 1
+    return card_span(text, CARD_HEADING)
 
 
-def write_card_section(card: Path, section: str) -> None:
-    """Replace (or append) the ``## Aggregator`` section of the model card, keeping the other sections."""
+def write_card_section(card: Path, section: str, dest: Path | None = None) -> None:
+    """Replace (or append) the ``## Aggregator`` section of the model card, keeping the other sections; written to
+    ``dest`` (default ``card``)."""
     text = card.read_text() if card.is_file() else "# voloc models\n"
-    start, end = _aggregator_span(text)
-    _write(card, (text[:start] + text[end:]).rstrip("\n") + "\n\n" + section)
+    _write(dest or card, with_card_section(text, CARD_HEADING, section))
+
+
+def card_section(model: Aggregator, state: dict, args, report: dict, fp32_path: Path, int8_path: Path) -> str:
+    """The card's ``## Aggregator`` section for the exported files (their names, sizes and hashes)."""
+    checkpoint = [str(p) for p in args.checkpoint]
+    training = {"checkpoint": checkpoint[0] if len(checkpoint) == 1 else checkpoint, "step": state["step"],
+                "args": state["args"]}
+    cfg = {"blocks": 2, "latents": 64, "dim": 128, "self_layers": 4, "heads": 4, **state["config"]}
+    lines = ["## Aggregator (place descriptor)", "",
+             f"Exported {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')} by "
+             "`tools/export/export_aggregator.py`. Principal-axis yaw canonicalisation and 180-degree "
+             "symmetrisation, "
+             + (f"Fourier features of xyz ({cfg['fourier']} octaves), " if cfg.get("fourier") else "")
+             + f"T-Net feature transform + {cfg['blocks']} Perceiver blocks ({cfg['latents']} latents x "
+             f"{cfg['dim']}, 1 cross + {cfg['self_layers']} self attention layers each, {cfg['heads']} heads) + MLP "
+             "head; input (1, N, 6): GPC xyz / box half-size and the 3 GPC features; output a 256-d unit "
+             "descriptor.", "",
+             "| file | bytes | SHA-256 |", "|---|---|---|"]
+    for path in (fp32_path, int8_path):
+        lines.append(f"| `{path.name}` | {path.stat().st_size} | `{file_sha256(path)}` |")
+    lines += ["", f"Parameters: {count_parameters(model)}. ONNX opset {OPSET}; int8 = onnxruntime {QUANTIZATION}.", "",
+              f"Parity on {report['clouds']} clouds: cosine torch vs fp32 >= {report['cosine_torch_fp32_min']:.6f}, "
+              f"torch vs int8 >= {report['cosine_torch_int8_min']:.4f} (mean {report['cosine_torch_int8_mean']:.4f}).",
+              ""]
+    if args.notes:
+        lines += [Path(args.notes).read_text().strip() if Path(args.notes).is_file() else args.notes, ""]
+    lines += ["Raw training record: `" + json.dumps(training, default=str) + "`", ""]
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -279,42 +317,23 @@ def main(argv=None) -> int:
     if args.checkpoint is None:
         ap.error("--checkpoint is required (or --requantize)")
     torch.set_num_threads(1)
-    args.out.mkdir(parents=True, exist_ok=True)
     state = average_checkpoints(args.checkpoint)
     model = Aggregator(**state["config"])
     model.load_state_dict(state["model"])
     model.eval()
-    fp32_path = export_onnx(model, args.out / "aggregator.onnx")
-    int8_path = quantize(fp32_path, args.out / "aggregator.int8.onnx")
-    fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
-    report = parity(model, fp32, int8, parity_clouds(args.cache))
-    golden = golden_record(fp32, int8)
-    _write(args.out / "aggregator_golden.json", json.dumps(golden, indent=1) + "\n")
-    _write(args.out / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
-    checkpoint = [str(p) for p in args.checkpoint]
-    training = {"checkpoint": checkpoint[0] if len(checkpoint) == 1 else checkpoint, "step": state["step"],
-                "args": state["args"]}
-    cfg = {"blocks": 2, "latents": 64, "dim": 128, "self_layers": 4, "heads": 4, **state["config"]}
-    lines = ["## Aggregator (place descriptor)", "",
-             f"Exported {dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')} by "
-             "`tools/export/export_aggregator.py`. Principal-axis yaw canonicalisation and 180-degree "
-             "symmetrisation, "
-             + (f"Fourier features of xyz ({cfg['fourier']} octaves), " if cfg.get("fourier") else "")
-             + f"T-Net feature transform + {cfg['blocks']} Perceiver blocks ({cfg['latents']} latents x "
-             f"{cfg['dim']}, 1 cross + {cfg['self_layers']} self attention layers each, {cfg['heads']} heads) + MLP "
-             "head; input (1, N, 6): GPC xyz / box half-size and the 3 GPC features; output a 256-d unit "
-             "descriptor.", "",
-             "| file | bytes | SHA-256 |", "|---|---|---|"]
-    for path in (fp32_path, int8_path):
-        lines.append(f"| `{path.name}` | {path.stat().st_size} | `{file_sha256(path)}` |")
-    lines += ["", f"Parameters: {count_parameters(model)}. ONNX opset {OPSET}; int8 = onnxruntime {QUANTIZATION}.", "",
-              f"Parity on {report['clouds']} clouds: cosine torch vs fp32 >= {report['cosine_torch_fp32_min']:.6f}, "
-              f"torch vs int8 >= {report['cosine_torch_int8_min']:.4f} (mean {report['cosine_torch_int8_mean']:.4f}).",
-              ""]
-    if args.notes:
-        lines += [Path(args.notes).read_text().strip() if Path(args.notes).is_file() else args.notes, ""]
-    lines += ["Raw training record: `" + json.dumps(training, default=str) + "`", ""]
-    write_card_section(args.out / "MODEL_CARD.md", "\n".join(lines))
+    clouds = parity_clouds(args.cache)   # a cache without parity clouds: refused before anything is written
+    with staged(args.out) as tmp:   # every file made and checked here, then renamed into --out
+        fp32_path = export_onnx(model, tmp / "aggregator.onnx")
+        int8_path = quantize(fp32_path, tmp / "aggregator.int8.onnx")
+        fp32, int8 = OnnxAggregator(fp32_path), OnnxAggregator(int8_path)
+        report = parity(model, fp32, int8, clouds)
+        golden = golden_record(fp32, int8)
+        _write(tmp / "aggregator_golden.json", json.dumps(golden, indent=1) + "\n")
+        _write(tmp / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
+        section = card_section(model, state, args, report, fp32_path, int8_path)
+        write_card_section(args.out / "MODEL_CARD.md", section, dest=tmp / "MODEL_CARD.md")
+        publish(tmp, args.out, ["aggregator.onnx", "aggregator.int8.onnx", "aggregator_golden.json",
+                                "aggregator_parity.json", "MODEL_CARD.md"])
     print(json.dumps(report, indent=2))
     return 0
 

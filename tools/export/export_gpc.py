@@ -1,17 +1,23 @@
 """Export the GPC autoencoder to ONNX, quantize the encoder to int8 and check parity.
 
-    python tools/export/export_gpc.py --checkpoint RUN/best.pt --out DIR [--parity SEQ_DIR | FILE.npy ...]
+    python tools/export/export_gpc.py --checkpoint RUN/last.pt --out DIR [--parity SEQ_DIR | FILE.npy ...]
+        [--max-range 50]
     python tools/export/export_gpc.py --random-init --out DIR          # pipeline check without training
 
 Writes ``DIR/gpc_encoder.onnx`` (fp32), ``DIR/gpc_encoder.int8.onnx`` (onnxruntime ``quantize_dynamic``: int8
 weights with ``reduce_range=True``, i.e. 7-bit, which avoids the int16 accumulation overflow of AVX2 without
-VNNI; activations quantized per call; the matmuls on coordinates stay float, see ``float_only_matmuls``), ``DIR/gpc_decoder.onnx`` (fp32), ``DIR/parity.json`` and
-``DIR/MODEL_CARD.md`` (a section for the GPC: files, bytes, SHA-256, parameters, training, parity).
+VNNI; activations quantized per call; the matmuls on coordinates stay float, see ``float_only_matmuls``),
+``DIR/gpc_decoder.onnx`` (fp32), ``DIR/parity.json`` and ``DIR/MODEL_CARD.md`` (its ``## GPC`` section: files,
+bytes, SHA-256, parameters, training, parity; the card's other sections are kept). Everything is made and
+checked in a temporary folder beside ``DIR`` and renamed into ``DIR`` only once the parity check has run, so a
+failed export leaves ``DIR`` as it was.
 
 Parity, on each parity cloud (sub-maps of the given sequences, or .npy (N, 3) clouds): max and mean absolute
 difference of the encoder features, torch vs ONNX fp32 vs ONNX int8; chamfer (metres) of the decoded cloud to
 the input for torch, ONNX fp32, ONNX int8, and ONNX int8 after a round trip through the map file's quantization
-(uint16 xyz, uint8 features); and the encoder's run time (pyramid + ONNX, one thread).
+(uint16 xyz, uint8 features); and the encoder's run time (pyramid + ONNX, one thread). Sequence folders are cut
+into sub-maps with LiDAR points within ``--max-range`` (default 50 m) of their scanner: the range the shipped GPC
+was trained and its card's parity measured at (``voloc build-map`` cuts at 80 m since 2026-12-17).
 """
 
 from __future__ import annotations
@@ -31,14 +37,18 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from export_files import publish, staged, write_card_section  # noqa: E402
 from gpc_model import (DECODER_INPUTS, ENCODER_INPUTS, GPCAutoencoder, count_parameters,  # noqa: E402
                        pyramid_tensors)
 
 from voloc import gpc  # noqa: E402
+from voloc.atomic import write_json  # noqa: E402
 
 LEVEL_AXES = {"points0": "n0", "points1": "n1", "points2": "n2", "parents0": "n0", "ends01": "n1",
               "neighbors1": "n1", "pool12": "n2", "neighbors2": "n2"}
 OPSET = 17
+CARD_HEADING = "## GPC"
+PARITY_MAX_RANGE = 50.0   # m: the sub-maps of the shipped GPC's training and of its card's parity figures
 
 
 def example_cloud(seed: int = 0, n: int = 6000) -> np.ndarray:
@@ -163,7 +173,10 @@ def parity(model: GPCAutoencoder, encoder_fp32: Path, encoder_int8: Path, decode
     return {"per_cloud": rows, "summary": summary}
 
 
-def parity_clouds(sources: list[str], limit: int = 4) -> list[np.ndarray]:
+def parity_clouds(sources: list[str], limit: int = 4, max_range: float = PARITY_MAX_RANGE) -> list[np.ndarray]:
+    """The first ``limit`` parity clouds: .npy (N, 3+) files as they are, sequence folders cut into sub-maps
+    (``voloc.mapbuild.submaps``, LiDAR points within ``max_range`` m); a seeded synthetic scene without sources.
+    Sources that give no cloud are refused, naming ``--parity``."""
     clouds = []
     for source in sources:
         path = Path(source)
@@ -171,15 +184,28 @@ def parity_clouds(sources: list[str], limit: int = 4) -> list[np.ndarray]:
             clouds.append(np.load(path).astype(np.float32)[:, :3])
         else:
             from voloc.kitti import load_sequence
-            from voloc.mapbuild import submaps
+            from voloc.mapbuild import SubmapConfig, submaps
 
-            clouds += [points for _, points in submaps(load_sequence(path))]
+            clouds += [points for _, points in submaps(load_sequence(path), SubmapConfig(max_range=max_range))]
+    if sources and not clouds:
+        raise SystemExit(f"export_gpc: --parity {' '.join(map(str, sources))} gave no cloud (sequence folders "
+                         "with LiDAR scans, or .npy (N, 3) files)")
     if not clouds:
         clouds = [example_cloud(1, 20000)]
     return clouds[:limit]
 
 
-def model_card(out: Path, files: dict[str, Path], model: GPCAutoencoder, training: dict, report: dict) -> str:
+def clouds_from(sources: list[str], max_range: float) -> str:
+    """What the parity clouds were, for the card: the .npy files, or the sequences' sub-maps and their range."""
+    if not sources:
+        return "a seeded synthetic scene"
+    seqs = [Path(p).name for p in sources if Path(p).suffix != ".npy"]
+    files = [Path(p).name for p in sources if Path(p).suffix == ".npy"]
+    return ", ".join(([f"sub-maps of {' '.join(seqs)} cut at {max_range:g} m"] if seqs else []) + files)
+
+
+def model_card(files: dict[str, Path], model: GPCAutoencoder, training: dict, report: dict) -> str:
+    """The card's ``## GPC`` section for the exported ``files`` (their names, sizes and hashes)."""
     s = report["summary"]
     lines = [
         "## GPC (Geometry-Preserving Compressor)",
@@ -201,28 +227,30 @@ def model_card(out: Path, files: dict[str, Path], model: GPCAutoencoder, trainin
         "",
         "Training: " + (json.dumps(training, sort_keys=True, default=str) if training else "none (random init)"),
         "",
-        f"Parity over {len(report['per_cloud'])} clouds (mean; feature differences: max):",
+        f"Parity over {len(report['per_cloud'])} clouds ({report['clouds_from']}; mean; feature differences: max):",
         "",
         "| figure | value |",
         "|---|---|",
     ]
     for key, value in s.items():
         lines.append(f"| {key} | {value:.6g} |")
-    text = "\n".join(lines) + "\n"
-    (out / "MODEL_CARD.md").write_text(text)
-    return text
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     source = ap.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", type=Path, help="a train_gpc.py checkpoint (last.pt / best.pt)")
+    source.add_argument("--checkpoint", type=Path, help="a train_gpc.py checkpoint (last.pt)")
     source.add_argument("--random-init", action="store_true", help="export an untrained model (pipeline check)")
     ap.add_argument("--out", type=Path, required=True, help="output folder for the ONNX files and the card")
     ap.add_argument("--parity", nargs="*", default=[], help="sequence folders or .npy clouds for the parity check")
+    ap.add_argument("--max-range", type=float, default=PARITY_MAX_RANGE, metavar="M",
+                    help=f"cut the --parity sequences with LiDAR points within M of their scanner (default "
+                         f"{PARITY_MAX_RANGE:g}: the shipped GPC's training and card)")
     args = ap.parse_args(argv)
+    if not args.max_range > 0:
+        ap.error(f"--max-range must be > 0 m, got {args.max_range:g}")
     torch.set_num_threads(1)
-    args.out.mkdir(parents=True, exist_ok=True)
 
     training: dict = {}
     if args.checkpoint:
@@ -239,15 +267,22 @@ def main(argv=None) -> int:
         torch.manual_seed(0)
         model = GPCAutoencoder()
     model.eval()
+    clouds = parity_clouds(args.parity, max_range=args.max_range)   # bad --parity: refused before any export
 
-    files = {"encoder": args.out / "gpc_encoder.onnx", "encoder_int8": args.out / "gpc_encoder.int8.onnx",
-             "decoder": args.out / "gpc_decoder.onnx"}
-    export_encoder(model.encoder, files["encoder"])
-    quantize_encoder(files["encoder"], files["encoder_int8"])
-    export_decoder(model.decoder, files["decoder"])
-    report = parity(model, files["encoder"], files["encoder_int8"], files["decoder"], parity_clouds(args.parity))
-    (args.out / "parity.json").write_text(json.dumps(report, indent=2))
-    print(model_card(args.out, files, model, training, report))
+    with staged(args.out) as tmp:   # every file made and checked here, then renamed into --out
+        files = {"encoder": tmp / "gpc_encoder.onnx", "encoder_int8": tmp / "gpc_encoder.int8.onnx",
+                 "decoder": tmp / "gpc_decoder.onnx"}
+        export_encoder(model.encoder, files["encoder"])
+        quantize_encoder(files["encoder"], files["encoder_int8"])
+        export_decoder(model.decoder, files["decoder"])
+        report = parity(model, files["encoder"], files["encoder_int8"], files["decoder"], clouds)
+        report["clouds_from"] = clouds_from(args.parity, args.max_range)
+        section = model_card(files, model, training, report)
+        write_json(tmp / "parity.json", report)
+        write_card_section(args.out / "MODEL_CARD.md", CARD_HEADING, section, append=False,
+                           dest=tmp / "MODEL_CARD.md")
+        publish(tmp, args.out, [p.name for p in files.values()] + ["parity.json", "MODEL_CARD.md"])
+    print(section)
     return 0
 
 

@@ -111,7 +111,7 @@ def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
     traj = kitti_twin_trajectory(pose_file, seq, level=not args.recorded_heights)
     world = build_world(args.seed, traj)
     rng = np.random.default_rng([args.seed, int(seq) if seq.isdigit() else 0, 0x95E0 + args.cast])
-    options = {k: getattr(args, k) for k in ("step", "keyframe_every", "grid_px", "max_range", "depth_noise")}
+    options = {k: getattr(args, k) for k in CAST_KEYS}
     raw_counts, ground_share = [], []
     n_windows = len(window_starts(float(camera_track(traj)[1][-1]), QPCConfig(step_m=args.step)))
     for q in pseudo_queries(traj, world, rng, camera_sequence=seq if seq.isdigit() else "04", **options):
@@ -122,8 +122,32 @@ def make_sequence(pose_file: Path, seq: str, out: Path, args) -> dict:
         ground_share.append(ground_fraction(q["raw"]))
     return {"sequence": seq, "windows": len(raw_counts), "empty": n_windows - len(raw_counts),
             "raw_points_median": float(np.median(raw_counts or [0])),
-            "ground_share_mean": float(np.mean(ground_share or [0])),
-            "config": {**options, "seed": args.seed, "cast": args.cast}}
+            "ground_share_mean": float(np.mean(ground_share or [0])), "config": cast_config(args)}
+
+
+CAST_KEYS = ("step", "keyframe_every", "grid_px", "max_range", "depth_noise")
+
+
+def cast_config(args) -> dict:
+    """What a folder's windows depend on, as its DONE records it."""
+    return {**{k: getattr(args, k) for k in CAST_KEYS}, "seed": args.seed, "cast": args.cast,
+            "recorded_heights": args.recorded_heights}
+
+
+def check_done(folder: Path, args) -> None:
+    """A finished folder is reused only if it was cast with the settings asked for; else a clear stop. DONE files
+    from before ``--cast`` (2026-12-17) were cast 0; those from before ``recorded_heights`` was recorded cannot
+    tell, which is said and not checked."""
+    done = json.loads((folder / "DONE").read_text())
+    made = {"cast": 0, **done.get("config", {})}
+    asked = cast_config(args)
+    if "recorded_heights" not in made:
+        print(f"{folder}: its DONE does not record whether the twin's revisits were levelled "
+              "(--recorded-heights); not checked", flush=True)
+        asked.pop("recorded_heights")
+    changed = {k: (made.get(k), v) for k, v in asked.items() if made.get(k) != v}
+    if changed:
+        raise SystemExit(f"{folder} was cast with other settings (was, asked): {changed}; use another --out")
 
 
 def ground_fraction(raw: np.ndarray) -> float:
@@ -171,13 +195,14 @@ def main(argv=None) -> int:
     for seq in args.sequences:
         out = args.out / seq
         if (out / "DONE").is_file():
+            check_done(out, args)
             print(f"{seq}: done already")
             continue
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         stats = make_sequence(args.poses / f"{seq}.txt", seq, out, args)
         stats["seconds"] = round(time.perf_counter() - t0, 1)
-        (out / "DONE").write_text(json.dumps(stats, indent=2) + "\n")
+        write_atomic(out / "DONE", [(json.dumps(stats, indent=2) + "\n").encode()])
         print(json.dumps(stats), flush=True)
         if args.calibrate:
             print("real:", json.dumps(real_stats(args.calibrate / seq)), flush=True)

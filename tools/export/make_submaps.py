@@ -3,7 +3,7 @@
 Each sequence's world is built from its ground-truth trajectory, its HDL-64E scans are rendered by worker
 processes in frame order and streamed straight into ``voloc.mapbuild.submaps_from_scans``; every sub-map is
 saved as ``OUT/<seq>/<id>.npz`` (``points`` relative to the box centre, ``center``, ``frame``, ``sequence``),
-the format ``train_gpc.py --submaps`` reads. A finished sequence gets ``OUT/<seq>/DONE`` (with the config and
+the format ``train_gpc.py --data`` reads. A finished sequence gets ``OUT/<seq>/DONE`` (with the config and
 timings) and is skipped on the next run, so the job can be interrupted and restarted.
 
     python tools/export/make_submaps.py --poses ../shared/data/kitti/poses --out /work/data/submaps \

@@ -35,7 +35,10 @@ refreshed every ``--bank-every`` steps plus 6 random ones, of which the 4 neares
 In pre-training the two positives are the anchor itself under another yaw and a neighbouring sub-map (< 20 m;
 they are ~20 m apart, so some have none: then the anchor twice). Augmentation: one of the
 cached yaw variants at random, a random subset of ``--max-points`` points, and a scale jitter of +-5% on query
-clouds (the VO's metric scale error). Checkpoints every 50 steps (``last.pt``); a run resumes where it stopped.
+clouds (the VO's metric scale error). Checkpoints every ``--save-every`` (50) steps (``last.pt``); a run resumes
+where it stopped: the checkpoint holds the random generators' states, the position in the anchors' order and the
+descriptor banks (refreshed at the multiples of ``--bank-every`` only), so an interrupted run that is started again
+with the same arguments ends with the weights of an uninterrupted one (bit for bit on one CPU thread).
 """
 
 from __future__ import annotations
@@ -56,8 +59,10 @@ from aggregator_data import SUBMAP_KINDS, CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
 from aggregator_tuples import (NEG_M, info_nce, negative_mask, partners, pick_places,  # noqa: E402
                                quadruplet_loss, second_negative)
+from export_files import torch_bytes  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
+from voloc.atomic import write_atomic, write_json  # noqa: E402
 
 TRAIN_SEQS = ("00", "01", "02", "03", "04", "05", "06", "08", "09")
 N_POS, N_NEG, N_HARD, N_FRESH = 2, 18, 12, 4
@@ -177,14 +182,32 @@ def build_tuple(anchor_pool: Pool, a: int, target: Pool, rng) -> dict | None:
     return {"anchor": a, "positives": positives, "fresh": fresh.tolist(), "second": int(rng.choice(others))}
 
 
-def epochs(n: int, rng):
-    """Indices 0..n-1 forever, in a fresh random order each pass."""
-    while True:
-        yield from (int(i) for i in rng.permutation(n))
+class Epochs:
+    """Indices 0..n-1 forever, in a fresh random order each pass (drawn from ``rng`` when the pass begins). ``state``
+    (the pass's order and the position in it) goes into the checkpoint, and ``Epochs(n, rng, state)`` reads on
+    from there."""
+
+    def __init__(self, n: int, rng, state: dict | None = None):
+        self.n, self.rng = n, rng
+        self.order, self.pos = None, 0
+        if state is not None and state["order"] is not None:
+            self.order, self.pos = np.asarray(state["order"], np.int64), int(state["pos"])
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> int:
+        if self.order is None or self.pos >= len(self.order):
+            self.order, self.pos = self.rng.permutation(self.n), 0
+        self.pos += 1
+        return int(self.order[self.pos - 1])
+
+    def state(self) -> dict:
+        return {"order": None if self.order is None else self.order.tolist(), "pos": self.pos}
 
 
 def bank_tuples(anchors: Pool, targets: list[Pool], rng, n: int, order) -> list:
-    """The next ``n`` anchors of ``order`` (:func:`epochs`), each with a tuple per target pool (``build_tuple``;
+    """The next ``n`` anchors of ``order`` (:class:`Epochs`), each with a tuple per target pool (``build_tuple``;
     anchors without any positive are passed over)."""
     tuples = []
     while len(tuples) < n:
@@ -298,13 +321,18 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
     return torch.stack(losses).mean()
 
 
+def monitor_files(cache: Path, queries_kind: str) -> dict[str, tuple[Path, Path]]:
+    """The test twins' sub-map and query caches that ``monitor_recall`` reads: {seq: (map, eval query file)}."""
+    return {seq: (cache / f"map-{seq}.npz", cache / "eval" / f"{queries_kind}-{seq}.npz") for seq in ("07", "10")}
+
+
 def monitor_recall(model, cache: Path, queries_kind: str, rng, max_points: int) -> dict:
-    """Recall@1 on the test twins' caches, printed for watching only (never used to pick a checkpoint)."""
+    """Recall@1 on the test twins' caches, printed for watching only (never used to pick a checkpoint); twins whose
+    files are missing are left out (``main`` says which when the run starts)."""
     from voloc.recall import recall_at_k
 
     out = {}
-    for seq in ("07", "10"):
-        db_path, q_path = cache / f"map-{seq}.npz", cache / "eval" / f"{queries_kind}-{seq}.npz"
+    for seq, (db_path, q_path) in monitor_files(cache, queries_kind).items():
         if not (db_path.is_file() and q_path.is_file()):
             continue
         db, q = CloudSet(db_path), CloudSet(q_path)
@@ -318,11 +346,31 @@ def monitor_recall(model, cache: Path, queries_kind: str, rng, max_points: int) 
     return out
 
 
-def save_checkpoint(path: Path, model, opt, step: int, args, history) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "config": model.config,
-                "args": vars(args), "history": history}, tmp)
-    tmp.replace(path)
+def held_out(text: str) -> list[str]:
+    """``--hold-out``: comma-separated training twins, spaces stripped and zero-padded (``3`` is ``03``); names that
+    are not training twins are refused (a typo would silently train on the twin meant for validation)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    names = [f"{int(n):02d}" if n.isdigit() else n for n in names]
+    unknown = [n for n in names if n not in TRAIN_SEQS]
+    if unknown:
+        raise SystemExit(f"--hold-out {text!r}: {', '.join(unknown)} not among the training twins "
+                         f"{', '.join(TRAIN_SEQS)}")
+    if len(set(names)) == len(TRAIN_SEQS):
+        raise SystemExit(f"--hold-out {text!r} leaves no training twin")
+    return names
+
+
+def save_checkpoint(path: Path, model, opt, step: int, args, history, resume: dict | None = None) -> None:
+    """``last.pt``, written whole (``write_atomic``); ``resume``: the generators, order and banks to go on from."""
+    write_atomic(path, [torch_bytes({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                                     "config": model.config, "args": vars(args), "history": history,
+                                     **(resume or {})})])
+
+
+def resume_state(rng, order: Epochs, banked: list, running: list) -> dict:
+    """What a resumed run needs beyond the weights to go on exactly where this one stopped."""
+    return {"rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "order": order.state(),
+            "banks": [(p.kind, len(p), p.bank) for p in banked], "running": list(running)}
 
 
 def main(argv=None) -> int:
@@ -354,6 +402,7 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=None, help="default 3e-4 pre-training, 1e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
     ap.add_argument("--bank-every", type=int, default=75)
+    ap.add_argument("--save-every", type=int, default=50, help="write last.pt every N steps (and at the end)")
     ap.add_argument("--lazy-after", type=int, default=-1, help="switch from the pair-averaged to the lazy "
                     "quadruplet loss after this many steps (default -1: never; see the module docstring)")
     ap.add_argument("--nce-weight", type=float, default=0.0, help="add W x an InfoNCE term over every in-batch "
@@ -364,13 +413,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.nce_weight and args.mining != "batch":
         raise SystemExit("--nce-weight needs --mining batch (the bank tuples have no in-batch negatives)")
+    for name in ("bank_every", "save_every"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    held = held_out(args.hold_out)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     cache, out = Path(args.cache), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    seqs = [q for q in TRAIN_SEQS if q not in args.hold_out.split(",")]
+    seqs = [q for q in TRAIN_SEQS if q not in held]
     maps = Pool(cache, args.maps, seqs)
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
@@ -395,23 +448,49 @@ def main(argv=None) -> int:
     opt = torch.optim.AdamW([{"params": [p for n, p in model.named_parameters() if not n.startswith("head.")],
                               "lr": lr}, {"params": list(model.head.parameters()), "lr": head_lr}],
                             weight_decay=1e-4)
-    if last.is_file():
-        opt.load_state_dict(ck["opt"])
-        step, history = ck["step"], ck["history"]
-        rng = np.random.default_rng(args.seed + step)
     pools = list({id(x): x for x in [anchors, *targets]}.values())  # each pool once
     for pool in pools:
         pool.feature_dropout = args.feature_dropout
     anchors.crop = args.crop_anchors if args.stage == "pretrain" else 0.0
     banked = [anchors] if args.mining == "batch" else pools  # the pools whose descriptor bank the mining reads
+    order, running = Epochs(len(anchors), rng), []
+    if last.is_file():
+        opt.load_state_dict(ck["opt"])
+        step, history = ck["step"], ck["history"]
+        if all(k in ck for k in ("rng", "torch_rng", "order", "banks")):   # go on exactly where it stopped
+            rng.bit_generator.state = ck["rng"]
+            torch.set_rng_state(ck["torch_rng"])
+            if ck["order"]["order"] is None or len(ck["order"]["order"]) == len(anchors):
+                order = Epochs(len(anchors), rng, ck["order"])
+            else:
+                print(f"warning: {last} was written with {len(ck['order']['order'])} anchors, now {len(anchors)}: "
+                      "the anchors' order starts afresh", flush=True)
+            if [(k, n) for k, n, _ in ck["banks"]] == [(p.kind, len(p)) for p in banked]:
+                for p, (_, _, bank) in zip(banked, ck["banks"]):
+                    p.bank = bank
+            else:
+                print(f"warning: {last}'s descriptor banks are of other pools: refreshed now", flush=True)
+            running = list(ck.get("running", []))
+        else:
+            print(f"warning: {last} holds no random states, anchors' order or banks (written before they were "
+                  "saved): resuming with a generator seeded by seed + step and the banks refreshed now, which an "
+                  "uninterrupted run would not have done", flush=True)
+            rng = np.random.default_rng(args.seed + step)
+            order = Epochs(len(anchors), rng)
     eligible = np.ones(len(anchors), bool) if args.stage == "pretrain" else has_positive(anchors, maps)
+    # the eval query clouds of the monitor are our VO's (aggregator_data.py --kinds qraw,qref into CACHE/eval)
+    monitor_kind = args.queries.split(",")[0]
+    if args.monitor_every:
+        missing = [str(p) for pair in monitor_files(cache, monitor_kind).values() for p in pair if not p.is_file()]
+        if missing:
+            print(f"warning: --monitor-every: {', '.join(missing)} not found, so a test twin without them is not "
+                  f"monitored (its eval query clouds of kind {monitor_kind}, --queries' first: aggregator_data.py "
+                  "--kinds qraw,qref --out CACHE/eval)", flush=True)
     print(f"{args.stage}: {len(anchors)} anchors ({anchors.kind}), targets {[t.kind for t in targets]} "
           f"({[len(t) for t in targets]}), {count_parameters(model)} parameters", flush=True)
-    (out / "config.json").write_text(json.dumps({"args": vars(args), "model": model.config,
-                                                 "train_sequences": seqs}, indent=2) + "\n")
+    write_json(out / "config.json", {"args": vars(args), "model": model.config, "train_sequences": seqs})
     model.train()
     t0 = time.perf_counter()
-    running, order = [], epochs(len(anchors), rng)
     while step < args.steps:
         if step % args.bank_every == 0 or any(p.bank is None for p in banked):
             for p in banked:
@@ -435,11 +514,11 @@ def main(argv=None) -> int:
             rec = {"step": step, "loss": float(np.mean(running)), "seconds": round(time.perf_counter() - t0, 1)}
             running = []
             if args.monitor_every and step % args.monitor_every == 0:
-                rec["monitor_recall_at_1"] = monitor_recall(model, cache, anchors.kinds[0], rng, args.max_points)
+                rec["monitor_recall_at_1"] = monitor_recall(model, cache, monitor_kind, rng, args.max_points)
             history.append(rec)
             print(json.dumps(rec), flush=True)
-        if step % 50 == 0 or step == args.steps:
-            save_checkpoint(last, model, opt, step, args, history)
+        if step % args.save_every == 0 or step == args.steps:
+            save_checkpoint(last, model, opt, step, args, history, resume_state(rng, order, banked, running))
     print(f"done: {step} steps in {time.perf_counter() - t0:.0f} s", flush=True)
     return 0
 

@@ -1,6 +1,6 @@
 """Train the GPC autoencoder (``gpc_model.py``) self-supervised on sub-maps of KITTI-layout sequences.
 
-    python tools/export/train_gpc.py --data SEQ_DIR [SEQ_DIR ...] --out RUN_DIR [--val SEQ_DIR ...]
+    python tools/export/train_gpc.py --data SEQ_DIR [SEQ_DIR ...] --out RUN_DIR [--val SEQ_DIR ... [--watch-val]]
         [--cache CACHE_DIR] [--minutes M | --steps N] [--resume] [--crop 16] [--variants 16] [--threads 1]
 
 Data. Every sequence is cut into sub-maps by ``voloc.mapbuild.submaps`` (the same code as ``voloc build-map``)
@@ -8,9 +8,11 @@ and each sub-map is cached as ``CACHE/submaps/<seq>-<hash>/<id>.npz``. A trainin
 variant v: a random yaw about the box centre and a random ``crop`` x ``crop`` m window (full height) inside the
 box, both drawn from a seed fixed by (i, v); its grid pyramid is built by ``voloc.gpc.build_pyramid`` (the SDK's
 function, so training sees exactly what the device computes) and cached as
-``CACHE/pyramids-f<PYRAMID_FORMAT>/<seq>-<hash>-<id>-v<v>-c<crop>.npz``. ``--variants`` sets how many distinct augmentations a
-sub-map gets; the cache grows with it (~1.3 MB per 16 m crop), so for large runs pass ``--no-pyramid-cache``
-(the pyramid of a crop takes 10-20 ms, a training step ~250 ms).
+``CACHE/pyramids-f<PYRAMID_FORMAT>/<seq>-<id>-<key>-v<v>-c<crop>.npz`` (``key``: a hash of the sub-map file's
+resolved path, size and modification time, so two folders of the same name never share a pyramid).
+``--variants`` sets how many distinct augmentations a sub-map gets; the cache grows with it (~1.3 MB per 16 m
+crop), so for large runs pass ``--no-pyramid-cache`` (the pyramid of a crop takes 10-20 ms, a training step
+~250 ms; nothing is cached then, the validation's pyramids neither).
 
 Loss: symmetric chamfer (mean point distance, metres, not squared) between the decoded points and the 0.1 m
 points, plus ``--coarse-weight`` times the same between the first upsampling and the 0.5 m barycentres. Nearest
@@ -19,14 +21,20 @@ Quantization noise on the features (``--feature-levels``) and on the decoder's x
 decoder robust to what the map file stores.
 
 Output: ``RUN/config.json``, ``RUN/log.jsonl`` (one line per logged step and per validation),
-``RUN/last.pt`` (model, optimizer, step, elapsed time; ``--resume`` continues from it) and ``RUN/best.pt``
-(best validation chamfer). Single-threaded by default: the machines are shared.
+``RUN/last.pt`` (model, optimizer, step, elapsed time, the sample generator's and torch's random states;
+``--resume`` continues from it, and N steps then ``--resume --steps M`` give the weights of M steps in one run,
+bit for bit on one CPU thread; ``--reseed-on-resume`` reseeds instead, as the shipped GPC's resumed phase did)
+and ``RUN/best.pt`` (best validation chamfer). Single-threaded by default: the machines are shared.
+
+The test twins 07 and 10 are refused in ``--data``, and in ``--val`` unless ``--watch-val`` says the validation
+is only watched (logged, no ``best.pt``): what the shipped GPC did, which exported ``last.pt``.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import json
 import logging
 import math
@@ -40,8 +48,10 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from export_files import torch_bytes  # noqa: E402
 from gpc_model import GPCAutoencoder, GPCDecoder, GPCEncoder, count_parameters  # noqa: E402
 
+from voloc.atomic import write_atomic, write_json  # noqa: E402
 from voloc.gpc import ENCODER_INPUTS, PYRAMID_FORMAT, Pyramid, build_pyramid  # noqa: E402
 from voloc.kitti import load_sequence  # noqa: E402
 from voloc.mapbuild import SubmapConfig, submaps  # noqa: E402
@@ -49,6 +59,7 @@ from voloc.mapbuild import SubmapConfig, submaps  # noqa: E402
 log = logging.getLogger("train_gpc")
 
 PYRAMID_KEYS = ENCODER_INPUTS  # what a cached pyramid holds: exactly the encoder's inputs
+TEST_SEQUENCES = ("07", "10")  # the benchmark's test twins: never trained on, never used to choose a checkpoint
 
 
 # --------------------------------------------------------------------------------------------------- data
@@ -71,9 +82,33 @@ def cache_submaps(seq_dir: Path, cache: Path, config: SubmapConfig) -> list[Path
             np.savez(folder / f"{segment.id:05d}.npz", points=points, center=np.array(segment.center),
                      frame=segment.frame, sequence=segment.sequence)
             n += 1
-        done.write_text(json.dumps({"submaps": n, "seconds": time.time() - t0}))
+        write_atomic(done, [json.dumps({"submaps": n, "seconds": time.time() - t0}).encode()])
         log.info("cut %s into %d sub-maps in %.1f s", seq_dir, n, time.time() - t0)
     return sorted(folder.glob("*.npz"))
+
+
+def folder_done(folder: Path) -> dict | None:
+    """The DONE record of a ``make_submaps.py`` folder (None for a raw sequence, or a DONE that is not JSON)."""
+    try:
+        done = json.loads((folder / "DONE").read_text())
+    except (OSError, ValueError):
+        return None
+    return done if isinstance(done, dict) else None
+
+
+def sequence_of(folder: Path) -> str:
+    """The KITTI sequence a --data / --val folder holds: its DONE's ``sequence``, else the folder's name."""
+    done = folder_done(folder) or {}
+    return str(done.get("sequence") or folder.resolve().name)
+
+
+def cut_configs(folders: list[Path], config: SubmapConfig) -> dict | None:
+    """How the sub-maps of ``folders`` were cut, for config.json: a ``make_submaps.py`` folder's DONE ``config``
+    (None where it records none), ``config`` for a raw sequence; one dict when all agree, else one per folder."""
+    cut = {str(f): ((folder_done(f) or {}).get("config") if (f / "DONE").is_file() else config.to_dict())
+           for f in folders}
+    values = list(cut.values())
+    return values[0] if values and all(v == values[0] for v in values) else cut
 
 
 def augment(points: np.ndarray, seed: int, crop: float, box: float = 40.0) -> np.ndarray:
@@ -97,11 +132,19 @@ def pyramid_arrays(pyramid: Pyramid) -> dict[str, np.ndarray]:
     return pyramid.feeds()
 
 
+def pyramid_key(submap_file: Path) -> str:
+    """A sub-map file's cache key: a hash of its resolved path, size and modification time (two folders with the same
+    name, or a folder cut again, never share a cached pyramid)."""
+    st = submap_file.stat()
+    ident = f"{submap_file.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+    return hashlib.sha256(ident.encode()).hexdigest()[:12]
+
+
 def load_sample(submap_file: Path, variant: int, crop: float, cache: Path | None) -> dict[str, np.ndarray] | None:
-    """The pyramid of (sub-map, variant), cached under ``cache`` (None: built every time); None when the crop is
-    nearly empty."""
-    target = None if cache is None else (cache / f"pyramids-f{PYRAMID_FORMAT}"
-                                         / f"{submap_file.parent.name}-{submap_file.stem}-v{variant}-c{crop:g}.npz")
+    """The pyramid of (sub-map, variant), cached under ``cache`` (None: built every time, nothing written); None
+    when the crop is nearly empty."""
+    target = None if cache is None else (cache / f"pyramids-f{PYRAMID_FORMAT}" / f"{submap_file.parent.name}-"
+                                         f"{submap_file.stem}-{pyramid_key(submap_file)}-v{variant}-c{crop:g}.npz")
     if target is not None and target.exists():
         with np.load(target) as z:
             return {k: z[k] for k in PYRAMID_KEYS}
@@ -115,9 +158,9 @@ def load_sample(submap_file: Path, variant: int, crop: float, cache: Path | None
     if target is None:
         return arrays
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(target)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(target, [buf.getvalue()])
     return arrays
 
 
@@ -152,7 +195,8 @@ def build_model(config: dict) -> GPCAutoencoder:
 
 
 @torch.no_grad()
-def validate(model: GPCAutoencoder, files: list[Path], cache: Path) -> dict:
+def validate(model: GPCAutoencoder, files: list[Path], cache: Path | None) -> dict:
+    """Chamfer of the whole sub-maps ``files`` (pyramids cached under ``cache``; None: none written)."""
     model.eval()
     fine, coarse, ratio = [], [], []
     for f in files:
@@ -169,13 +213,34 @@ def validate(model: GPCAutoencoder, files: list[Path], cache: Path) -> dict:
             "val_points_per_compressed": float(np.mean(ratio)), "val_submaps": len(fine)}
 
 
+def refuse_test_sequences(data: list[Path], val: list[Path], watch_val: bool) -> None:
+    """The test twins (TEST_SEQUENCES) are never trained on, and validated on only when ``--watch-val`` says the
+    validation chooses nothing (no best.pt)."""
+    for flag, folders in (("--data", data), ("--val", val)):
+        test = [str(f) for f in folders if sequence_of(f) in TEST_SEQUENCES]
+        if test and flag == "--data":
+            raise SystemExit(f"--data {' '.join(test)}: the test sequences {' / '.join(TEST_SEQUENCES)} are never "
+                             "trained on")
+        if test and not watch_val:
+            raise SystemExit(f"--val {' '.join(test)}: a test sequence ({' / '.join(TEST_SEQUENCES)}) must not choose "
+                             "the checkpoint (best.pt): add --watch-val to only watch it (and export last.pt), or "
+                             "validate on another twin")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", nargs="+", type=Path, required=True, help="KITTI-layout sequence folders (or make_submaps.py output folders) to train on")
-    ap.add_argument("--val", nargs="*", type=Path, default=[], help="sequence folders to validate on (full sub-maps)")
+    ap.add_argument("--data", nargs="+", type=Path, required=True,
+                    help="KITTI-layout sequence folders (or make_submaps.py output folders) to train on; not 07 / 10")
+    ap.add_argument("--val", nargs="*", type=Path, default=[], help="sequence folders to validate on (full sub-maps); "
+                    "the best validation chamfer is kept as best.pt")
+    ap.add_argument("--watch-val", action="store_true", help="the --val sequences are only watched: logged, no "
+                    "best.pt (needed for the test twins 07 / 10, which must choose nothing; export last.pt)")
     ap.add_argument("--out", type=Path, required=True, help="run folder (config, log, checkpoints)")
     ap.add_argument("--cache", type=Path, default=None, help="cache folder (default: RUN/../gpc_cache)")
-    ap.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
+    ap.add_argument("--resume", action="store_true", help="continue from RUN/last.pt, exactly where it stopped")
+    ap.add_argument("--reseed-on-resume", action="store_true", help="with --resume: draw the samples from seed + "
+                    "step and the noise from seed, as train_gpc.py resumed before 2026-12-18 (the shipped GPC's "
+                    "second phase), instead of going on with last.pt's random states")
     ap.add_argument("--minutes", type=float, default=None, help="stop after this much training time")
     ap.add_argument("--steps", type=int, default=None, help="stop after this many steps (total, with --resume)")
     ap.add_argument("--crop", type=float, default=16.0, help="training window (m, square; 0 = whole sub-map)")
@@ -199,6 +264,7 @@ def main(argv=None) -> int:
                     help="cut raw sequences with LiDAR points within M of their scanner (default 50, as the shipped "
                          "GPC was trained; make_submaps.py folders are used as they were cut, see their DONE)")
     args = ap.parse_args(argv)
+    refuse_test_sequences(args.data, args.val, args.watch_val)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -208,13 +274,14 @@ def main(argv=None) -> int:
     cache: Path = args.cache or out.parent / "gpc_cache"
     model_config = {"widths": args.widths, "features": 3, "decoder_width": args.decoder_width,
                     "children": args.children}
+    submap_config = SubmapConfig(max_range=args.max_range)
     config = {"argv": sys.argv if argv is None else argv, "model": model_config,
               "data": [str(p) for p in args.data], "val": [str(p) for p in args.val],
-              "submap_config": SubmapConfig(max_range=args.max_range).to_dict(), **{k: v for k, v in vars(args).items()
-                                                              if k not in ("data", "val", "out", "cache")}}
-    (out / "config.json").write_text(json.dumps(config, indent=2, default=str))
+              "submap_config": cut_configs(args.data, submap_config),
+              **({"val_submap_config": cut_configs(args.val, submap_config)} if args.val else {}),
+              **{k: v for k, v in vars(args).items() if k not in ("data", "val", "out", "cache")}}
+    write_json(out / "config.json", config, default=str)
 
-    submap_config = SubmapConfig(max_range=args.max_range)
     train_files = [f for seq in args.data for f in cache_submaps(seq, cache, submap_config)]
     val_files = [f for seq in args.val for f in cache_submaps(seq, cache, submap_config)]
     if not train_files:
@@ -225,21 +292,29 @@ def main(argv=None) -> int:
     log.info("parameters: encoder %d, decoder %d", count_parameters(model.encoder), count_parameters(model.decoder))
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed, best = 0, 0.0, math.inf
+    rng = np.random.default_rng(args.seed)   # the sample order; torch's generator draws the quantization noise
     if args.resume and (out / "last.pt").exists():
         state = torch.load(out / "last.pt", weights_only=False)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         step, elapsed, best = state["step"], state["elapsed"], state.get("best", math.inf)
+        if "rng" in state and "torch_rng" in state and not args.reseed_on_resume:   # both go on where they stopped
+            rng.bit_generator.state = state["rng"]
+            torch.set_rng_state(state["torch_rng"])
+        else:   # torch's generator stays as seeded above
+            if not args.reseed_on_resume:
+                log.warning("%s holds no random states (written before they were saved): resuming with the samples "
+                            "drawn from seed + step, which an uninterrupted run would not have drawn", out / "last.pt")
+            rng = np.random.default_rng(args.seed + step)
         log.info("resumed at step %d (%.1f min trained)", step, elapsed / 60)
 
     def save(name: str, extra: dict | None = None) -> None:
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-                 "elapsed": elapsed, "best": best, "model_config": model_config, "config": config, **(extra or {})}
-        tmp = out / f".{name}.tmp"
-        torch.save(state, tmp)
-        tmp.replace(out / name)
+                 "elapsed": elapsed, "best": best, "model_config": model_config, "config": config,
+                 "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), **(extra or {})}
+        write_atomic(out / name, [torch_bytes(state)])
 
-    rng = np.random.default_rng(args.seed + step)
+    val_cache = None if args.no_pyramid_cache else cache
     items = [(f, v) for f in train_files for v in range(1, args.variants + 1)]
     logf = open(out / "log.jsonl", "a")
     window: list[float] = []
@@ -277,21 +352,21 @@ def main(argv=None) -> int:
             log.info("step %d  %.1f min  chamfer %.4f m  coarse %.4f m", step, elapsed / 60, record["chamfer_m"],
                      record["chamfer_coarse_m"])
         if val_files and step % args.val_every == 0:
-            record = {"step": step, **validate(model, val_files, cache)}
+            record = {"step": step, **validate(model, val_files, val_cache)}
             logf.write(json.dumps(record) + "\n")
             logf.flush()
             log.info("validation: %s", record)
-            if record["val_chamfer_m"] < best:
+            if not args.watch_val and record["val_chamfer_m"] < best:
                 best = record["val_chamfer_m"]
                 save("best.pt", {"val": record})
         if step % args.save_every == 0:
             save("last.pt")
     save("last.pt")
     if val_files and step % args.val_every:
-        record = {"step": step, **validate(model, val_files, cache)}
+        record = {"step": step, **validate(model, val_files, val_cache)}
         logf.write(json.dumps(record) + "\n")
         log.info("final validation: %s", record)
-        if record["val_chamfer_m"] < best:
+        if not args.watch_val and record["val_chamfer_m"] < best:
             best = record["val_chamfer_m"]
             save("best.pt", {"val": record})
         save("last.pt")

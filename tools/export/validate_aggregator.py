@@ -37,6 +37,7 @@ from aggregator_model import Aggregator  # noqa: E402
 from train_aggregator import embed  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
+from voloc.atomic import write_json  # noqa: E402
 from voloc.recall import TRUE_POSITIVE_RADIUS_M, recall_at_k  # noqa: E402
 
 
@@ -131,7 +132,7 @@ def main(argv=None) -> int:
         print(json.dumps(rec), flush=True)
         results.append(rec)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_json(args.json, results)
     return 0
 
 

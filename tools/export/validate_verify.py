@@ -6,8 +6,14 @@ alone, of verification over the whole map, and after re-ranking the descriptor's
 Session 8 chose the shipped defaults with it on 03, 05 and 08 (every second query); the sum over the three of R@1
 after re-ranking 25 picks.
 
-    python tools/export/validate_verify.py --aggregator E/aggregator.int8.onnx --case T/sequences/03 M/03.vlmap V/03/vo.npz \
-        --case T/sequences/05 M/05.vlmap V/05/vo.npz --every 2 \
+Verified candidates are ranked as ``BevVerifier.rerank`` ranks them: by the fit's score + the variant's
+``descriptor_weight`` x the descriptor cosine (ties in the descriptor's order; 0.2 by default since session 21,
+so ``{"descriptor_weight": 0}`` is the fit alone, as the earlier sessions measured). Every sub-map is verified
+and ``--k`` sets the re-ranking depths, so a variant may not set ``top_k`` or the screen (``screen_k``,
+``screen_cell_m``, ``screen_yaw_step_deg``): those are refused rather than ignored.
+
+    python tools/export/validate_verify.py --aggregator E/aggregator.int8.onnx \
+        --case T/sequences/03 M/03.vlmap V/03/vo.npz --case T/sequences/05 M/05.vlmap V/05/vo.npz --every 2 \
         --variants '[{}, {"min_z_m": -4.0}, {"dilate_cells": 0}]' --json verify_validation.json
 """
 
@@ -17,7 +23,6 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +31,7 @@ from voloc.mapfile import MapFile
 from voloc.recall import recall_at_k
 from voloc.recallcli import query_windows, sequence_ranking
 from voloc.route import SMOOTH_STEPS, Route
+from voloc.atomic import write_json
 from voloc.verify import BevVerifier, VerifyConfig
 
 
@@ -50,10 +56,23 @@ def score_matrix(verifier: BevVerifier, m: MapFile, clouds, qpcs, smooth: int = 
 
 
 ROUTE_KEYS = ("route_smooth", "route_path", "route_offset_m")   # variant keys for the route, not VerifyConfig
+# VerifyConfig keys this tool does not apply: it verifies every sub-map and re-ranks the depths of --k, no screen
+UNUSED_KEYS = ("top_k", "screen_k", "screen_cell_m", "screen_yaw_step_deg")
 
 
 def _config(variant: dict) -> dict:
     return {k: v for k, v in variant.items() if k not in ROUTE_KEYS}
+
+
+def verified_ranking(s: np.ndarray, sim: np.ndarray, weight: float, top: np.ndarray | None = None) -> np.ndarray:
+    """Candidates ordered as ``BevVerifier.rerank`` orders them: by fit score ``s`` + ``weight`` x descriptor cosine
+    ``sim`` (both (Q, S)), best first, ties in the order given. ``top`` (Q, K): each query's candidates in the
+    descriptor's order (default every sub-map, by row)."""
+    if top is None:
+        top = np.broadcast_to(np.arange(s.shape[1]), s.shape)
+    rows = np.arange(len(s))[:, None]
+    key = s[rows, top] + weight * sim[rows, top]
+    return np.take_along_axis(top, np.argsort(-key, axis=1, kind="stable"), 1)
 
 
 def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = False) -> list[dict]:
@@ -66,23 +85,24 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
     with MapFile.open(map_path) as m:
         centres = m.centers
         sim = np.array(descriptors) @ m.descriptors.T
-        ar = np.arange(len(truth))
 
         def r1(pick):   # Recall@1 of one answer per query, as voloc.recall (and eval-recall) counts it
             return recall_at_k(centres, None, truth, None, max_k=1, ranking=np.asarray(pick)[:, None])["recall_at_1"]
 
         for variant in variants:
             t0 = time.perf_counter()
-            s, alignments = score_matrix(BevVerifier(VerifyConfig(**_config(variant))), m, clouds, qpcs,
+            config = VerifyConfig(**_config(variant))
+            s, alignments = score_matrix(BevVerifier(config), m, clouds, qpcs,
                                          variant.get("route_smooth", SMOOTH_STEPS), variant.get("route_path", True),
                                          variant.get("route_offset_m", 0.0))
-            row = {"case": str(seq_dir), "variant": variant, "queries": len(truth),
-                   "descriptor_r1": r1(sim.argmax(1)), "verify_all_r1": r1(s.argmax(1)),
+            w = config.descriptor_weight
+            by_descriptor = np.argsort(-sim, axis=1, kind="stable")
+            row = {"case": str(seq_dir), "variant": variant, "queries": len(truth), "descriptor_weight": w,
+                   "descriptor_r1": r1(sim.argmax(1)),
+                   "verify_all_r1": r1(verified_ranking(s, sim, w, by_descriptor)[:, 0]),
                    "ms_per_pair": 1e3 * (time.perf_counter() - t0) / s.size}
-            by_descriptor = np.argsort(-sim, axis=1)
             for k in ks:
-                top = by_descriptor[:, :k]
-                reranked = np.take_along_axis(top, np.argsort(-s[ar[:, None], top], axis=1, kind="stable"), 1)
+                reranked = verified_ranking(s, sim, w, by_descriptor[:, :k])
                 row[f"rerank{k}_r1"] = r1(reranked[:, 0])
                 row[f"rerank{k}_r5"] = recall_at_k(centres, None, truth, None, max_k=5,
                                                    ranking=reranked[:, :5])["recall_at_5"]
@@ -114,6 +134,11 @@ def main(argv=None) -> int:
         [VerifyConfig(**_config(v)) for v in variants]
     except (ValueError, TypeError) as exc:
         sys.exit(f"--variants: {exc}")
+    for v in variants:
+        unused = [k for k in UNUSED_KEYS if k in v]
+        if unused:
+            sys.exit(f"--variants: {', '.join(unused)} in {json.dumps(v)} would change nothing here (every sub-map "
+                     "is verified, --k sets the re-ranking depths, no screen is run): leave them out")
     if args.sequence and args.every != 1:
         sys.exit("--sequence chains consecutive windows: use it with --every 1")
     ks = [int(k) for k in args.k.split(",")]
@@ -126,7 +151,7 @@ def main(argv=None) -> int:
             sums[key][k] += r[k]
     for key, s in sums.items():
         print(f"{key}: " + "  ".join(f"{k} {v:.1f}" for k, v in s.items()))
-    Path(args.json).write_text(json.dumps({"rows": rows, "sums": sums}, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, {"rows": rows, "sums": sums})
     return 0
 
 

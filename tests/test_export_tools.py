@@ -1,0 +1,416 @@
+"""The training and export tools (tools/export/): resume, exports that replace nothing before their checks pass,
+model-card sections, the test twins kept out of training and selection, and the settings checks."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "models"
+sys.path.insert(0, str(ROOT / "tools" / "export"))
+
+GPC_CARD = "## GPC (Geometry-Preserving Compressor)\n\nthe old GPC section\n\n"
+AGGREGATOR_CARD = "## Aggregator (place descriptor)\n\nthe old aggregator section, kept as it is\n\n| x | y |\n"
+
+
+# --------------------------------------------------------------------------------------------------- helpers
+
+
+def _submap_folder(folder: Path, seq: str, seed: int, n_submaps: int = 2, config: dict | None = None) -> Path:
+    """A make_submaps.py-like folder: ``n_submaps`` synthetic sub-maps (ground, two walls) and a DONE."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in range(n_submaps):
+        ground = np.c_[rng.uniform(-19, 19, (5000, 2)), rng.normal(-1.7, 0.03, 5000)]
+        wall = np.c_[rng.uniform(-19, 19, 2000), np.full(2000, 6.0 + i), rng.uniform(-1.7, 3.0, 2000)]
+        side = np.c_[np.full(1500, -9.0), rng.uniform(-19, 19, 1500), rng.uniform(-1.7, 4.0, 1500)]
+        points = np.concatenate([ground, wall, side]).astype(np.float32)
+        np.savez(folder / f"{i:05d}.npz", points=points, center=np.zeros(3), frame=i, sequence=seq)
+    (folder / "DONE").write_text(json.dumps({"sequence": seq, **({"config": config} if config else {})}))
+    return folder
+
+
+def _gpc_args(data, out: Path, steps: int, *extra) -> list[str]:
+    return ["--data", *map(str, data), "--out", str(out), "--steps", str(steps), "--no-pyramid-cache",
+            "--threads", "1", "--log-every", "1000", "--feature-levels", "16", "--xyz-step", "0.015625",
+            "--cache", str(out.parent / "cache"), *extra]
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
+
+
+def _cloud_file(path: Path, n: int, variants: int, seed: int, step_m: float = 15.0) -> None:
+    """An aggregator_data.py cache file: ``n`` clouds of 40 points along a straight drive, ``step_m`` apart."""
+    rng = np.random.default_rng(seed)
+    clouds = [np.c_[rng.uniform(-1, 1, (40, 3)) * [20, 20, 7.5], rng.uniform(-1, 1, (40, 3))].astype(np.float32)
+              for _ in range(n * variants)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, points=np.concatenate(clouds), offsets=np.arange(0, 40 * len(clouds) + 1, 40),
+             centres=np.c_[np.arange(n) * step_m, np.zeros(n), np.zeros(n)], keys=np.arange(n),
+             frames=np.arange(n), variants=variants)
+
+
+def _tiny_aggregator(path: Path, seed: int = 0):
+    """A checkpoint of a tiny aggregator (train_aggregator.py --init, export_aggregator.py --checkpoint)."""
+    import torch
+    from aggregator_model import Aggregator as TorchAggregator
+
+    torch.manual_seed(seed)
+    model = TorchAggregator(dim=16, latents=4, heads=2, self_layers=1, blocks=1, tnet_dim=8, point_dim=16, fourier=2)
+    torch.save({"model": model.state_dict(), "config": model.config, "step": 0, "args": {"seed": seed}}, path)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------- model card
+
+
+def test_a_card_section_is_replaced_in_place_and_the_others_kept():
+    from export_files import card_span, with_card_section
+
+    card = "# voloc models\n\n" + GPC_CARD + AGGREGATOR_CARD
+    new = with_card_section(card, "## GPC", "## GPC (new)\n\nnew text\n", append=False)
+    assert new == "# voloc models\n\n## GPC (new)\n\nnew text\n\n" + AGGREGATOR_CARD
+    assert with_card_section(new, "## Aggregator", "## Aggregator (new)\n") == (
+        "# voloc models\n\n## GPC (new)\n\nnew text\n\n## Aggregator (new)\n")
+    # a card without the section: the GPC's goes before the first section, the aggregator's at the end
+    assert with_card_section(AGGREGATOR_CARD, "## GPC", "## GPC (new)\n", append=False) == (
+        "## GPC (new)\n\n" + AGGREGATOR_CARD)
+    prose = "text that mentions ## Aggregator in a line\n"
+    assert card_span(prose, "## Aggregator") == (len(prose), len(prose))   # a heading starts a line
+
+
+# --------------------------------------------------------------------------------------------------- export_gpc
+
+
+def test_export_gpc_replaces_only_the_gpc_section_of_the_card(tmp_path):
+    """export_gpc.py --out models must keep the card's ## Aggregator section (it rewrote the whole card)."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import export_gpc
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "MODEL_CARD.md").write_text(GPC_CARD + AGGREGATOR_CARD)
+    assert export_gpc.main(["--random-init", "--out", str(out)]) == 0
+    card = (out / "MODEL_CARD.md").read_text()
+    assert card.endswith("\n\n" + AGGREGATOR_CARD) and card.count("## Aggregator") == 1
+    assert card.startswith("## GPC (Geometry-Preserving Compressor)") and "the old GPC section" not in card
+    for name in ("gpc_encoder.onnx", "gpc_encoder.int8.onnx", "gpc_decoder.onnx"):
+        assert f"| `{name}` | {(out / name).stat().st_size} |" in card
+    assert "a seeded synthetic scene" in card
+    assert json.loads((out / "parity.json").read_text())["summary"]["points"] == 35000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]   # no staging folder left beside
+
+
+def test_a_failed_gpc_export_leaves_the_output_folder_as_it_was(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import export_gpc
+
+    out = tmp_path / "out"
+    out.mkdir()
+    before = {}
+    for name in ("gpc_encoder.onnx", "gpc_encoder.int8.onnx", "gpc_decoder.onnx", "parity.json", "MODEL_CARD.md"):
+        (out / name).write_bytes(f"old {name}".encode())
+        before[name] = f"old {name}".encode()
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("parity check failed")
+
+    monkeypatch.setattr(export_gpc, "parity", broken)
+    with pytest.raises(RuntimeError, match="parity check failed"):
+        export_gpc.main(["--random-init", "--out", str(out)])
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_the_documented_parity_command_reproduces_the_cards_clouds(kitti_root):
+    """export_gpc.py --parity $K/sequences/04 cuts at 50 m by default, as the shipped card's parity was measured
+    (the SDK's sub-maps are cut at 80 m since)."""
+    pytest.importorskip("torch")
+    import export_gpc
+
+    from voloc import gpc
+
+    card = (MODELS / "MODEL_CARD.md").read_text()
+    clouds = export_gpc.parity_clouds([str(kitti_root / "sequences" / "04")])
+    assert f"| points | {np.mean([len(c) for c in clouds]):.6g} |" in card
+    assert f"| points_0.1m | {np.mean([len(gpc.build_pyramid(c).points[0]) for c in clouds]):.6g} |" in card
+
+
+# --------------------------------------------------------------------------------------------------- export_aggregator
+
+
+def test_export_aggregator_refuses_a_cache_without_parity_clouds_before_replacing_anything(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import export_aggregator
+
+    ck = _tiny_aggregator(tmp_path / "tiny.pt")
+    out = tmp_path / "out"
+    out.mkdir()
+    names = ("aggregator.onnx", "aggregator.int8.onnx", "aggregator_golden.json", "aggregator_parity.json")
+    for name in names:
+        (out / name).write_bytes(b"old")
+    (out / "MODEL_CARD.md").write_text(GPC_CARD + AGGREGATOR_CARD)
+    (tmp_path / "empty_cache").mkdir()
+    with pytest.raises(SystemExit, match="--cache .*empty_cache.*map-07.npz"):
+        export_aggregator.main(["--checkpoint", str(ck), "--out", str(out), "--cache", str(tmp_path / "empty_cache")])
+    assert all((out / name).read_bytes() == b"old" for name in names)
+    assert (out / "MODEL_CARD.md").read_text() == GPC_CARD + AGGREGATOR_CARD
+
+    assert export_aggregator.main(["--checkpoint", str(ck), "--out", str(out)]) == 0   # seeded parity clouds
+    golden = json.loads((out / "aggregator_golden.json").read_text())
+    card = (out / "MODEL_CARD.md").read_text()
+    assert card.startswith(GPC_CARD) and "the old aggregator section" not in card
+    from voloc.gpc import file_sha256
+    assert golden["aggregator.int8.onnx"]["sha256"] == file_sha256(out / "aggregator.int8.onnx")
+    assert f"`{file_sha256(out / 'aggregator.onnx')}`" in card
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty_cache", "out", "tiny.pt"]
+
+
+def test_a_failed_requantize_keeps_the_int8_file_and_the_card(tmp_path):
+    pytest.importorskip("onnx")
+    import export_aggregator
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("aggregator.onnx", "aggregator.int8.onnx", "aggregator_golden.json", "MODEL_CARD.md"):
+        shutil.copy(MODELS / name, out / name)
+    with pytest.raises(Exception):
+        export_aggregator.requantize(out, [tmp_path / "missing.vlmap"])
+    for name in ("aggregator.int8.onnx", "aggregator_golden.json", "MODEL_CARD.md"):
+        assert (out / name).read_bytes() == (MODELS / name).read_bytes(), name
+    assert not (out / "aggregator_parity.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    export_aggregator.requantize(out, [])   # seeded clouds: the card says so, not "compressed sub-maps"
+    line = next(x for x in (out / "MODEL_CARD.md").read_text().splitlines() if "re-quantized" in x)
+    assert "on 3 seeded clouds" in line and "compressed sub-maps" not in line
+
+
+def test_a_checkpoint_from_onnx_is_written_whole(tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import export_aggregator
+
+    path = export_aggregator.checkpoint_from_onnx(MODELS / "aggregator.onnx", tmp_path / "from_onnx.pt")
+    assert torch.load(path, weights_only=False)["args"] == {"from_onnx": str(MODELS / "aggregator.onnx")}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["from_onnx.pt"]
+
+
+# --------------------------------------------------------------------------------------------------- train_gpc
+
+
+def test_train_gpc_resumed_equals_an_uninterrupted_run(tmp_path, caplog):
+    """3 steps, then --resume to 6: the weights of 6 steps in one run, bit for bit (the sample order and the
+    quantization noise go on where they stopped); a checkpoint without the random states still resumes."""
+    torch = pytest.importorskip("torch")
+    import train_gpc
+
+    data = _submap_folder(tmp_path / "S" / "05", "05", 0)
+    assert train_gpc.main(_gpc_args([data], tmp_path / "whole", 6)) == 0
+    assert train_gpc.main(_gpc_args([data], tmp_path / "split", 3)) == 0
+    assert train_gpc.main(_gpc_args([data], tmp_path / "split", 6, "--resume")) == 0
+    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=False)
+    split = torch.load(tmp_path / "split" / "last.pt", weights_only=False)
+    assert whole["step"] == split["step"] == 6
+    assert _same_weights(whole["model"], split["model"])
+    assert whole["rng"] == split["rng"] and torch.equal(whole["torch_rng"], split["torch_rng"])
+
+    shutil.copytree(tmp_path / "split", tmp_path / "reseeded")
+    old = torch.load(tmp_path / "split" / "last.pt", weights_only=False)   # as written before the states were
+    del old["rng"], old["torch_rng"]
+    torch.save(old, tmp_path / "split" / "last.pt")
+    with caplog.at_level("WARNING", logger="train_gpc"):
+        assert train_gpc.main(_gpc_args([data], tmp_path / "split", 8, "--resume")) == 0
+    assert "no random states" in caplog.text
+    # --reseed-on-resume resumes as before (the shipped GPC's second phase): the same weights
+    assert train_gpc.main(_gpc_args([data], tmp_path / "reseeded", 8, "--resume", "--reseed-on-resume")) == 0
+    legacy, reseeded = (torch.load(tmp_path / f / "last.pt", weights_only=False) for f in ("split", "reseeded"))
+    assert legacy["step"] == reseeded["step"] == 8 and _same_weights(legacy["model"], reseeded["model"])
+
+
+def test_train_gpc_keeps_the_test_twins_out_of_training_and_selection(tmp_path):
+    pytest.importorskip("torch")
+    import train_gpc
+
+    train = _submap_folder(tmp_path / "S" / "05", "05", 0, n_submaps=1, config={"max_range": 80.0, "voxel": 0.1})
+    test = _submap_folder(tmp_path / "S" / "07", "07", 1, n_submaps=1)
+    renamed = _submap_folder(tmp_path / "S" / "ten", "10", 2, n_submaps=1)   # its DONE names the sequence
+    with pytest.raises(SystemExit, match="--data .*07.* never trained on"):
+        train_gpc.main(_gpc_args([train, test], tmp_path / "run", 1))
+    with pytest.raises(SystemExit, match="--data .*ten"):
+        train_gpc.main(_gpc_args([renamed], tmp_path / "run", 1))
+    with pytest.raises(SystemExit, match="--val .*07.*--watch-val"):
+        train_gpc.main(_gpc_args([train], tmp_path / "run", 1, "--val", str(test)))
+    assert not (tmp_path / "run").exists()   # refused before anything was written
+    # only watched: validated and logged, no best.pt; --no-pyramid-cache caches no validation pyramid either
+    assert train_gpc.main(_gpc_args([train], tmp_path / "run", 2, "--val", str(test), "--watch-val",
+                                    "--val-every", "1")) == 0
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "val_chamfer_m" in r] == [1, 2]
+    assert not (tmp_path / "run" / "best.pt").exists() and (tmp_path / "run" / "last.pt").is_file()
+    assert not list((tmp_path / "cache").glob("pyramids-*"))
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["submap_config"] == {"max_range": 80.0, "voxel": 0.1}   # what the folder's DONE says
+    assert config["val_submap_config"] is None                            # a DONE without a config
+
+
+def test_the_pyramid_cache_tells_folders_of_the_same_name_apart(tmp_path):
+    pytest.importorskip("torch")
+    from train_gpc import load_sample
+
+    a = _submap_folder(tmp_path / "S50" / "07", "07", 0, n_submaps=1) / "00000.npz"
+    b = _submap_folder(tmp_path / "S80" / "07", "07", 1, n_submaps=1) / "00000.npz"
+    cache = tmp_path / "cache"
+    for f in (a, b, a, b):   # the second time from the cache
+        cached, fresh = load_sample(f, 0, 0, cache), load_sample(f, 0, 0, None)
+        assert all(np.array_equal(cached[k], fresh[k]) for k in fresh)
+    assert len(list(cache.rglob("*.npz"))) == 2
+    assert not np.array_equal(load_sample(a, 0, 0, cache)["points0"], load_sample(b, 0, 0, cache)["points0"])
+
+
+# --------------------------------------------------------------------------------------------------- train_aggregator
+
+
+@pytest.fixture()
+def agg_cache(tmp_path):
+    """Two training worlds (00, 01) of 40 sub-maps 15 m apart, and the test twin 07's map and eval queries."""
+    cache = tmp_path / "cache"
+    for k, seq in enumerate(("00", "01")):
+        _cloud_file(cache / f"map-{seq}.npz", 40, 2, seed=k)
+    _cloud_file(cache / "map-07.npz", 6, 1, seed=7, step_m=30.0)
+    _cloud_file(cache / "eval" / "qref-07.npz", 6, 1, seed=8, step_m=30.0)
+    return cache
+
+
+class _Interrupted(Exception):
+    pass
+
+
+@pytest.mark.parametrize("mining", ["bank", "batch"])
+def test_train_aggregator_interrupted_and_started_again_equals_an_uninterrupted_run(tmp_path, agg_cache,
+                                                                                    monkeypatch, capsys, mining):
+    """Interrupted after the step-3 checkpoint and started again: the weights of one uninterrupted 6-step run (the
+    generators, the anchors' order and the descriptor bank, refreshed at step 0 and 4, come from last.pt)."""
+    torch = pytest.importorskip("torch")
+    import train_aggregator
+
+    init = _tiny_aggregator(tmp_path / "init.pt")
+
+    def args(out):
+        return ["--cache", str(agg_cache), "--out", str(tmp_path / out), "--stage", "pretrain", "--init", str(init),
+                "--steps", "6", "--save-every", "3", "--bank-every", "4", "--mining", mining, "--places", "8",
+                "--batch", "2", "--max-points", "32", "--threads", "1"]
+
+    assert train_aggregator.main(args("whole")) == 0
+    save = train_aggregator.save_checkpoint
+
+    def save_then_stop(path, model, opt, step, *rest):
+        save(path, model, opt, step, *rest)
+        if step == 3:
+            raise _Interrupted
+
+    monkeypatch.setattr(train_aggregator, "save_checkpoint", save_then_stop)
+    with pytest.raises(_Interrupted):
+        train_aggregator.main(args("split"))
+    monkeypatch.setattr(train_aggregator, "save_checkpoint", save)
+    assert train_aggregator.main(args("split")) == 0
+    assert "resumed at step 3" in capsys.readouterr().out
+    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=False)
+    split = torch.load(tmp_path / "split" / "last.pt", weights_only=False)
+    assert whole["step"] == split["step"] == 6
+    assert _same_weights(whole["model"], split["model"])
+    assert [r["loss"] for r in whole["history"]] == [r["loss"] for r in split["history"]]
+
+    old = {k: v for k, v in split.items() if k not in ("rng", "torch_rng", "order", "banks", "running")}
+    old["step"] = 3
+    torch.save(old, tmp_path / "split" / "last.pt")   # a checkpoint written before: resumes, with a warning
+    assert train_aggregator.main(args("split")) == 0
+    assert "holds no random states" in capsys.readouterr().out
+
+
+def test_the_monitor_reads_the_eval_query_clouds_in_pre_training(tmp_path, agg_cache, capsys):
+    pytest.importorskip("torch")
+    import train_aggregator
+
+    init = _tiny_aggregator(tmp_path / "init.pt")
+    argv = ["--cache", str(agg_cache), "--out", str(tmp_path / "run"), "--stage", "pretrain", "--init", str(init),
+            "--steps", "10", "--monitor-every", "10", "--places", "8", "--max-points", "32", "--threads", "1"]
+    assert train_aggregator.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "eval/qref-10.npz not found" in out and "qref-07" not in out   # 10's files are missing, and said so
+    history = json.loads(out.splitlines()[-2])
+    assert set(history["monitor_recall_at_1"]) == {"07"}
+
+
+def test_hold_out_names_are_normalised_and_unknown_ones_refused(tmp_path):
+    pytest.importorskip("torch")
+    import train_aggregator
+    from train_aggregator import held_out
+
+    assert held_out("") == [] and held_out("3") == ["03"] and held_out(" 03, 5 ") == ["03", "05"]
+    for bad, name in (("07", "07"), ("03,5x", "5x"), ("3;5", "3;5")):
+        with pytest.raises(SystemExit, match=f"--hold-out.*{name} not among the training twins"):
+            held_out(bad)
+    with pytest.raises(SystemExit, match="no training twin"):
+        held_out(",".join(train_aggregator.TRAIN_SEQS))
+    with pytest.raises(SystemExit, match="--hold-out '11'"):   # before the cache is read
+        train_aggregator.main(["--cache", str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--stage",
+                               "pretrain", "--hold-out", "11"])
+
+
+# --------------------------------------------------------------------------------------------------- validate_verify
+
+
+def test_validate_verify_ranks_as_the_verifier_does_and_refuses_what_it_does_not_apply(tmp_path):
+    import validate_verify
+
+    from voloc.verify import VerifyConfig
+
+    s = np.array([[0.50, 0.45, 0.10, 0.45]])
+    sim = np.array([[0.10, 0.60, 0.90, 0.60]])
+    assert validate_verify.verified_ranking(s, sim, 0.0).tolist() == [[0, 1, 3, 2]]
+    assert validate_verify.verified_ranking(s, sim, 0.2).tolist() == [[1, 3, 0, 2]]   # 0.57, 0.57, 0.52, 0.28
+    top = np.array([[2, 3, 1]])   # the descriptor's order: ties keep it
+    assert validate_verify.verified_ranking(s, sim, 0.2, top).tolist() == [[3, 1, 2]]
+    assert VerifyConfig().descriptor_weight > 0   # so the default variant {} now weighs the descriptor in
+    for key in ("top_k", "screen_k", "screen_cell_m", "screen_yaw_step_deg"):
+        with pytest.raises(SystemExit, match=f"--variants: {key} .*change nothing"):
+            validate_verify.main(["--case", "S", "M", "V", "--variants", json.dumps([{}, {key: 2}]),
+                                  "--json", str(tmp_path / "v.json")])
+    assert not (tmp_path / "v.json").exists()
+
+
+# ----------------------------------------------------------------------------------------------- make_pseudo_queries
+
+
+def test_make_pseudo_queries_reuses_a_finished_folder_only_with_its_settings(tmp_path, capsys):
+    pytest.importorskip("embreex")
+    import make_pseudo_queries as mpq
+
+    (tmp_path / "poses").mkdir()
+    (tmp_path / "poses" / "04.txt").write_text("")
+    folder = tmp_path / "P" / "04"
+    folder.mkdir(parents=True)
+    old = {"step": 5.0, "keyframe_every": 3, "grid_px": 34, "max_range": 40.0, "depth_noise": 0.004, "seed": 0}
+    (folder / "DONE").write_text(json.dumps({"config": old}))   # before --cast and --recorded-heights were recorded
+    base = ["04", "--poses", str(tmp_path / "poses"), "--out", str(tmp_path / "P")]
+    assert mpq.main(base) == 0
+    out = capsys.readouterr().out
+    assert "done already" in out and "not checked" in out
+    for extra, key in ((["--seed", "1"], "seed"), (["--cast", "1"], "cast"), (["--step", "20"], "step"),
+                       (["--grid-px", "20"], "grid_px")):
+        with pytest.raises(SystemExit, match=f"other settings .*'{key}'"):
+            mpq.main(base + extra)
+    (folder / "DONE").write_text(json.dumps({"config": {**old, "cast": 0, "recorded_heights": False}}))
+    assert mpq.main(base) == 0
+    with pytest.raises(SystemExit, match="recorded_heights"):
+        mpq.main(base + ["--recorded-heights"])
