@@ -28,6 +28,5 @@ with VOLocClient(map_source, mode=mode, camera=seq.calib.K) as client:
         if result is not None:
             print(f"frame {i:4d}: segment {result.segment_id:3d}, score {result.score:.3f} "
                   f"({1e3 * (time.perf_counter() - t0):.0f} ms for this frame and its window)")
-    last = session.flush()              # the end of the drive: the last, partial window
-    if last is not None:
+    while (last := session.flush()) is not None:   # the end of the drive: windows still owed, the partial one
         print(f"end of drive: segment {last.segment_id}, score {last.score:.3f}")

@@ -89,7 +89,7 @@ def test_streaming_session_matches_the_batch_call(kitti_root, real04_map):
     with VOLocClient(real04_map, mode="offline", camera=seq.calib.K) as client:
         session = client.session()
         streamed = [r for i in range(len(seq)) if (r := session.add(seq.image(i))) is not None]
-        if (last := session.flush()) is not None:
+        while (last := session.flush()) is not None:
             streamed.append(last)
         batch = client.localize_all([seq.image(i) for i in range(len(seq))], camera=seq.calib.K)
         assert [r.segment_id for r in streamed] == [r.segment_id for r in batch]

@@ -338,7 +338,7 @@ def test_refine_is_the_same_on_any_number_of_threads(monkeypatch):
         got, stats = refine(pts, QPCConfig(threads=threads))
         np.testing.assert_array_equal(got, want)
         assert stats["knn_threads"] == (neighbors.search_blocks(3000, 0) if threads == 0 else threads)
-    with pytest.raises(ValueError, match="threads must be >= 0"):
+    with pytest.raises(ValueError, match="QPCConfig.threads must be an integer >= 0, got -2"):
         refine(pts, QPCConfig(threads=-2))
 
 
@@ -555,7 +555,8 @@ class _FakeVO:
         sel = pts.reference_keyframe < len(keep)
         return VOResult(self.full.world_from_cam[:n], self.full.status[:n],
                         MapPoints(pts.xyz[sel], pts.observations[sel], pts.reprojection_error[sel],
-                                  pts.reference_keyframe[sel]), keep, up_world=self.full.up_world)
+                                  pts.reference_keyframe[sel]), keep, up_world=self.full.up_world,
+                        info=dict(self.full.info))
 
 
 def test_stream_yields_a_qpc_whenever_a_window_completes():
@@ -609,6 +610,8 @@ def test_motion_between_windows_needs_one_continuous_vo_frame():
                                atol=0.05)                                  # 1.1 degrees of tilt: still one frame
     assert motion_between(a, window((0.0, 20.0, 0.0), up=(0.0, 0.1, 1.0))) is None       # 5.7 degrees
     assert motion_between(a, window((0.0, 20.0, 0.0), segments=2)) is None               # the VO restarted
+    assert motion_between(a, window((0.0, 20.0, 0.0), segments=None)) is None            # across a restart
+    assert motion_between(window((0.0, 0.0, 0.0), segments=None), window((0.0, 20.0, 0.0), segments=None)) is None
     assert motion_between(a, window((0.0, 500.0, 0.0))) is None                          # a jump, not travel
 
 
@@ -637,3 +640,150 @@ def test_qpc_free_space_lies_between_the_walls_its_camera_saw():
     across = centres @ np.array([-s, c])
     assert len(centres) > 300 and np.abs(across).max() < 8.0
     assert (across > 3).sum() > 50 and (across < -3).sum() > 50   # towards both walls
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# re-initialisations, the stream's end, degenerate clouds, bad configs
+
+
+def _run_with_a_reinit():
+    """The straight 120 m run, lost over frames 50-54 and re-initialised from frame 55 as a second VO segment
+    (the tracker's ``frame_segments``); ``info["segments"]``, the count so far, turns 2 at frame 55."""
+    full = _straight_run(120.0)
+    lost = np.arange(50, 55)
+    full.world_from_cam[lost] = np.nan
+    full.status = [FrameStatus.LOST if i in lost else s for i, s in enumerate(full.status)]
+    full.info = {"segments": 2, "frame_segments": [0] * 50 + [-1] * 5 + [1] * (len(full) - 55)}
+    return full
+
+
+class _ReinitVO(_FakeVO):
+    def result(self):
+        r = super().result()
+        r.info["segments"] = 1 if self.n <= 55 else 2
+        return r
+
+
+def test_windows_are_stamped_with_their_own_vo_segment_and_never_chained_across_a_reinit():
+    """A window is stamped with its centre frame's VO segment (1, 2, ...), or None where its frames span the
+    re-initialisation; motion chains only within one segment. The stamp was the segment count when the window was
+    built: the stream's windows at 20 and 40 m (built after the re-init) and, cutting the finished run, every
+    window got 2, and the motion was chained from before the gap to after it."""
+    from voloc.qpc import motion_between
+
+    full = _run_with_a_reinit()
+    stream = QPCStream(_ReinitVO(full))
+    streamed = [q for _ in range(len(full)) if (q := stream.add(None)) is not None]
+    for qpcs in (streamed, chunk(full)):
+        assert [q.stats["start_m"] for q in qpcs] == [0.0, 20.0, 40.0, 60.0, 80.0]
+        assert [q.stats["vo_segments"] for q in qpcs] == [1, None, None, 2, 2]   # 20-60 and 40-80 m span it
+        motions = [motion_between(a, b) for a, b in zip(qpcs, qpcs[1:])]
+        assert motions[:3] == [None, None, None]
+        np.testing.assert_allclose(motions[3], [0.0, 20.0], atol=1e-9)    # both after the re-init: chained
+    assert full.frame_segments[[0, 49, 50, 54, 55, 120]].tolist() == [0, 0, -1, -1, 1, 1]
+    # a run that does not say which frame lies in which segment chains nothing after a re-init
+    full.info = {"segments": 2}
+    assert [q.stats["vo_segments"] for q in chunk(full)] == [None] * 5
+    # an imported (or one-segment) run: every pose in segment 0
+    assert _straight_run(50.0).frame_segments.tolist() == [0] * 51
+
+
+class _LaggingVO(_FakeVO):
+    """The tracker's running distance 20 % short of its result's, as after a re-initialisation."""
+
+    @property
+    def travelled_m(self):
+        return 0.8 * float(self.full.positions[self.n - 1, 2])
+
+
+def test_stream_flush_gives_every_complete_window_still_waiting_then_the_partial_one():
+    """With the running distance lagging, the complete windows at 140 and 160 m are still waiting at the end of
+    the 210 m run; flush gives them, then the partial one (190-210 m), one per call, as chunk() cuts the final
+    run. The window at 140 m has too few points (no QPC): flush goes on past it (a None there ended the flush)."""
+    full = _straight_run(210.0)
+    sparse = np.isin(full.points.reference_keyframe, np.flatnonzero((full.keyframes >= 130)
+                                                                    & (full.keyframes <= 185)))
+    full.points = MapPoints(full.points.xyz[~sparse], full.points.observations[~sparse],
+                            full.points.reprojection_error[~sparse], full.points.reference_keyframe[~sparse])
+    stream = QPCStream(_LaggingVO(full))
+    streamed = [q.stats["start_m"] for _ in range(len(full)) if (q := stream.add(None)) is not None]
+    assert streamed[-1] < 140.0
+    flushed = []
+    while (q := stream.flush()) is not None:
+        flushed.append(q)
+    cut = [q.stats["start_m"] for q in chunk(full)]
+    assert 140.0 not in cut and cut[-1] == 160.0
+    assert streamed + [q.stats["start_m"] for q in flushed] == cut + [180.0]
+    assert flushed[-1].frames == (180, 210)
+    assert stream.flush() is None and stream.flush_all() == []
+    # flush_all: the same in one call
+    stream = QPCStream(_LaggingVO(full))
+    for _ in range(len(full)):
+        stream.add(None)
+    assert [q.stats["start_m"] for q in stream.flush_all()] == [q.stats["start_m"] for q in flushed]
+
+
+def test_outlier_removal_keeps_a_cloud_whose_points_all_stand_alike():
+    """Duplicated points (every neighbour distance 0) or a perfectly regular grid: the std of the mean distances
+    is 0, no point stands out, all are kept (the strict rule t < mean + mu * std kept none: the cloud emptied)."""
+    grid = np.stack(np.meshgrid(*[np.arange(4.0)] * 3), -1).reshape(-1, 3)   # 64 points, 1 m apart
+    duplicated = np.repeat(grid, 25, axis=0)
+    assert remove_statistical_outliers(duplicated).all()
+    out, stats = refine(duplicated, QPCConfig(threads=1))
+    assert stats["after_outliers"] == len(duplicated)
+    np.testing.assert_allclose(out[np.lexsort(out.T[::-1])], grid[np.lexsort(grid.T[::-1])], atol=1e-6)
+    assert remove_statistical_outliers(np.zeros((30, 3))).all()
+
+
+def test_a_window_that_refines_to_too_few_points_gives_no_qpc():
+    """Forty points in a 25 cm patch, or all on one spot: enough raw points for a window, but a handful after the
+    de-duplication; no QPC (it went to the encoder with under min_points points, or none)."""
+    rng = np.random.default_rng(8)
+    for patch in (rng.uniform(0, 0.25, (200, 3)), np.zeros((200, 3))):
+        run = _straight_run(60.0)
+        sel = np.flatnonzero(run.points.reference_keyframe < 20)[:200]
+        keep = np.isin(np.arange(len(run.points)), sel)
+        xyz = run.points.xyz.copy()
+        xyz[sel] = [0.0, -1.0, 25.0] + patch[:len(sel)]
+        run.points = MapPoints(xyz[keep], run.points.observations[keep], run.points.reprojection_error[keep],
+                               run.points.reference_keyframe[keep])
+        assert build_qpc(run, 0.0, refined=False).raw_points == 200
+        assert len(refine(build_qpc(run, 0.0, refined=False).points)[0]) < QPCConfig().min_points
+        assert build_qpc(run, 0.0) is None
+        assert chunk(run) == []
+
+
+@pytest.mark.parametrize("field, value", [
+    ("window_m", 0.0), ("window_m", -40.0), ("window_m", float("nan")), ("step_m", 0), ("step_m", -20.0),
+    ("step_m", float("inf")), ("voxel_m", 0.0), ("voxel_m", -0.1), ("outlier_k", 0), ("outlier_k", 2.5),
+    ("outlier_mu", -1.0), ("densify_k", -1), ("min_points", 0), ("threads", -1), ("threads", True),
+    ("box_centre_above_camera_m", float("nan")), ("box_m", (40.0, 40.0)), ("box_m", (40.0, 0.0, 15.0)),
+    ("box_m", "40"), ("box_m", 40.0), ("window_m", "40")])
+def test_qpc_config_refuses_out_of_range_values_by_field_name(field, value):
+    with pytest.raises(ValueError, match=f"QPCConfig.{field} must be"):
+        QPCConfig(**{field: value})
+
+
+def test_qpc_configs_of_every_caller_pass_and_later_changes_are_caught_before_use():
+    """The configs the SDK and tools make (defaults, one thread, the tools' 5 and 40 m steps, no densification,
+    a step longer than the window) pass; a field set to a bad value afterwards is refused where the config is
+    used (a step of 0 cut windows for ever, a voxel of 0 divided by zero)."""
+    from voloc.qpc import window_starts
+
+    for cfg in (QPCConfig(), QPCConfig(threads=1), QPCConfig(step_m=5.0), QPCConfig(step_m=40.0),
+                QPCConfig(densify_k=0), QPCConfig(step_m=60.0), QPCConfig(**QPCConfig().to_dict()),
+                QPCConfig(box_m=[40, 40, 15], outlier_k=np.int64(20), voxel_m=np.float32(0.1))):
+        cfg.validate()
+    assert window_starts(100.0, QPCConfig(step_m=60.0)) == [0.0, 60.0]
+    cfg = QPCConfig()
+    cfg.step_m = 0.0
+    with pytest.raises(ValueError, match="QPCConfig.step_m must be a finite number > 0, got 0.0"):
+        window_starts(100.0, cfg)
+    with pytest.raises(ValueError, match="QPCConfig.step_m"):
+        QPCStream(_FakeVO(_straight_run(50.0)), cfg)
+    cfg = QPCConfig()
+    cfg.voxel_m = 0
+    with pytest.raises(ValueError, match="QPCConfig.voxel_m"):
+        refine(np.random.default_rng(0).normal(size=(100, 3)), cfg)
+    with pytest.raises(ValueError, match="QPCConfig.voxel_m"):
+        build_qpc(_straight_run(50.0), 0.0, cfg)

@@ -129,6 +129,34 @@ def test_a_restarted_segment_measures_its_own_scale(seq04):
 
 
 @needs_kitti
+def test_a_segment_after_a_reinitialisation_continues_where_the_last_one_ended(seq04):
+    """Six noise frames after frame 29 lose the track; the VO re-initialises on the real frames after them as a
+    second segment, anchored on the last good frame, 29, which is no keyframe. The new segment starts at that
+    frame's pose and goes on forward: it restarted at the world origin, 39 m back (only keyframe poses were known
+    when it was chained on). The travel while lost is not measured: the second segment is its length short."""
+    cv2.setNumThreads(1)
+    images = [seq04.image(i) for i in range(51)]
+    noise = [np.random.default_rng(0).integers(0, 255, images[0].shape, dtype=np.uint8) for _ in range(6)]
+    idx = list(range(30)) + [-1] * 6 + list(range(30, 51))
+    vo = VisualOdometry(seq04.calib.K)
+    for i in idx:
+        vo.track(images[i] if i >= 0 else noise.pop())
+    result = vo.result()
+    assert result.info["segments"] == 2 and vo.segments[1].anchor_frame == 29 and 29 not in result.keyframes
+    segments = result.frame_segments
+    assert segments.tolist() == result.info["frame_segments"]
+    assert np.all(segments[:30] == 0) and np.all(segments[30:36] == -1)
+    second = np.flatnonzero(segments == 1)
+    assert len(second) >= 12 and np.all(segments[second[0]:] == 1) and np.all(segments[36:second[0]] == -1)
+    pos = result.positions
+    np.testing.assert_allclose(pos[second[0]], pos[29], atol=1e-9)   # its first keyframe, placed at the anchor
+    truth = np.array([seq04.poses[i][:3, 3] for i in idx])
+    moved, true_moved = pos[second[-1]] - pos[second[0]], truth[second[-1]] - truth[second[0]]
+    assert np.linalg.norm(moved) == pytest.approx(np.linalg.norm(true_moved), rel=0.1)
+    assert moved[2] > 0.95 * np.linalg.norm(moved)   # on along the road (+z), as the first segment drove
+
+
+@needs_kitti
 def test_static_camera_waits_then_initialises(seq04, frames04):
     frames = [frames04[0]] * 5 + frames04[1:12]
     vo = VisualOdometry(seq04.calib.K)

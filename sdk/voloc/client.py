@@ -233,7 +233,7 @@ class VOLocClient:
         source, K, _ = open_frames(frames)
         session = self.session(camera if camera is not None else (K if self.camera is None else self.camera))
         results = [r for frame in source if (r := session.add(frame)) is not None]
-        if (last := session.flush()) is not None:
+        while (last := session.flush()) is not None:   # the windows still owed, then the partial one
             results.append(last)
         return results
 
@@ -367,7 +367,9 @@ class LocalizationSession:
         return self._emit(qpc)
 
     def flush(self) -> LocalizationResult | None:
-        """At the end of a drive: the last, partial window if it is at least half full."""
+        """At the end of a drive, one result per call until None: the complete windows the VO still owes (when its
+        running distance lagged, e.g. after a re-initialisation), then the last, partial window if at least half
+        full."""
         t0 = time.perf_counter()   # the window's VO result and refine, as add() times them
         qpc = self._stream.flush()
         self._vo_ms += 1e3 * (time.perf_counter() - t0)

@@ -186,8 +186,9 @@ def localize_drive(seq, clients: dict, progress: Progress | None = None) -> tupl
             window_vo_ms = 0.0
         if progress:
             progress("localize", i + 1, n)
-    if (qpc := stream.flush()) is not None:
+    while (qpc := stream.flush()) is not None:   # the windows still owed, then the partial one
         localize(qpc, window_vo_ms)
+        window_vo_ms = 0.0
     return queries, vo.result(), vo_s
 
 

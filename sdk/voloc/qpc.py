@@ -21,6 +21,8 @@ Normalisations, in order (every one documented, none hidden):
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -40,19 +42,62 @@ PATH_SAMPLES = 5   # camera positions a QPC keeps along its window (ends include
 
 @dataclass
 class QPCConfig:
+    """Window and refine settings. Checked when made (and by the functions that use one: fields may be set
+    later): a field out of its range (``_QPC_LIMITS``) or a ``box_m`` that is not three positive lengths raises
+    ValueError naming the field."""
+
     window_m: float = 40.0
     step_m: float = 20.0
     box_m: tuple[float, float, float] = (40.0, 40.0, 15.0)
     box_centre_above_camera_m: float = 4.0
     outlier_k: int = 20
     outlier_mu: float = 2.0
-    densify_k: int = 20      # the paper: 20 for ORB-SLAM / VINS clouds, 10 for DSO
+    densify_k: int = 20      # the paper: 20 for ORB-SLAM / VINS clouds, 10 for DSO; 0: no densification
     voxel_m: float = 0.1
     min_points: int = 30     # fewer points in a window: no QPC for it
     threads: int = 0         # the refine's kNN search: 0 = the cores this process may use (at most 8), 1 = one
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first field out of its range: a step of 0 m would cut windows for ever, a
+        voxel or outlier K of 0 divide by zero, a negative window or voxel quietly give no windows or no
+        de-duplication, a ``box_m`` of two values fail deep in the crop."""
+        for name, (integer, low, low_allowed) in _QPC_LIMITS.items():
+            _check_number(f"QPCConfig.{name}", getattr(self, name), integer, low, low_allowed)
+        box = self.box_m
+        if isinstance(box, (str, bytes)) or not hasattr(box, "__len__") or len(box) != 3:
+            raise ValueError(f"QPCConfig.box_m must be three box lengths (x, y, z) in metres, got {box!r}")
+        for value in box:
+            _check_number("QPCConfig.box_m", value, False, 0, False, shown=box)
+
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+# The valid range of each numeric QPCConfig field: (integer, low (None: any finite value), low itself allowed).
+# A step longer than the window is allowed: windows then leave stretches of the drive out, which is a choice.
+_QPC_LIMITS: dict[str, tuple[bool, float | None, bool]] = {
+    "window_m": (False, 0, False),
+    "step_m": (False, 0, False),
+    "box_centre_above_camera_m": (False, None, True),
+    "outlier_k": (True, 1, True),
+    "outlier_mu": (False, 0, True),
+    "densify_k": (True, 0, True),
+    "voxel_m": (False, 0, False),
+    "min_points": (True, 1, True),
+    "threads": (True, 0, True),
+}
+
+
+def _check_number(name: str, value, integer: bool, low: float | None, low_allowed: bool, shown=None) -> None:
+    number = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
+    if number and math.isfinite(value) and (low is None or (value >= low if low_allowed else value > low)):
+        return
+    kind = "an integer" if integer else "a finite number"
+    where = "" if low is None else f" {'>=' if low_allowed else '>'} {low}"
+    raise ValueError(f"{name} must be {kind}{where}, got {value if shown is None else shown!r}")
 
 
 @dataclass
@@ -88,13 +133,23 @@ def _knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 def remove_statistical_outliers(points: np.ndarray, k: int = 20, mu: float = 2.0,
                                 knn: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Keep-mask: a point is an outlier when its mean distance ``t_i`` to its ``k`` nearest neighbours is at least
-    the mean of the ``t_i`` over the cloud plus ``mu`` standard deviations."""
+    the mean of the ``t_i`` over the cloud plus ``mu`` standard deviations; none when every ``t_i`` is the same
+    (:func:`_inliers`)."""
     points = np.asarray(points, dtype=np.float64)
     if len(points) <= k:
         return np.ones(len(points), dtype=bool)
     dist, _ = knn if knn is not None else _knn(points, k)
-    t = dist.mean(axis=1)
-    return t < t.mean() + mu * t.std()
+    return _inliers(dist.mean(axis=1), mu)
+
+
+def _inliers(t: np.ndarray, mu: float) -> np.ndarray:
+    """Keep-mask of the outlier rule on the mean neighbour distances ``t``: ``t < mean + mu * std``. Nothing lies
+    below that only where every ``t`` is the same (up to rounding: duplicated or perfectly regular points, the
+    std 0), and then no point stands out: all are kept (the rule alone would empty the cloud)."""
+    keep = t < t.mean() + mu * t.std()
+    if not keep.any():
+        keep[:] = True
+    return keep
 
 
 def densify_midpoints(points: np.ndarray, k: int = 20, knn_idx: np.ndarray | None = None) -> np.ndarray:
@@ -337,6 +392,7 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
     ``stats["knn_threads"]``: the threads it used.
     """
     cfg = config or QPCConfig()
+    cfg.validate()
     t0 = time.perf_counter()
     ws = _workspace()
     # Workspace slots, each reused by temporaries whose lives do not overlap (less memory touched per call):
@@ -371,7 +427,7 @@ def refine(points: np.ndarray, config: QPCConfig | None = None) -> tuple[np.ndar
             dist = np.sqrt(full_d2[:, 1:k_out + 1], out=ws.array("F", (n, k_out), np.float32))
         t = np.einsum("ij->i", dist, dtype=np.float64)  # faster than .sum(axis=1)
         t *= 1.0 / k_out
-        keep = t < t.mean() + cfg.outlier_mu * t.std()
+        keep = _inliers(t, cfg.outlier_mu)
         if k_den > 0 and np.count_nonzero(keep) > k_den:
             d2 = full_d2 if k_den == k else _copy(full_d2[:, :k_den + 1],
                                                           ws.array("d2_den", (n, k_den + 1), np.float32))
@@ -573,6 +629,7 @@ def travelled_distance(result: VOResult) -> np.ndarray:
 
 def window_starts(total_m: float, config: QPCConfig) -> list[float]:
     """Start distances of the complete windows within ``total_m`` of travel."""
+    config.validate()
     starts, s = [], 0.0
     while s + config.window_m <= total_m + 1e-9:
         starts.append(s)
@@ -597,6 +654,7 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     """The QPC of the window [start_m, start_m + window_m] of travel; None when it has too few points.
     ``refined=False`` stops after the crop (the ablation's "no refine" queries)."""
     cfg = config or QPCConfig()
+    cfg.validate()
     dist = travelled_distance(result) if distance is None else distance
     frames, centre_frame = window_frames(dist, start_m, cfg, result.valid)
     if len(frames) == 0:
@@ -621,6 +679,10 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
     if refined:
         out, stats = refine(local, cfg)
         out = out[np.all(np.abs(out) <= half, axis=1)]
+        if len(out) < cfg.min_points:   # a few distinct spots seen many times: de-duplicated to a handful
+            log.debug("window at %.1f m: %d points after the refine (%d before), too few for a QPC", start_m,
+                      len(out), len(local))
+            return None
     else:
         out, stats = local, {"refine_ms": 0.0, "refined": False}
     forward = R @ result.world_from_cam[centre_frame, :3, 2]   # the camera's optical axis in the box frame
@@ -629,17 +691,32 @@ def build_qpc(result: VOResult, start_m: float, config: QPCConfig | None = None,
             - centre_world) @ R.T if len(placed) else None
     stats.update(start_m=start_m, centre_frame=centre_frame,
                  heading_box_rad=float(np.arctan2(forward[1], forward[0])),
-                 vo_segments=int(result.info.get("segments", 1)))
+                 vo_segments=_window_segment(result, frames, centre_frame))
     return QPC(out, centre_world, R, (int(frames[0]), int(frames[-1])), kf_frames[window_kf], len(local),
                stats["refine_ms"], stats, None if path is None else path[:, :2].copy(), free)
 
 
+def _window_segment(result: VOResult, frames: np.ndarray, centre_frame: int) -> int | None:
+    """A window's ``stats["vo_segments"]``: the number (1, 2, ...) of the VO segment of its centre frame, when all
+    the window's frames lie in that segment; None when it spans a re-initialisation (its frames lie in two VO
+    frames) or the run does not say which frame lies in which."""
+    segments = result.frame_segments
+    if segments is None:
+        return None
+    own = int(segments[centre_frame])
+    if own < 0 or np.any(segments[frames] != own):
+        return None
+    return own + 1
+
+
 def motion_between(previous: QPC, current: QPC, max_tilt_deg: float = 3.0) -> np.ndarray | None:
     """The VO's displacement (2,) of the box centre from ``previous`` to ``current``, in ``current``'s box frame,
-    when both come from one continuous VO frame: the same VO segment count, gravity estimates within
+    when both come from one continuous VO frame: each window within one VO segment and both in the same
+    (``stats["vo_segments"]``, None for a window across a re-initialisation), gravity estimates within
     ``max_tilt_deg`` (a streaming VO refines its up vector as it goes) and a step no longer than two windows.
     None otherwise (nothing to chain)."""
-    if previous.stats.get("vo_segments") != current.stats.get("vo_segments"):
+    segment = previous.stats.get("vo_segments")
+    if segment is None or segment != current.stats.get("vo_segments"):
         return None
     up0, up1 = previous.gravity_from_world[2], current.gravity_from_world[2]
     if np.degrees(np.arccos(np.clip(float(up0 @ up1), -1.0, 1.0))) > max_tilt_deg:
@@ -675,11 +752,14 @@ class QPCStream:
     def __init__(self, vo, config: QPCConfig | None = None):
         self.vo = vo
         self.config = config or QPCConfig()
+        self.config.validate()
         self._next_start = 0.0
         self._look_at = 0.0   # running distance before which the result is not built again
+        self._partial_given = False   # flush() gave the last, partial window
 
     def add(self, frame: np.ndarray) -> QPC | None:
         self.vo.track(frame)
+        self._partial_given = False   # the run goes on
         cfg = self.config
         due = self._next_start + cfg.window_m
         running = getattr(self.vo, "travelled_m", None)
@@ -696,11 +776,32 @@ class QPCStream:
         return qpc
 
     def flush(self) -> QPC | None:
-        """At the end of a run: the QPC of the last, incomplete window if it is at least half full."""
+        """At the end of a run: the next window the stream still owes, one per call, None when there is none left.
+        First every complete window not given yet (``add`` looks at the result only once the tracker's running
+        distance says a window may be complete: where that lags the result's, as after a re-initialisation,
+        complete windows are still waiting at the end), then the last, incomplete window if it is at least half
+        full. Called until None, the stream has given the windows :func:`chunk` cuts from the final result (those
+        with enough points), plus that partial one."""
+        cfg = self.config
+        if self._partial_given:
+            return None
         result = self.vo.result()
         dist = travelled_distance(result) if len(result) else np.zeros(1)
-        if dist[-1] - self._next_start < 0.5 * self.config.window_m:
+        while self._next_start + cfg.window_m <= dist[-1] + 1e-9:   # complete, as window_starts has it
+            qpc = build_qpc(result, self._next_start, cfg, dist)
+            self._next_start += cfg.step_m
+            if qpc is not None:
+                return qpc
+        if dist[-1] - self._next_start < 0.5 * cfg.window_m:
             return None
-        qpc = build_qpc(result, self._next_start, self.config, dist)
-        self._next_start += self.config.step_m
+        qpc = build_qpc(result, self._next_start, cfg, dist)
+        self._next_start += cfg.step_m
+        self._partial_given = True
         return qpc
+
+    def flush_all(self) -> list[QPC]:
+        """Every window :meth:`flush` still gives, in order."""
+        out = []
+        while (qpc := self.flush()) is not None:
+            out.append(qpc)
+        return out

@@ -93,6 +93,23 @@ class VOResult:
         return float(self.valid.mean()) if len(self) else 0.0
 
     @property
+    def frame_segments(self) -> np.ndarray | None:
+        """(n,) int64: the VO segment (0, then 1, ... after each re-initialisation: a new, separately scaled VO
+        frame) of each frame's pose, -1 where the frame has none. From ``info["frame_segments"]`` (our tracker
+        writes it; its first n entries for a result cut to its first n frames); a run without it that calls
+        itself one segment (``info["segments"]`` 1 or absent, as an imported trajectory) has every pose in
+        segment 0; None where the run does not tell."""
+        given = self.info.get("frame_segments")
+        if given is None:
+            if self.info.get("segments", 1) != 1:
+                return None
+            return np.where(self.valid, 0, -1).astype(np.int64)
+        given = np.asarray(given, dtype=np.int64).reshape(-1)
+        if len(given) < len(self):
+            return None
+        return np.where(self.valid, given[:len(self)], -1)
+
+    @property
     def positions(self) -> np.ndarray:
         """(n, 3) camera centres in the world frame (nan where no pose)."""
         return self.world_from_cam[:, :3, 3]

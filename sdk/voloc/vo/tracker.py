@@ -782,15 +782,27 @@ class VisualOdometry:
         kf_scale: dict[int, float] = {}
         known = [k.scale for k in self.keyframes if k.scale is not None]
         fallback = known[0] if known else 1.0
+
+        def frame_world(i: int) -> np.ndarray | None:
+            """Frame ``i``'s metric world_from_cam: its keyframe's, times its scaled pose relative to it (None
+            while that keyframe has no world pose)."""
+            f = self.frames[i]
+            if not f.status.has_pose or f.keyframe not in kf_world:
+                return None
+            rel = f.kf_from_cam.copy()
+            rel[:3, 3] *= kf_scale[f.keyframe]
+            return kf_world[f.keyframe] @ rel
+
         for si, seg in enumerate(self.segments):
             end = self.segments[si + 1].first_keyframe if si + 1 < len(self.segments) else len(self.keyframes)
             kfs = self.keyframes[seg.first_keyframe:end]
             seg_known = [k.scale for k in kfs if k.scale is not None]
             first_scale = seg_known[0] if seg_known else fallback
-            if seg.anchor_frame >= 0 and np.isfinite(world_from_cam[seg.anchor_frame]).all():
-                base = world_from_cam[seg.anchor_frame].copy()
-            else:
-                base = np.eye(4)
+            # A new segment starts where the last one's last good frame was. That frame is seldom a keyframe, so
+            # its pose comes from its keyframe's (placed by the segments before); the world origin only for the
+            # first segment (or an anchor without a pose).
+            anchor = frame_world(seg.anchor_frame) if seg.anchor_frame >= 0 else None
+            base = anchor if anchor is not None and np.isfinite(anchor).all() else np.eye(4)
             prev = None
             for k in kfs:
                 s = k.scale if k.scale is not None else first_scale
@@ -804,15 +816,17 @@ class VisualOdometry:
                 prev = k
             for k in kfs:
                 world_from_cam[k.frame] = kf_world[k.id]
-        for i, f in enumerate(self.frames):
-            if f.status.has_pose and f.keyframe in kf_world:
-                rel = f.kf_from_cam.copy()
-                rel[:3, 3] *= kf_scale[f.keyframe]
-                world_from_cam[i] = kf_world[f.keyframe] @ rel
+        for i in range(n):
+            pose = frame_world(i)
+            if pose is not None:
+                world_from_cam[i] = pose
         status = [f.status for f in self.frames]
+        frame_segments = [-1] * n   # the segment of each frame's pose (-1: none)
         for i in range(n):
             if status[i].has_pose and not np.isfinite(world_from_cam[i]).all():
                 status[i] = FrameStatus.LOST
+            elif status[i].has_pose:
+                frame_segments[i] = self.keyframes[self.frames[i].keyframe].segment
 
         points = self._metric_points(kf_world, kf_scale)
 
@@ -820,7 +834,8 @@ class VisualOdometry:
         fps = self._timing["frames"] / self._timing["seconds"] if self._timing["seconds"] > 0 else None
         return VOResult(world_from_cam, status, points, np.array([k.frame for k in self.keyframes]), up_world=up,
                         scale=self._scale.scale, info={"config": self.config.to_dict(), "fps": fps,
-                                                       "segments": len(self.segments)})
+                                                       "segments": len(self.segments),
+                                                       "frame_segments": frame_segments})
 
 
 def run_vo(frames, K: np.ndarray | None, config: VOConfig | None = None, progress=None) -> VOResult:
