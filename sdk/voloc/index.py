@@ -187,7 +187,8 @@ class DescriptorIndex:
     def _check_query(self, query) -> np.ndarray:
         # normalised in float64: a float32 norm overflows for values near 1e19 (the query became zeros and
         # matched rows 0, 1, 2) and underflows for tiny ones (cosines of 3)
-        q = np.asarray(query, dtype=np.float32)   # as it travels; beyond float32's range it is inf
+        with np.errstate(over="ignore"):   # refused just below, by name
+            q = np.asarray(query, dtype=np.float32)   # as it travels; beyond float32's range it is inf
         if q.ndim != 1 or q.shape[0] != self.dim:
             raise ValueError(f"descriptor has {q.size} values, this map's descriptors have {self.dim}")
         if not np.all(np.isfinite(q)):
