@@ -332,6 +332,12 @@ def test_a_vo_cache_is_reused_only_for_the_frames_it_was_made_from(seq04, tmp_pa
     save_result(cache, short)
     with pytest.raises(DatasetError, match=r"40 frames\) than .* \(51 frames\)"):
         run_vo_cached(seq04, cache)
+    older = dict(old.info, segments=2)   # an older voloc's run of two segments: no frame_segments recorded
+    del older["frame_segments"]
+    save_result(cache, VOResult(old.world_from_cam, old.status, old.points, old.keyframes, info=older))
+    rerun = run_vo_cached(seq04, cache)   # its later segments were misplaced: run again, and replaced
+    np.testing.assert_array_equal(rerun.world_from_cam, first.world_from_cam)
+    assert load_result(cache).info["frame_segments"] == first.info["frame_segments"]
     for bad in (b"", np.zeros(3)):
         if isinstance(bad, bytes):
             cache.write_bytes(bad)

@@ -12,6 +12,7 @@ DIR``, as written by ``tools/export/make_submaps.py``, else cut from ``--lidar``
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import time
@@ -20,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json
+
+log = logging.getLogger("voloc.recall")
 
 
 def register(subparsers) -> None:
@@ -103,7 +106,8 @@ def frames_fingerprint(seq) -> str:
 def run_vo_cached(seq, vo_cache=None, progress=None):
     """Our VO over a sequence on one thread, read from / written to ``vo_cache`` (``.npz``) when given.
     ``progress(frame, frames)`` is called every 500 frames. A cache made from other frames (another frame count,
-    or other first / last images when it recorded them) is refused with ``DatasetError`` naming it."""
+    or other first / last images when it recorded them) is refused with ``DatasetError`` naming it; a run of
+    several VO segments from before voloc recorded each frame's segment is run again and replaced."""
     import cv2
 
     from .vo import VisualOdometry, config_from_preset
@@ -118,7 +122,12 @@ def run_vo_cached(seq, vo_cache=None, progress=None):
             raise DatasetError(f"the VO cache holds a run over other frames ({len(result.world_from_cam)} frames"
                                f"{'' if made_from is None else ', other images'}) than {seq.seq_dir} "
                                f"({len(seq)} frames); delete it or name another --vo-cache", vo_cache)
-        return result
+        if result.frame_segments is not None:
+            return result
+        # A run of several VO segments saved before voloc recorded each frame's segment (session 21): its later
+        # segments start at the world origin, and its windows cannot tell their segments apart. Run it again.
+        log.warning("%s: a VO run of %s segments from an older voloc (its later segments misplaced); running the "
+                    "VO again and replacing it", vo_cache, result.info.get("segments"))
     cv2.setNumThreads(1)
     vo = VisualOdometry(seq.calib.K, config_from_preset("kitti"))
     for i in range(len(seq)):
