@@ -154,6 +154,9 @@ def test_a_segment_after_a_reinitialisation_continues_where_the_last_one_ended(s
     moved, true_moved = pos[second[-1]] - pos[second[0]], truth[second[-1]] - truth[second[0]]
     assert np.linalg.norm(moved) == pytest.approx(np.linalg.norm(true_moved), rel=0.1)
     assert moved[2] > 0.95 * np.linalg.norm(moved)   # on along the road (+z), as the first segment drove
+    # the noise frames were sharp and the VO lost them: they stay out of the sharpness history, so the real frames
+    # after them are not taken for blurred (five of them were BAD_IMAGE)
+    assert FrameStatus.BAD_IMAGE not in result.status[36:]
 
 
 @needs_kitti

@@ -253,7 +253,8 @@ class VisualOdometry:
         self._cam_from_world: np.ndarray | None = None  # last good pose (VO units)
         self._last_good_frame = -1
         self._lost_count = 0
-        self._sharpness: list[float] = []
+        self._sharpness: list[float] = []   # of the last frames the VO tracked (not lost)
+        self._sharp = 0.0
         self._blur_rejects = 0
         self._scale = ScaleFilter(cfg.camera_height_m, cfg.scale_window)
         self._kf_seen_at_last = 0
@@ -284,6 +285,8 @@ class VisualOdometry:
             status = self.frames[-1].status
         else:
             status = self._track_good(grey, index)
+        if status not in (FrameStatus.BAD_IMAGE, FrameStatus.LOST):
+            self._sharpness = (self._sharpness + [self._sharp])[-10:]
         self._timing["frames"] += 1
         self._timing["seconds"] += time.perf_counter() - t0
         if self.progress is not None:
@@ -373,8 +376,8 @@ class VisualOdometry:
                 return False
             self._sharpness.clear()
         self._blur_rejects = 0
-        self._sharpness = (self._sharpness + [sharp])[-10:]
-        return True
+        self._sharp = sharp   # joins the history once tracked (track): frames the VO lost there (noise, glare)
+        return True           # must not become the sharpness the next real frames are judged by
 
     # ------------------------------------------------------------------------------------------------------------
     # corners
