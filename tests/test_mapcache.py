@@ -92,7 +92,7 @@ def test_cut_transfer_is_resumed_with_a_range_request(server, tmp_path):
     first, second = (int(r.split("=")[1].rstrip("-")) for r in ranges[1:])
     assert 0 < first <= size // 3 and first < second <= first + size // 4
     assert all(h.get("if-range") == f'"{server.sha256}"' for m, p, h in server.requests if h.get("range"))
-    assert server.full_downloads == 1
+    assert server.file_requests == 2   # the first answer refused by its ETag, the second taken (not 6 whole files)
     assert first in seen and second in seen  # progress restarts from the resumed size, not from 0
 
 
@@ -311,3 +311,25 @@ def test_fetch_from_the_real_server_and_the_fetch_command(map_path, tmp_path, ca
         seen = []
         path = _cache(cache_dir, api_key="k").fetch(f"{url}/v1/maps/city", progress=lambda d, n: seen.append(d))
         assert _sha(path) == sha and seen[0] == map_path.stat().st_size // 2
+
+
+def test_a_map_that_changes_during_its_download_is_fetched_in_its_new_version(server, tmp_path):
+    """The manifest names one version, the file server already holds the next: the file used to be downloaded whole
+    six times and the fetch end as "interrupted"; now its ETag is checked and the manifest read once more."""
+    new_map = make_map(tmp_path / "v2.vlmap", 150, seed=9, map_id="city")[0]
+
+    class Swapping(Transport):
+        swapped = False
+
+        def manifest(self, map_id):
+            m = super().manifest(map_id)
+            if not Swapping.swapped:
+                Swapping.swapped = True
+                server.set_map(new_map)   # the new version goes up right after the first manifest
+            return m
+
+    cache = _cache(tmp_path / "cache", transport_factory=lambda base: Swapping(base, timeout=(1, 5), retries=0,
+                                                                            sleep=lambda s: None))
+    path = cache.fetch(f"{server.url}/v1/maps/city")
+    assert _sha(path) == server.sha256 == _sha(new_map)
+    assert server.file_requests == 2   # the first answer refused by its ETag, the second taken (not 6 whole files)

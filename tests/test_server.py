@@ -370,3 +370,25 @@ def test_multi_worker_config_carries_verify_k(tmp_path, monkeypatch):
     monkeypatch.setenv("VOLOC_SERVE_CONFIG", json.dumps({"maps": [str(a)], "aggregator": None}))
     assert app_from_env().state.localizer.verify_k == DEFAULT_TOP_K   # the verifier's default (50)
     assert app_from_env().state.localizer.verifier.config.descriptor_weight == 0.2   # and its tie-breaker
+
+
+def test_a_single_api_key_string_is_one_key_and_bad_settings_open_no_map(tmp_path):
+    """api_keys="s3cret" accepted each of its characters as a key (and refused the key); a bad max_body_bytes or
+    batch_window failed after the maps were opened, naming neither; a JSON body nested too deep was a plain-text
+    500 that clients retried."""
+    import os
+
+    path, _, _ = make_map(tmp_path / "k.vlmap", 10, map_id="k")
+    with uvicorn_server(create_app(path, api_keys="s3cret", verify_k=0)) as url:
+        assert [requests.get(url + "/v1/maps", headers={"X-API-Key": k}).status_code for k in ("s3cret", "s", "3")] \
+            == [200, 401, 401]
+        r = requests.post(url + "/v1/localize", data=b"[" * 100000,
+                          headers={"Content-Type": "application/json", "X-API-Key": "s3cret"})
+        assert r.status_code == 422 and r.json()["error"] == "invalid_request"
+    fds = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else None
+    for kwargs, named in (({"max_body_bytes": "1MB"}, "max_body_bytes"), ({"max_body_bytes": 0}, "max_body_bytes"),
+                          ({"batch_window": "1ms"}, "batch_window"), ({"batch_window": -1.0}, "batch_window")):
+        with pytest.raises(ValueError, match=named):
+            create_app(path, verify_k=0, **kwargs)
+    if fds is not None:
+        assert len(os.listdir("/proc/self/fd")) == fds   # no map left open

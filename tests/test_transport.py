@@ -169,3 +169,47 @@ def test_qpc_free_space_is_dropped_first_for_a_server_that_refuses_it(server):
         t.localize_qpc("t", points, heading=0.5, path=path, free=free)
     last = wire.decode_qpc_request(server.bodies[-1])
     assert last.heading is None and last.free is None
+
+
+def test_redirects_are_refused_so_the_api_key_stays_with_its_server():
+    """A 302 to another host was followed with X-API-Key on it (requests strips only Authorization)."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    seen = []
+
+    class Redirect(BaseHTTPRequestHandler):
+        def do_GET(self):
+            seen.append(self.headers.get("X-API-Key"))
+            self.send_response(302)
+            self.send_header("Location", "http://127.0.0.2:9/elsewhere")
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Redirect)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        with Transport(f"http://127.0.0.1:{httpd.server_address[1]}", api_key="TOPSECRET", retries=0) as t:
+            with pytest.raises(ServerError, match="redirects \\(302\\) to 'http://127.0.0.2:9/elsewhere'"):
+                t.health()
+        assert seen == ["TOPSECRET"]   # only the server it was meant for saw it
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+
+
+def test_downloads_ask_for_the_bytes_as_stored_and_a_changed_file_is_named(server, tmp_path):
+    """Accept-Encoding: identity (a compressed body's length and offsets are not the file's); a file whose ETag
+    is not the expected one raises MapChangedError before any byte is written."""
+    from voloc.errors import MapChangedError
+
+    with Transport(server.url, retries=0) as t, open(tmp_path / "part", "wb") as out:
+        assert t.download(server.map_id, out) == len(server.data)
+        assert server.requests[-1][2].get("accept-encoding") == "identity"
+    with Transport(server.url, retries=0) as t, open(tmp_path / "other", "wb") as out:
+        with pytest.raises(MapChangedError, match="changed on the server"):
+            t.download(server.map_id, out, etag='"' + "0" * 64 + '"')
+    assert (tmp_path / "other").stat().st_size == 0

@@ -113,6 +113,11 @@ class DownloadError(MapServiceError, OSError):
     manifest, or a file that is not a valid map); nothing was put into the cache."""
 
 
+class MapChangedError(DownloadError):
+    """The map file changed on the server during its download (its ETag is not the manifest's digest): fetch the
+    manifest again."""
+
+
 class WireFormatError(VolocError, ValueError):
     """A request or response body of the voloc wire format is malformed: wrong magic, version, length, or values
     that are not finite. The message names the field."""

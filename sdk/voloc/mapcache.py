@@ -46,7 +46,8 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from .atomic import _fsync_directory, write_atomic
-from .errors import DownloadError, MapFormatError, MapNotFoundError, OfflineError, RequestRejectedError, ServerError
+from .errors import (DownloadError, MapChangedError, MapFormatError, MapNotFoundError, OfflineError,
+                     RequestRejectedError, ServerError)
 from .transport import DEFAULT_TIMEOUT, Progress, Transport
 
 log = logging.getLogger("voloc.mapcache")
@@ -152,35 +153,43 @@ class MapCache:
         map_id = map_id or url_map_id
         with self._transport_factory(base) as transport:
             try:
-                manifest = self._manifest(transport, map_id)
-            except (OfflineError, ServerError) as exc:
-                cached = self.cached(url_or_path, map_id=map_id)
-                if cached is not None:
-                    log.warning("%s: map server unavailable (%s); using the cached copy %s", base, exc, cached)
-                    return cached
-                raise OfflineError(f"{url_or_path}: the map server is unavailable and the map is not cached "
-                                   f"in {self.root} ({exc})", url=str(url_or_path)) from exc
-            entry = self.entry(base, manifest["id"])
-            if self._is_current(entry, manifest):
+                return self._fetch(transport, url_or_path, base, map_id, progress)
+            except MapChangedError as exc:   # a new version went up during the download: its manifest, once more
+                log.info("%s; reading the manifest again", exc)
+                return self._fetch(transport, url_or_path, base, map_id, progress)
+
+    def _fetch(self, transport: Transport, url_or_path, base: str, map_id: str | None,
+               progress: Progress | None) -> Path:
+        try:
+            manifest = self._manifest(transport, map_id)
+        except (OfflineError, ServerError) as exc:
+            cached = self.cached(url_or_path, map_id=map_id)
+            if cached is not None:
+                log.warning("%s: map server unavailable (%s); using the cached copy %s", base, exc, cached)
+                return cached
+            raise OfflineError(f"{url_or_path}: the map server is unavailable and the map is not cached "
+                               f"in {self.root} ({exc})", url=str(url_or_path)) from exc
+        entry = self.entry(base, manifest["id"])
+        if self._is_current(entry, manifest):
+            return entry.file
+        entry.folder.mkdir(parents=True, exist_ok=True)
+        with _FileLock(entry.lock, self.lock_timeout):
+            self._settle(entry)
+            if self._is_current(entry, manifest):  # another process finished it while we waited
                 return entry.file
-            entry.folder.mkdir(parents=True, exist_ok=True)
-            with _FileLock(entry.lock, self.lock_timeout):
-                self._settle(entry)
-                if self._is_current(entry, manifest):  # another process finished it while we waited
-                    return entry.file
-                try:
-                    return self._download(transport, entry, manifest, base, progress)
-                except (OfflineError, ServerError) as exc:   # cut off, or the file's server failing
-                    cached = self._verified(entry)
-                    if cached is None:
-                        if isinstance(exc, ServerError):
-                            raise
-                        raise OfflineError(f"{url_or_path}: download interrupted and no earlier version is "
-                                           f"cached ({exc}); the partial file is kept and resumed next time",
-                                           url=str(url_or_path)) from exc
-                    log.warning("%s: download of version %s interrupted (%s); using the cached version %s", base,
-                                manifest["version"], exc, (entry.metadata() or {}).get("version"))
-                    return cached
+            try:
+                return self._download(transport, entry, manifest, base, progress)
+            except (OfflineError, ServerError) as exc:   # cut off, or the file's server failing
+                cached = self._verified(entry)
+                if cached is None:
+                    if isinstance(exc, ServerError):
+                        raise
+                    raise OfflineError(f"{url_or_path}: download interrupted and no earlier version is "
+                                       f"cached ({exc}); the partial file is kept and resumed next time",
+                                       url=str(url_or_path)) from exc
+                log.warning("%s: download of version %s interrupted (%s); using the cached version %s", base,
+                            manifest["version"], exc, (entry.metadata() or {}).get("version"))
+                return cached
 
     def cached(self, url_or_path: str | os.PathLike, *, map_id: str | None = None) -> Path | None:
         """The cached, digest-checked file for a map URL without any network access, or None. With no map id

@@ -181,6 +181,12 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
     for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):   # before any map is opened
         if int(value) != value or value < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    for name, value, low in (("max_body_bytes", max_body_bytes, 1), ("batch_window", batch_window, 0)):
+        if isinstance(value, (bool, str)) or not isinstance(value, (int, float)) or not value >= low \
+                or (name == "max_body_bytes" and int(value) != value) or value == float("inf"):
+            raise ValueError(f"{name} must be a finite number >= {low}, got {value!r}")
+    if isinstance(api_keys, (str, bytes)):   # one key, not a key per character
+        api_keys = [api_keys.decode() if isinstance(api_keys, bytes) else api_keys]
     from .verify import VerifyConfig
 
     VerifyConfig(descriptor_weight=descriptor_weight)   # its own check (ValueError naming the field)
@@ -362,8 +368,9 @@ class _Localizer:
             if content_type.startswith("application/json") or (not content_type and body[:1] == b"{"):
                 try:
                     obj = json.loads(body)
-                except ValueError as exc:
-                    raise WireFormatError(f"JSON request is not valid JSON ({exc})") from None
+                except (ValueError, RecursionError) as exc:   # nested too deep: 422 too, not a 500 retried
+                    raise WireFormatError(f"JSON request is not valid JSON ({type(exc).__name__}: "
+                                          f"{str(exc)[:80]})") from None
                 named = obj.get("map_id") if isinstance(obj, dict) else None   # the body may name the map
                 if named is not None and not isinstance(named, str):
                     raise WireFormatError(f"map_id in the body must be a string, got {type(named).__name__}")

@@ -16,8 +16,11 @@ Retry policy (the same for every call; all voloc requests are idempotent, a sear
 When the retries run out: ``OfflineError`` (nothing answered, or never a whole answer) or ``ServerError`` (5xx or
 429). A success whose body is not the protocol's JSON (a proxy's page) is a ``ServerError`` too. Other answers map
 to ``AuthenticationError`` (401, 403), ``MapNotFoundError`` (404), ``RequestRejectedError`` (other 4xx); each
-carries the URL, the status and the server's ``detail``. One ``Transport`` per thread (a requests session is
-not meant to be shared); ``close()`` or a ``with`` block releases its connections.
+carries the URL, the status and the server's ``detail``. Redirects are not followed (the API key would travel
+with them to wherever they point): a 3xx is a ``ServerError`` naming its ``Location``. Map files are asked for as
+stored (``Accept-Encoding: identity``), and one whose ETag is not the manifest's digest raises
+``MapChangedError`` before a byte is written. One ``Transport`` per thread (a requests session is not meant to be
+shared); ``close()`` or a ``with`` block releases its connections.
 """
 
 from __future__ import annotations
@@ -33,8 +36,8 @@ import requests
 
 from . import __version__
 from . import wire
-from .errors import (AuthenticationError, MapNotFoundError, OfflineError, RequestRejectedError, ServerError,
-                     DownloadError)
+from .errors import (AuthenticationError, DownloadError, MapChangedError, MapNotFoundError, OfflineError,
+                     RequestRejectedError, ServerError)
 
 log = logging.getLogger("voloc.transport")
 
@@ -142,7 +145,7 @@ class Transport:
         from byte 0. ``progress(done, total)`` is called as bytes arrive, first with the resumed size. A transfer
         cut in the middle raises ``OfflineError`` after flushing what arrived, so the caller can resume.
         """
-        headers = {}
+        headers = {"Accept-Encoding": "identity"}   # bytes as stored: offsets, lengths and the digest agree
         if offset > 0:
             headers["Range"] = f"bytes={offset}-"
             if etag:
@@ -156,6 +159,10 @@ class Transport:
                     return offset  # already complete
                 raise DownloadError(f"{r.url}: range from byte {offset} not satisfiable (file is {total} bytes)",
                                     url=r.url, status=416)
+            sent_etag = r.headers.get("ETag")
+            if etag and sent_etag and sent_etag != etag:   # another version than the manifest's
+                raise MapChangedError(f"{r.url}: the map changed on the server since its manifest (ETag {sent_etag}, "
+                                      f"expected {etag})", url=r.url, status=r.status_code)
             if r.status_code == 206:
                 start = _start_from_content_range(r.headers.get("Content-Range"))
                 if start != offset:
@@ -179,7 +186,7 @@ class Transport:
                     done += len(block)
                     if progress:
                         progress(done, total)
-            except (requests.ConnectionError, requests.Timeout, requests.exceptions.ChunkedEncodingError) as exc:
+            except TRANSIENT_ERRORS as exc:   # cut off, or a body that does not decode
                 out.flush()
                 raise OfflineError(f"{r.url}: transfer cut after {done} bytes ({_reason(exc)})", url=r.url) from exc
             out.flush()
@@ -206,7 +213,7 @@ class Transport:
             last = attempt == self.retries
             try:
                 r = self.session.request(method, url, params=params, data=data, headers=headers,
-                                         timeout=self.timeout, stream=stream)
+                                         timeout=self.timeout, stream=stream, allow_redirects=False)
             except TRANSIENT_ERRORS as exc:   # no answer, or one cut off mid-body
                 if last:
                     raise OfflineError(f"{url}: the map server could not be reached after {attempt + 1} attempt(s) "
@@ -216,6 +223,11 @@ class Transport:
                 self._sleep(delay)
                 continue
             status = r.status_code
+            if 300 <= status < 400 and status not in allow:   # followed, it would carry the API key elsewhere
+                r.close()
+                raise ServerError(f"{url}: the server redirects ({status}) to {r.headers.get('Location')!r}; voloc "
+                                  "does not follow redirects (the API key would go with it): use that URL",
+                                  url=url, status=status)
             if status < 400 or status in allow:
                 return r
             detail, code = _error_detail(r)
