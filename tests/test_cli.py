@@ -189,6 +189,32 @@ def test_json_reports_are_written_atomically_into_new_folders(tmp_path):
     assert json.loads(path.read_text()) == {"a": 1.5} and sorted(p.name for p in path.parent.iterdir()) == ["r.json"]
 
 
+def test_build_map_refuses_an_output_it_could_not_write_before_any_work(tmp_path, capsys):
+    """--out a folder, or in a folder it cannot write, failed at the very end with a raw OSError naming a
+    temporary file."""
+    folder = _submap_folder(tmp_path / "sm")
+    (tmp_path / "d.vlmap").mkdir()
+    assert main(["build-map", "--submaps", str(folder), "--out", str(tmp_path / "d.vlmap"), "--force",
+                 "--no-descriptors", "--no-progress"]) == 2
+    assert "d.vlmap: is a folder" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert main(["build-map", "--submaps", str(folder), "--out", str(tmp_path / "file" / "m.vlmap"),
+                 "--no-descriptors", "--no-progress"]) == 2
+    assert "m.vlmap: its folder cannot be made" in capsys.readouterr().err
+
+
+def test_a_closed_output_pipe_ends_the_command_without_a_traceback():
+    """`voloc --version | head -0`: the reader is gone before voloc writes (it prints after ~0.4 s of imports)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "voloc.cli", "--version"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) in (0, 1) and "Traceback" not in err and "BrokenPipe" not in err
+
+
 def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
     from voloc.gpccli import _folder_config
 

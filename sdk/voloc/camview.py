@@ -27,7 +27,8 @@ A view (:func:`view_cloud`) is made without any world model, from the sub-map's 
    way the mapping drive went, level, ``camera_below_centre_m`` under the box centre (a query's box is centred
    4 m above its camera);
 2. each camera projects the points (KITTI's camera 0) into z-buffers whose cell matches a point's footprint
-   (``footprint`` x the 0.1 m voxel at its depth, in cells of ``levels`` px), so that near surfaces hide what is
+   (``footprint`` x the 0.1 m voxel at its depth, in the smallest of the ``levels`` px cells at least that large,
+   the largest beyond them), so that near surfaces hide what is
    behind them although the LiDAR left gaps between their points;
 3. a jittered grid of rays (one per ``grid_px`` cell, as ``tools/export/make_pseudo_queries.py`` casts them)
    takes the nearest surface of each ray; points off the road are kept with probability ``keep_off_ground``
@@ -77,7 +78,7 @@ class ViewConfig:
     depth_noise: float = 0.004     # depth sigma / distance^2 (1/m)
     footprint: float = 0.5         # a point covers this x voxel_m at its depth ...
     voxel_m: float = 0.1
-    levels: tuple[int, ...] = (4, 8, 16)   # ... in the z-buffer with the nearest of these cell sizes (px)
+    levels: tuple[int, ...] = (4, 8, 16)   # ... in the z-buffer cell of these sizes (px) that covers it
     keep_off_ground: float = 0.8
     ground_band_m: float = 0.3     # points this close above the road count as road (always kept)
     seed: int = 0

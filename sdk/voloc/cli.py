@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from . import __version__
@@ -55,16 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if args.version:
-        print(versions())
-        return 0
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
+    """The ``voloc`` command: 0 done, 1 a library error (printed, naming its file or value), 2 a usage error,
+    130 interrupted (Ctrl-C, while the commands load too); a closed output pipe (``voloc map info M | head``) ends
+    it quietly."""
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                            format="%(levelname)s %(name)s: %(message)s")
+        if args.version:
+            print(versions())
+            return 0
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
         return int(args.func(args) or 0)
     except VolocError as exc:
         print(f"voloc: error: {exc}", file=sys.stderr)
@@ -72,6 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("voloc: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:   # the reader went away: no traceback, and none from the interpreter's final flush
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

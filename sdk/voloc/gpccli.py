@@ -3,6 +3,7 @@ encoder, describe them with the aggregator and write the map file (:func:`voloc.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -127,7 +128,14 @@ def _build_map(args) -> int:
     out = Path(args.out)
     if out.exists() and not args.force:
         raise OutputExistsError(f"{out} exists (use --force to overwrite)")
-    out.parent.mkdir(parents=True, exist_ok=True)   # not found only when the file is written, after all the work
+    try:   # checked now: the file is written after all the work
+        out.parent.mkdir(parents=True, exist_ok=True)
+        problem = "is a folder" if out.is_dir() else None if os.access(out.parent, os.W_OK) else "not writable"
+    except OSError as exc:
+        problem = f"its folder cannot be made ({exc.strerror})"
+    if problem:
+        print(f"voloc: error: --out {out}: {problem}", file=sys.stderr)
+        return 2
     encoder_path = Path(args.encoder) if args.encoder else default_encoder_path()
     if not encoder_path.is_file():
         raise ModelError(f"GPC encoder not found at {encoder_path}; pass --encoder PATH "

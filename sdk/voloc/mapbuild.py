@@ -28,7 +28,9 @@ verified R@1 (re-rank 50) is 100 / 80.0 / 60.2 at 50 m, 100 / 87.3 / 65.2 at 80 
 (the HDL-64E's reach); 80 m also makes smaller maps than 120 m (``tools/export/README.md``, "The whole map").
 
 With ``revisits=True`` a box also takes the scans of a later pass through it (loops), which keeps the box open
-until then; ``revisits=False`` uses only the pass that contains the key frame.
+until then; ``revisits=False`` uses only the pass that contains the key frame. So memory is bounded on a drive
+without loops only: boxes waiting for their revisit stay open (measured on KITTI 00's poses: up to 160 boxes open
+at once with revisits, 18 without; a box holds ~6-30 MB), a few GB on the longest looping drives.
 
 Segments are yielded in the order they are completed (by their last reaching scan, which is key order on a
 drive without loops); ``Segment.id`` is the key index, so ``sorted(..., key=lambda s: s[0].id)`` restores it.
@@ -392,7 +394,7 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
 
         why = f" ({len(skipped)} skipped: no points, or NaN)" if skipped else ""
         raise DatasetError(f"no sub-maps to build a map from{why}",
-                           (meta or {}).get("source") or (meta or {}).get("submaps"))
+                           (meta or {}).get("source") or (meta or {}).get("submaps") or out)
     rows.sort(key=lambda row: row[0].id)
     raw_points = [r[3] for r in rows]
     meta = {**(meta or {}), "feature_levels": feature_levels or None,
