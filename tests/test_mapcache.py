@@ -92,7 +92,7 @@ def test_cut_transfer_is_resumed_with_a_range_request(server, tmp_path):
     first, second = (int(r.split("=")[1].rstrip("-")) for r in ranges[1:])
     assert 0 < first <= size // 3 and first < second <= first + size // 4
     assert all(h.get("if-range") == f'"{server.sha256}"' for m, p, h in server.requests if h.get("range"))
-    assert server.file_requests == 2   # the first answer refused by its ETag, the second taken (not 6 whole files)
+    assert server.full_downloads == 1
     assert first in seen and second in seen  # progress restarts from the resumed size, not from 0
 
 
