@@ -237,7 +237,6 @@ def _cli(args) -> int:
                                limit=args.limit, progress=progress)
     finally:
         close()
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, result)
     if args.plot:
         plot_bandwidth(result, args.plot)

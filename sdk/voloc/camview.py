@@ -51,11 +51,11 @@ views of wrong places crowd out the right ones (36.4 / 24.4).
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .checks import finite
 from .qpc import QPCConfig, refine
 from .route import MAX_LINK_M
 from .sim.trajectory import kitti_camera
@@ -88,23 +88,23 @@ class ViewConfig:
             raise ValueError(f"ViewConfig.{name} must be {rule}, got {getattr(self, name)!r}")
 
         for name in ("half_window_m", "every_m", "footprint", "voxel_m"):
-            if not _finite(getattr(self, name)) or getattr(self, name) <= 0:
+            if not finite(getattr(self, name)) or getattr(self, name) <= 0:
                 bad(name, "a positive number")
-        if not _finite(self.max_range_m) or self.max_range_m <= 1:
+        if not finite(self.max_range_m) or self.max_range_m <= 1:
             bad("max_range_m", "a number > 1 (metres)")
         for name in ("camera_below_centre_m", "ground_band_m"):   # NaN: no point would be kept
-            if not _finite(getattr(self, name)):
+            if not finite(getattr(self, name)):
                 bad(name, "a finite number (metres)")
-        if not _finite(self.depth_noise) or self.depth_noise < 0:
+        if not finite(self.depth_noise) or self.depth_noise < 0:
             bad("depth_noise", "a finite number >= 0 (0: exact depths)")
-        if not _finite(self.keep_off_ground) or not 0.0 <= self.keep_off_ground <= 1.0:
+        if not finite(self.keep_off_ground) or not 0.0 <= self.keep_off_ground <= 1.0:
             bad("keep_off_ground", "in [0, 1]")
         for name, low in (("grid_px", 1), ("seed", 0)):
             value = getattr(self, name)
-            if not _finite(value) or int(value) != value or value < low:
+            if not finite(value) or int(value) != value or value < low:
                 bad(name, f"an integer >= {low}")
         levels = tuple(self.levels) if isinstance(self.levels, (tuple, list)) else ()
-        if (not levels or not all(_finite(c) and int(c) == c and c >= 1 for c in levels)
+        if (not levels or not all(finite(c) and int(c) == c and c >= 1 for c in levels)
                 or list(levels) != sorted(levels)):
             bad("levels", "increasing whole cell sizes >= 1 px")
 
@@ -112,16 +112,10 @@ class ViewConfig:
         return {**asdict(self), "levels": list(self.levels)}
 
 
-def _finite(value) -> bool:
-    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
-    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            and math.isfinite(value))
-
-
 def drive_neighbours(sequences, frames, centres, max_link_m: float = MAX_LINK_M) -> list[tuple[int, int]]:
     """For each sub-map, the indices of the key positions before and after it on its drive (-1: none): the same
     sequence, the neighbours in frame order, at most ``max_link_m`` away (``voloc.route``'s rule)."""
-    if not _finite(max_link_m) or max_link_m <= 0:
+    if not finite(max_link_m) or max_link_m <= 0:
         raise ValueError(f"drive_neighbours' max_link_m must be a positive number (metres), got {max_link_m!r}")
     centres = np.asarray(centres, np.float64).reshape(-1, 3)
     out = [(-1, -1)] * len(centres)

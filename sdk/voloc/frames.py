@@ -23,7 +23,9 @@ import numpy as np
 
 from .errors import DatasetError, FrameError
 
-_FLOAT_UNIT_MAX = 1.5   # as voloc.vo's tracker: float frames up to this hold grey levels in [0, 1]
+# Float frames whose values stay up to this hold grey levels in [0, 1] (a little above 1, an interpolation's
+# overshoot, is clipped); the VO's tracker reads them by the same rule.
+FLOAT_UNIT_MAX = 1.5
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 
@@ -46,7 +48,7 @@ def _grey(image: np.ndarray, index: int) -> np.ndarray:
         elif np.issubdtype(image.dtype, np.floating):
             if not np.isfinite(image).all():
                 raise FrameError("float frame with NaN or inf values", index)
-            if image.size and image.max() <= _FLOAT_UNIT_MAX:   # grey levels in [0, 1]: one bright pixel at 1.2
+            if image.size and image.max() <= FLOAT_UNIT_MAX:   # grey levels in [0, 1]: one bright pixel at 1.2
                 image = image * 255.0                            # no longer turns the frame black
         image = np.clip(image, 0, 255).astype(np.uint8)
     return image

@@ -14,9 +14,9 @@ stops ``margin_m`` short of its point (the point's own cell and the VO's depth n
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from .checks import finite
 
 FREE_CELL_M = 0.5      # raster cell
 FREE_MARGIN_M = 2.0    # a ray stops this far short of its point
@@ -31,11 +31,11 @@ def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL
     (N, 3) to ``points`` (N, 3), both in the box frame, each ray stopped ``margin_m`` short of its point and
     sampled every ``RAY_STEP_M`` or half a cell, whichever is shorter (0.25 m at the default 0.5 m cells)."""
     for name, value in (("half_m", half_m), ("cell_m", cell_m)):
-        if not _finite(value) or value <= 0:
+        if not finite(value) or value <= 0:
             raise ValueError(f"free_raster's {name} must be a positive number (metres), got {value!r}")
-    if not _finite(margin_m) or margin_m < 0:
+    if not finite(margin_m) or margin_m < 0:
         raise ValueError(f"free_raster's margin_m must be a finite number >= 0 (metres), got {margin_m!r}")
-    if not _finite(min_z_m):
+    if not finite(min_z_m):
         raise ValueError(f"free_raster's min_z_m must be a finite height (metres, box frame), got {min_z_m!r}")
     step = min(RAY_STEP_M, cell_m / 2)
     p, o = np.asarray(points, np.float64).reshape(-1, 3), np.asarray(origins, np.float64).reshape(-1, 3)
@@ -61,7 +61,7 @@ def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL
 
 def raster_centres(free: np.ndarray, cell_m: float = FREE_CELL_M) -> np.ndarray:
     """(M, 2) float32 box-frame centres of a raster's set cells (``cell_m`` metres)."""
-    if not _finite(cell_m) or cell_m <= 0:
+    if not finite(cell_m) or cell_m <= 0:
         raise ValueError(f"a free-space raster's cell_m must be a positive number (metres), got {cell_m!r}")
     free = np.asarray(free, bool)
     if free.ndim != 2 or free.shape[0] != free.shape[1]:
@@ -71,7 +71,3 @@ def raster_centres(free: np.ndarray, cell_m: float = FREE_CELL_M) -> np.ndarray:
     return np.column_stack([(i - side // 2 + 0.5) * cell_m, (j - side // 2 + 0.5) * cell_m]).astype(np.float32)
 
 
-def _finite(value) -> bool:
-    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
-    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            and math.isfinite(value))

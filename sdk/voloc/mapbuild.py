@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .mapfile import MapWriteReport, Segment
+from .mapfile import MapWriteReport, Segment, unusable_points
 
 log = logging.getLogger("voloc.mapbuild")
 
@@ -364,7 +364,7 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
     t_encode = t_describe = 0.0
     with tempfile.TemporaryDirectory(prefix="voloc-views-") as kept:
         for segment, points in items:
-            reason = _unusable(points)
+            reason = unusable_points(points)
             if reason is not None:
                 log.warning("skipping sub-map %s (sequence %s, frame %s): %s", segment.id, segment.sequence,
                             segment.frame, reason)
@@ -412,16 +412,6 @@ def build_map(items: Iterable[tuple[Segment, np.ndarray]], out, encoder, aggrega
                        feature_levels=feature_levels if feature_levels > 1 else None)
     report.skipped[:0] = skipped
     return BuiltMap(report, sum(raw_points), t_encode, t_describe)
-
-
-def _unusable(points) -> str | None:
-    """Why a sub-map's points cannot be encoded (None: they can)."""
-    points = np.asarray(points)
-    if len(points) == 0:
-        return "no points"
-    if not np.isfinite(points).all():
-        return "points contain NaN or inf"
-    return None
 
 
 def _describe_views(rows: list, kept: Path, encoder, describe, views, on_view) -> list:

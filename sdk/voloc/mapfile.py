@@ -137,6 +137,15 @@ class MapWriteReport:
 # --------------------------------------------------------------------------------------------------- writing
 
 
+def unusable_points(points) -> str | None:
+    """Why a segment's points cannot be stored (or encoded): none, or NaN / inf in some; None when they can."""
+    points = np.asarray(points)
+    if len(points) == 0:
+        return "no points"
+    bad = int((~np.isfinite(points.astype(np.float64))).any(axis=1).sum())
+    return f"NaN or inf in {bad} of {len(points)} points" if bad else None
+
+
 def write_map(
     path: str | os.PathLike,
     segments: Sequence[Segment],
@@ -203,13 +212,7 @@ def write_map(
             n_features = pts.shape[1] - 3
         elif pts.shape[1] - 3 != n_features:
             raise ValueError(f"segment {seg.id}: {pts.shape[1] - 3} features, earlier segments have {n_features}")
-        reason = None
-        if len(pts) == 0:
-            reason = "no points"
-        else:
-            bad = int((~np.isfinite(pts.astype(np.float64))).any(axis=1).sum())
-            if bad:
-                reason = f"NaN or inf in {bad} of {len(pts)} points"
+        reason = unusable_points(pts)
         if reason is not None:
             log.warning("skipping segment %s (sequence %s, frame %s): %s", seg.id, seg.sequence, seg.frame, reason)
             skipped.append((seg.id, reason))

@@ -21,14 +21,13 @@ Normalisations, in order (every one documented, none hidden):
 from __future__ import annotations
 
 import logging
-import math
-import numbers
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .checks import check_number
 from .freespace import free_raster
 from .neighbors import NeighborIndex, search_blocks
 from .refine_workspace import Workspace as _Workspace
@@ -65,12 +64,12 @@ class QPCConfig:
         voxel or outlier K of 0 divide by zero, a negative window or voxel quietly give no windows or no
         de-duplication, a ``box_m`` of two values fail deep in the crop."""
         for name, (integer, low, low_allowed) in _QPC_LIMITS.items():
-            _check_number(f"QPCConfig.{name}", getattr(self, name), integer, low, low_allowed)
+            check_number(f"QPCConfig.{name}", getattr(self, name), integer, low, low_allowed)
         box = self.box_m
         if isinstance(box, (str, bytes)) or not hasattr(box, "__len__") or len(box) != 3:
             raise ValueError(f"QPCConfig.box_m must be three box lengths (x, y, z) in metres, got {box!r}")
         for value in box:
-            _check_number("QPCConfig.box_m", value, False, 0, False, shown=box)
+            check_number("QPCConfig.box_m", value, False, 0, False, shown=box)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,15 +88,6 @@ _QPC_LIMITS: dict[str, tuple[bool, float | None, bool]] = {
     "min_points": (True, 1, True),
     "threads": (True, 0, True),
 }
-
-
-def _check_number(name: str, value, integer: bool, low: float | None, low_allowed: bool, shown=None) -> None:
-    number = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
-    if number and math.isfinite(value) and (low is None or (value >= low if low_allowed else value > low)):
-        return
-    kind = "an integer" if integer else "a finite number"
-    where = "" if low is None else f" {'>=' if low_allowed else '>'} {low}"
-    raise ValueError(f"{name} must be {kind}{where}, got {value if shown is None else shown!r}")
 
 
 @dataclass
@@ -722,7 +712,7 @@ def motion_between(previous: QPC, current: QPC, max_tilt_deg: float = 3.0) -> np
     if np.degrees(np.arccos(np.clip(float(up0 @ up1), -1.0, 1.0))) > max_tilt_deg:
         return None
     step = current.gravity_from_world @ (current.centre_world - previous.centre_world)
-    if not np.all(np.isfinite(step)) or np.linalg.norm(step[:2]) > 2.0 * QPCConfig().window_m:
+    if not np.all(np.isfinite(step)) or np.linalg.norm(step[:2]) > 2.0 * QPCConfig.window_m:
         return None
     return step[:2]
 
@@ -756,10 +746,11 @@ class QPCStream:
         self._next_start = 0.0
         self._look_at = 0.0   # running distance before which the result is not built again
         self._partial_given = False   # flush() gave the last, partial window
+        self._final = None   # flush()'s (result, distance) of the run as it ended: one build for every call
 
     def add(self, frame: np.ndarray) -> QPC | None:
         self.vo.track(frame)
-        self._partial_given = False   # the run goes on
+        self._partial_given, self._final = False, None   # the run goes on
         cfg = self.config
         due = self._next_start + cfg.window_m
         running = getattr(self.vo, "travelled_m", None)
@@ -785,8 +776,10 @@ class QPCStream:
         cfg = self.config
         if self._partial_given:
             return None
-        result = self.vo.result()
-        dist = travelled_distance(result) if len(result) else np.zeros(1)
+        if self._final is None:
+            result = self.vo.result()
+            self._final = result, travelled_distance(result) if len(result) else np.zeros(1)
+        result, dist = self._final
         while self._next_start + cfg.window_m <= dist[-1] + 1e-9:   # complete, as window_starts has it
             qpc = build_qpc(result, self._next_start, cfg, dist)
             self._next_start += cfg.step_m

@@ -338,7 +338,6 @@ def _eval_recall(args) -> int:
         out.update({k: v for k, v in client.items() if k != "details"})
         details.update(client["details"], client_seconds=round(time.perf_counter() - t, 1))
     out["details"] = details
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, out)
     if args.plot:
         plot_recall_curves(curves, args.plot, title=f"{Path(args.map).stem}: Recall@K, {main['n_queries']} queries")
@@ -569,7 +568,6 @@ def _bench_query(args) -> int:
            "spectra and route rasters kept", "screen_k": n_screen,
            "aggregator": encoder.aggregator.path.name, "gpc_encoder": encoder.gpc.path.name,
            "load_average_1min": os.getloadavg()[0], "source": str(args.seq) if args.seq else f"synthetic {args.points}"}
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, out)
     _plot_stages(stages, args.png or str(Path(args.json).with_suffix(".png")))
     print(f"per query: refine {out['refine_ms_median']:.1f} ms, GPC {out['gpc_ms_median']:.1f} ms, aggregate "

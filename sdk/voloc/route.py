@@ -12,11 +12,12 @@ along either: ``Route.within`` keeps every nearby link's direction, not only the
 
 from __future__ import annotations
 
-import math
 import threading
 from collections import OrderedDict
 
 import numpy as np
+
+from .checks import finite
 
 MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
 SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
@@ -52,11 +53,11 @@ class Route:
         and that sub-map's box holds the road there: without the reach, the gate refused every right fit of
         the drive's last window, whose camera runs past the last centre (the twin of 10's window 44). A centre
         chained to neither neighbour stays as a point (a zero-length link)."""
-        if not _finite(end_reach_m) or end_reach_m < 0:
+        if not finite(end_reach_m) or end_reach_m < 0:
             raise ValueError(f"a route's end_reach_m must be >= 0 (0: none), got {end_reach_m!r}")
-        if not _finite(max_link_m) or max_link_m <= 0:   # NaN would chain every gap, however long
+        if not finite(max_link_m) or max_link_m <= 0:   # NaN would chain every gap, however long
             raise ValueError(f"a route's max_link_m must be a positive number (metres), got {max_link_m!r}")
-        if not _finite(smooth) or int(smooth) != smooth or smooth < 1:
+        if not finite(smooth) or int(smooth) != smooth or smooth < 1:
             raise ValueError(f"a route's smooth must be an integer >= 1 (1: the chords), got {smooth!r}")
         smooth = int(smooth)
         by_sequence: dict[str, list] = {}
@@ -160,12 +161,6 @@ class Route:
         dist = _link_distance(xy[:, None], a[None], (b - a)[None])   # (P, L)
         nearest = dist.argmin(axis=1)
         return dist[np.arange(len(xy)), nearest], direction[nearest]
-
-
-def _finite(value) -> bool:
-    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
-    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            and math.isfinite(value))
 
 
 def _link_distance(xy: np.ndarray, start: np.ndarray, delta: np.ndarray) -> np.ndarray:

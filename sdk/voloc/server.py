@@ -57,6 +57,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from . import __version__
+from .checks import finite
 from .errors import MapFormatError, VolocError, WireFormatError, require
 from .freespace import FREE_CELL_M
 from .index import DescriptorIndex
@@ -182,8 +183,7 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
         if int(value) != value or value < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
     for name, value, low in (("max_body_bytes", max_body_bytes, 1), ("batch_window", batch_window, 0)):
-        if isinstance(value, (bool, str)) or not isinstance(value, (int, float)) or not value >= low \
-                or (name == "max_body_bytes" and int(value) != value) or value == float("inf"):
+        if not finite(value) or value < low or (name == "max_body_bytes" and int(value) != value):
             raise ValueError(f"{name} must be a finite number >= {low}, got {value!r}")
     if isinstance(api_keys, (str, bytes)):   # one key, not a key per character
         api_keys = [api_keys.decode() if isinstance(api_keys, bytes) else api_keys]

@@ -59,7 +59,6 @@ step; a mismatch is reported as a warning and in ``originals_match``.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -72,6 +71,7 @@ from pathlib import Path
 import numpy as np
 
 from .argtypes import positive_int
+from .atomic import write_json
 from .errors import DatasetError, require
 from .mapfile import DEFAULT_BOX_SIZE, MapFile, Segment
 
@@ -493,11 +493,7 @@ def _cli(args) -> int:
     result["models"] = {"encoder": str(encoder_path), "decoder": str(decoder_path),
                         "decoder_sha256": decoder.sha256, "encoder_sha256": encoder.sha256}
     result["map"] = str(args.map)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from .atomic import write_atomic
-
-    write_atomic(out, [json.dumps(result, indent=2).encode() + b"\n"])
+    write_json(args.json, result)
     if args.plot:
         plot_storage(result, args.plot)
     draco = result["draco_bytes_at_same_chamfer"]
@@ -505,7 +501,7 @@ def _cli(args) -> int:
           f"chamfer {100 * result['chamfer_m']:.2f} cm, Draco at that chamfer "
           f"{'-' if draco is None else f'{draco:.0f} B'}, zstd float32 {result['zstd_only_bytes']} B; "
           f"encode {result['encode_ms_per_submap']:.0f} ms, decode {result['decode_ms_per_submap']:.0f} ms "
-          f"per sub-map -> {out}")
+          f"per sub-map -> {args.json}")
     return 0
 
 

@@ -94,6 +94,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from .checks import finite
 from .freespace import FREE_CELL_M, raster_centres
 from .route import direction_bits
 
@@ -127,25 +128,25 @@ class VerifyConfig:
             raise ValueError(f"VerifyConfig.{name} must be {rule}, got {getattr(self, name)!r}")
 
         for name in ("cell_m", "yaw_step_deg", "box_half_m", "screen_cell_m", "screen_yaw_step_deg"):
-            if not _finite(getattr(self, name)) or getattr(self, name) <= 0:
+            if not finite(getattr(self, name)) or getattr(self, name) <= 0:
                 bad(name, "a positive number")
         for name in ("yaw_step_deg", "screen_yaw_step_deg"):   # the step from the last yaw back to 0 is one step too
             if not _divides_circle(getattr(self, name)):
                 bad(name, "a whole fraction of 360 degrees (the yaws go round in equal steps, e.g. 10 or 15)")
-        if not _finite(self.min_z_m):
+        if not finite(self.min_z_m):
             bad("min_z_m", "a finite height (metres, box frame)")
-        if not _finite(self.max_shift_m) or self.max_shift_m < 0:
+        if not finite(self.max_shift_m) or self.max_shift_m < 0:
             bad("max_shift_m", ">= 0")
         for name, low in (("top_k", 0), ("screen_k", 0), ("dilate_cells", 0), ("peaks", 1)):
             value = getattr(self, name)
-            if not _finite(value) or int(value) != value or value < low:
+            if not finite(value) or int(value) != value or value < low:
                 bad(name, f"an integer >= {low}")
             object.__setattr__(self, name, int(value))   # 50.0 is 50 (it slices the shortlist)
         for name, zero in (("route_gate_m", "no gate"), ("free_weight", "no free-space term"),
                            ("descriptor_weight", "fit score alone")):
-            if not _finite(getattr(self, name)) or getattr(self, name) < 0:
+            if not finite(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, f">= 0 (0: {zero})")
-        if not _finite(self.route_heading_deg) or not 0 < self.route_heading_deg <= 180:
+        if not finite(self.route_heading_deg) or not 0 < self.route_heading_deg <= 180:
             bad("route_heading_deg", "in (0, 180]")
 
     def to_dict(self) -> dict:
@@ -212,7 +213,7 @@ class BevVerifier:
         """``points`` (N, 3+) in the query box frame; ``heading`` and ``path`` (the camera's,
         ``QPC.stats["heading_box_rad"]`` and ``QPC.path``) feed the route gate; ``free`` (``QPC.free``, a square
         bool raster of ``free_cell_m`` cells centred on the box) the free-space term (``free_weight``)."""
-        if free is not None and (not _finite(free_cell_m) or free_cell_m <= 0):
+        if free is not None and (not finite(free_cell_m) or free_cell_m <= 0):
             raise ValueError(f"the query's free_cell_m must be a positive number (metres), got {free_cell_m!r}")
         if heading is not None and not np.isfinite(heading):
             raise ValueError(f"the query's camera heading must be a finite angle in radians, got {heading!r}")
@@ -486,12 +487,6 @@ def verified_answers(ranked, rest=()) -> list[dict]:
     return [entry(c, a) for c, a in ranked] + [h.to_dict() for h in rest]
 
 
-def _finite(value) -> bool:
-    """Whether ``value`` is a finite real number (not a bool, a string or None)."""
-    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            and math.isfinite(value))
-
-
 def _divides_circle(step_deg: float) -> bool:
     """Whether a positive yaw step (degrees) goes round 360 in a whole number of steps, as many as
     ``np.arange(0, 360, step)`` makes (the step from the last yaw back to 0 is as long as the others)."""
@@ -540,14 +535,14 @@ class SequenceFilter:
 
     def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0,
                  memory: int = 10, decay: float = 0.9, tol_growth: float = 0.3):
-        if not _finite(gamma) or not 0.0 <= gamma < 1.0:
+        if not finite(gamma) or not 0.0 <= gamma < 1.0:
             raise ValueError(f"SequenceFilter gamma must be in [0, 1), got {gamma!r}")
         for name, value in (("position_tol_m", position_tol_m), ("yaw_tol_deg", yaw_tol_deg)):
-            if not _finite(value) or value <= 0:   # a NaN tolerance agrees with nothing: the filter would be off
+            if not finite(value) or value <= 0:   # a NaN tolerance agrees with nothing: the filter would be off
                 raise ValueError(f"SequenceFilter tolerances must be finite and > 0, got {name}={value!r}")
-        if not _finite(memory) or int(memory) != memory or memory < 1:
+        if not finite(memory) or int(memory) != memory or memory < 1:
             raise ValueError(f"SequenceFilter needs memory >= 1 windows (an integer), got memory={memory!r}")
-        if not _finite(decay) or not 0.0 < decay <= 1.0 or not _finite(tol_growth) or tol_growth < 0:
+        if not finite(decay) or not 0.0 < decay <= 1.0 or not finite(tol_growth) or tol_growth < 0:
             raise ValueError(f"SequenceFilter needs decay in (0, 1] and a finite tol_growth >= 0, got "
                              f"decay={decay!r}, tol_growth={tol_growth!r}")
         self.gamma, self.position_tol_m, self.yaw_tol = gamma, position_tol_m, np.deg2rad(yaw_tol_deg)

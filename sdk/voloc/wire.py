@@ -126,9 +126,9 @@ def make_prior(prior) -> Prior | None:
         r = float(radius)
     except (TypeError, ValueError, OverflowError):
         raise ValueError(f"prior must be (center [x, y, z], radius), got {prior!r}") from None
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore"):   # as the wire sends them: NaN, inf and overflow are not finite there
         sent = np.append(c, r).astype(np.float32)
-    if not np.all(np.isfinite(sent)) or not np.all(np.isfinite(c)) or not math.isfinite(r) or r <= 0 or sent[3] <= 0:
+    if not np.all(np.isfinite(sent)) or sent[3] <= 0:   # a radius <= 0, or one that rounds to 0
         raise ValueError(f"prior centre must be finite and radius positive (as float32), got centre {c.tolist()} "
                          f"radius {r}")
     return Prior(tuple(float(v) for v in c), r)

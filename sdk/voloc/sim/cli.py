@@ -133,9 +133,7 @@ def _bench(args) -> int:
     return 0
 
 
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, obj)
+_write_json = write_json   # the folder made, the file written atomically
 
 
 def _progress_bar(total: int, desc: str):

@@ -7,7 +7,6 @@ the first scan. KITTI pose files hold ``world_from_cam`` where the world is the 
 
 from __future__ import annotations
 
-import math
 import operator
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..checks import finite
 from ..errors import DatasetError
 
 # Camera intrinsics and image sizes of the KITTI odometry sequences (P0 of each group's calib.txt).
@@ -193,7 +193,7 @@ def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_
     """
     seed = check_seed(seed)
     for option, value in (("--length", length_m), ("--laps", laps), ("step_m", step_m)):
-        if not (isinstance(value, (int, float, np.integer, np.floating)) and math.isfinite(value) and value > 0):
+        if not (finite(value) and value > 0):
             raise DatasetError(f"{option} must be a finite number > 0, got {value!r}")
     rng = np.random.default_rng(seed)
     radius = length_m / (2 * np.pi)

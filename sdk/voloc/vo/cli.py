@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import replace
@@ -11,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..argtypes import positive_float, whole_number_at_least
-from ..atomic import write_atomic
+from ..atomic import write_json
 from ..benchcli import bench_subparsers
 from .tracker import PRESETS
 
@@ -77,8 +76,7 @@ def _eval_vo(args) -> int:
                                   "busy machine)",
                       "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
                       "config": config.to_dict()}
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.json, [(json.dumps(out, indent=2) + "\n").encode("utf-8")])
+    write_json(args.json, out)
     if args.plot:
         plot_trajectory(result.world_from_cam, seq.poses[:n], args.plot, title=f"KITTI {seq.name}: VO vs ground truth")
     if args.tum or args.ply:
@@ -166,8 +164,7 @@ def _bench_qpc(args) -> int:
                                    "after_outliers": q.stats["after_outliers"]})
             if shown[2] == "synthetic street cloud":
                 shown = (None, q.points, f"KITTI {seq.name} QPC, frames {q.frames[0]}-{q.frames[1]}")
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.json, [(json.dumps(report, indent=2) + "\n").encode("utf-8")])
+    write_json(args.json, report)
     _plot_qpc(shown, args.png or str(Path(args.json).with_suffix(".png")))
     s = report["synthetic"]
     print(f"refine {s['points_before']} -> {s['points_after']} points in {s['refine_ms']:.1f} ms on {s['threads']} "

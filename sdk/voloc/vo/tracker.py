@@ -23,14 +23,15 @@ from __future__ import annotations
 
 import logging
 import math
-import numbers
 import time
 from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
 
+from ..checks import check_number
 from ..errors import CalibrationError, FrameError
+from ..frames import FLOAT_UNIT_MAX
 from .bundle import bundle_adjust
 from .features import GridDetector
 from .result import FrameStatus, MapPoints, VOResult
@@ -90,16 +91,7 @@ class VOConfig:
         ``_LIMITS``): a zero or negative camera height or window would otherwise run and quietly give wrong or
         unscaled poses."""
         for name, (integer, low, high, low_allowed) in _LIMITS.items():
-            value = getattr(self, name)
-            number = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
-            if not (number and math.isfinite(value) and (value >= low if low_allowed else value > low)
-                    and (high is None or value <= high)):
-                if high is None:
-                    where = f"{'>=' if low_allowed else '>'} {low}"
-                else:
-                    where = f"in {'[' if low_allowed else '('}{low}, {high}]"
-                kind = "an integer" if integer else "a finite number"
-                raise ValueError(f"VOConfig.{name} must be {kind} {where}, got {value!r}")
+            check_number(f"VOConfig.{name}", getattr(self, name), integer, low, low_allowed, high)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -182,11 +174,6 @@ class _Frame:
 class _Segment:
     first_keyframe: int
     anchor_frame: int                   # last good frame before the segment (-1: none; the world origin)
-
-
-# Float frames hold grey levels in 0..1; values a little above 1 (an interpolation's overshoot) are clipped to 1,
-# beyond this the frame is taken for 0..255 data (any 0..255 frame bright enough to be used reaches far higher).
-_FLOAT_FRAME_MAX = 1.5
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -354,7 +341,7 @@ class VisualOdometry:
             if not (math.isfinite(low) and math.isfinite(high)):
                 raise FrameError("float frame with non-finite values (NaN or inf); float frames must hold grey "
                                  "levels in 0..1", index)
-            if high > _FLOAT_FRAME_MAX:
+            if high > FLOAT_UNIT_MAX:   # 0..255 data (a frame bright enough to be used reaches far higher)
                 raise FrameError(f"float frame with values up to {high:g}; float frames must hold grey levels in "
                                  f"0..1 (divide 0..255 data by 255)", index)
             image = np.clip(image * 255.0, 0, 255).astype(np.uint8)
