@@ -47,11 +47,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
-from export_files import card_span, publish, staged, torch_bytes, with_card_section  # noqa: E402
+from export_files import card_span, publish, staged, torch_bytes, write_card_section  # noqa: E402
 
 from voloc.aggregate import Aggregator as OnnxAggregator  # noqa: E402
 from voloc.aggregate import aggregator_input, reference_cloud as golden_input  # noqa: E402
-from voloc.atomic import write_atomic  # noqa: E402
+from voloc.atomic import write_atomic, write_json  # noqa: E402
 from voloc.gpc import file_sha256  # noqa: E402
 
 OPSET = 17
@@ -156,10 +156,10 @@ def requantize(out: Path, maps) -> dict:
         report = dict(int8_parity(fp32, int8, clouds), clouds_from=[Path(m).name for m in maps] or "seeded clouds")
         names = ["aggregator.int8.onnx", "aggregator_golden.json", "aggregator_parity.json"]
         _write(tmp / "aggregator_golden.json", json.dumps(golden_record(fp32, int8), indent=1) + "\n")
-        _write(tmp / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
+        write_json(tmp / "aggregator_parity.json", report)
         card = out / "MODEL_CARD.md"
         text = card.read_text() if card.is_file() else ""
-        start, end = _aggregator_span(text)
+        start, end = card_span(text, CARD_HEADING)
         if start < end:
             clouds_text = "compressed sub-maps" if maps else "seeded clouds (voloc.aggregate.reference_cloud)"
             lines = text[start:end].splitlines()
@@ -253,18 +253,6 @@ def parity(model: Aggregator, fp32: OnnxAggregator, int8: OnnxAggregator, clouds
             "cosine_torch_int8_mean": float(np.mean(cos_int8))}
 
 
-def _aggregator_span(text: str) -> tuple[int, int]:
-    """Where the model card's ``## Aggregator`` section lies in ``text``: (start, end), empty when it has none."""
-    return card_span(text, CARD_HEADING)
-
-
-def write_card_section(card: Path, section: str, dest: Path | None = None) -> None:
-    """Replace (or append) the ``## Aggregator`` section of the model card, keeping the other sections; written to
-    ``dest`` (default ``card``)."""
-    text = card.read_text() if card.is_file() else "# voloc models\n"
-    _write(dest or card, with_card_section(text, CARD_HEADING, section))
-
-
 def card_section(model: Aggregator, state: dict, args, report: dict, fp32_path: Path, int8_path: Path) -> str:
     """The card's ``## Aggregator`` section for the exported files (their names, sizes and hashes)."""
     checkpoint = [str(p) for p in args.checkpoint]
@@ -329,9 +317,9 @@ def main(argv=None) -> int:
         report = parity(model, fp32, int8, clouds)
         golden = golden_record(fp32, int8)
         _write(tmp / "aggregator_golden.json", json.dumps(golden, indent=1) + "\n")
-        _write(tmp / "aggregator_parity.json", json.dumps(report, indent=2) + "\n")
+        write_json(tmp / "aggregator_parity.json", report)
         section = card_section(model, state, args, report, fp32_path, int8_path)
-        write_card_section(args.out / "MODEL_CARD.md", section, dest=tmp / "MODEL_CARD.md")
+        write_card_section(args.out / "MODEL_CARD.md", CARD_HEADING, section, dest=tmp / "MODEL_CARD.md")
         publish(tmp, args.out, ["aggregator.onnx", "aggregator.int8.onnx", "aggregator_golden.json",
                                 "aggregator_parity.json", "MODEL_CARD.md"])
     print(json.dumps(report, indent=2))

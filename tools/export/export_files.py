@@ -3,7 +3,7 @@
 ``staged(out)`` is a temporary folder beside ``out`` that an exporter writes its graphs into and runs its checks
 on; ``publish`` then renames each file into ``out`` (a failed check leaves ``out`` as it was). ``card_span`` and
 ``write_card_section`` replace one ``## `` section of a model card and keep the others. ``torch_bytes`` is a
-checkpoint as bytes, for ``voloc.atomic.write_atomic``.
+checkpoint as bytes, for ``voloc.atomic.write_atomic``. ``TEST_SEQUENCES`` are the benchmark's test twins.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ import tempfile
 from pathlib import Path
 
 from voloc.atomic import write_atomic
+
+TEST_SEQUENCES = ("07", "10")  # the benchmark's test twins: never trained on, never used to choose a checkpoint
 
 
 @contextlib.contextmanager

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from voloc.atomic import write_atomic
+from voloc.atomic import write_atomic, write_json
 from voloc.qpc import QPCConfig, refine, window_frames, window_starts
 from voloc.sim import world as W
 from voloc.sim.render import Renderer
@@ -202,7 +202,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         stats = make_sequence(args.poses / f"{seq}.txt", seq, out, args)
         stats["seconds"] = round(time.perf_counter() - t0, 1)
-        write_atomic(out / "DONE", [(json.dumps(stats, indent=2) + "\n").encode()])
+        write_json(out / "DONE", stats)
         print(json.dumps(stats), flush=True)
         if args.calibrate:
             print("real:", json.dumps(real_stats(args.calibrate / seq)), flush=True)

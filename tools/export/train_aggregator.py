@@ -59,7 +59,7 @@ from aggregator_data import SUBMAP_KINDS, CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters  # noqa: E402
 from aggregator_tuples import (NEG_M, info_nce, negative_mask, partners, pick_places,  # noqa: E402
                                quadruplet_loss, second_negative)
-from export_files import torch_bytes  # noqa: E402
+from export_files import TEST_SEQUENCES, torch_bytes  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
 from voloc.atomic import write_atomic, write_json  # noqa: E402
@@ -323,7 +323,7 @@ def batch_loss(model, anchor_pool: Pool, targets: list[Pool], rng, max_points: i
 
 def monitor_files(cache: Path, queries_kind: str) -> dict[str, tuple[Path, Path]]:
     """The test twins' sub-map and query caches that ``monitor_recall`` reads: {seq: (map, eval query file)}."""
-    return {seq: (cache / f"map-{seq}.npz", cache / "eval" / f"{queries_kind}-{seq}.npz") for seq in ("07", "10")}
+    return {seq: (cache / f"map-{seq}.npz", cache / "eval" / f"{queries_kind}-{seq}.npz") for seq in TEST_SEQUENCES}
 
 
 def monitor_recall(model, cache: Path, queries_kind: str, rng, max_points: int) -> dict:

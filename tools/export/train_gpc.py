@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from export_files import torch_bytes  # noqa: E402
+from export_files import TEST_SEQUENCES, torch_bytes  # noqa: E402
 from gpc_model import GPCAutoencoder, GPCDecoder, GPCEncoder, count_parameters  # noqa: E402
 
 from voloc.atomic import write_atomic, write_json  # noqa: E402
@@ -59,7 +59,6 @@ from voloc.mapbuild import SubmapConfig, submaps  # noqa: E402
 log = logging.getLogger("train_gpc")
 
 PYRAMID_KEYS = ENCODER_INPUTS  # what a cached pyramid holds: exactly the encoder's inputs
-TEST_SEQUENCES = ("07", "10")  # the benchmark's test twins: never trained on, never used to choose a checkpoint
 
 
 # --------------------------------------------------------------------------------------------------- data
@@ -140,11 +139,14 @@ def pyramid_key(submap_file: Path) -> str:
     return hashlib.sha256(ident.encode()).hexdigest()[:12]
 
 
-def load_sample(submap_file: Path, variant: int, crop: float, cache: Path | None) -> dict[str, np.ndarray] | None:
+def load_sample(submap_file: Path, variant: int, crop: float, cache: Path | None,
+                key: str | None = None) -> dict[str, np.ndarray] | None:
     """The pyramid of (sub-map, variant), cached under ``cache`` (None: built every time, nothing written); None
-    when the crop is nearly empty."""
+    when the crop is nearly empty. ``key``: the file's ``pyramid_key`` when the caller holds it (else computed)."""
+    if cache is not None and key is None:
+        key = pyramid_key(submap_file)
     target = None if cache is None else (cache / f"pyramids-f{PYRAMID_FORMAT}" / f"{submap_file.parent.name}-"
-                                         f"{submap_file.stem}-{pyramid_key(submap_file)}-v{variant}-c{crop:g}.npz")
+                                         f"{submap_file.stem}-{key}-v{variant}-c{crop:g}.npz")
     if target is not None and target.exists():
         with np.load(target) as z:
             return {k: z[k] for k in PYRAMID_KEYS}
@@ -314,9 +316,22 @@ def main(argv=None) -> int:
                  "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), **(extra or {})}
         write_atomic(out / name, [torch_bytes(state)])
 
-    val_cache = None if args.no_pyramid_cache else cache
+    pyramid_cache = None if args.no_pyramid_cache else cache
     items = [(f, v) for f in train_files for v in range(1, args.variants + 1)]
+    keys = {} if pyramid_cache is None else {f: pyramid_key(f) for f in train_files}   # once per file, not per step
     logf = open(out / "log.jsonl", "a")
+
+    def validate_and_keep_best(message: str) -> None:
+        """Validate, log the record (log.jsonl and ``message``) and, unless --watch-val, keep a new best as best.pt."""
+        nonlocal best
+        record = {"step": step, **validate(model, val_files, pyramid_cache)}
+        logf.write(json.dumps(record) + "\n")
+        logf.flush()
+        log.info(message, record)
+        if not args.watch_val and record["val_chamfer_m"] < best:
+            best = record["val_chamfer_m"]
+            save("best.pt", {"val": record})
+
     window: list[float] = []
     t_start = time.time() - elapsed
     model.train()
@@ -326,7 +341,7 @@ def main(argv=None) -> int:
         if args.minutes is not None and time.time() - t_start >= args.minutes * 60:
             break
         f, v = items[rng.integers(len(items))]
-        arrays = load_sample(f, int(v), args.crop, None if args.no_pyramid_cache else cache)
+        arrays = load_sample(f, int(v), args.crop, pyramid_cache, keys.get(f))
         if arrays is None:
             continue
         feeds = to_tensors(arrays)
@@ -352,23 +367,12 @@ def main(argv=None) -> int:
             log.info("step %d  %.1f min  chamfer %.4f m  coarse %.4f m", step, elapsed / 60, record["chamfer_m"],
                      record["chamfer_coarse_m"])
         if val_files and step % args.val_every == 0:
-            record = {"step": step, **validate(model, val_files, val_cache)}
-            logf.write(json.dumps(record) + "\n")
-            logf.flush()
-            log.info("validation: %s", record)
-            if not args.watch_val and record["val_chamfer_m"] < best:
-                best = record["val_chamfer_m"]
-                save("best.pt", {"val": record})
+            validate_and_keep_best("validation: %s")
         if step % args.save_every == 0:
             save("last.pt")
     save("last.pt")
     if val_files and step % args.val_every:
-        record = {"step": step, **validate(model, val_files, val_cache)}
-        logf.write(json.dumps(record) + "\n")
-        log.info("final validation: %s", record)
-        if not args.watch_val and record["val_chamfer_m"] < best:
-            best = record["val_chamfer_m"]
-            save("best.pt", {"val": record})
+        validate_and_keep_best("final validation: %s")
         save("last.pt")
     logf.close()
     log.info("done: %d steps, %.1f min", step, elapsed / 60)

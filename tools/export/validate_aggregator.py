@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import CloudSet  # noqa: E402
 from aggregator_model import Aggregator  # noqa: E402
+from export_files import TEST_SEQUENCES  # noqa: E402
 from train_aggregator import embed  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
                     "query windows: also measure the two-casts probe (see above)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.seq in ("07", "10"):
+    if args.seq in TEST_SEQUENCES:
         raise SystemExit(f"--seq {args.seq} is a test twin: validate on the twin held out of training (03)")
     if not (args.cache / f"map-{args.seq}.npz").is_file():
         raise SystemExit(f"{args.cache / f'map-{args.seq}.npz'} not found: run aggregator_data.py for {args.seq}")

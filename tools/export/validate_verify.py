@@ -85,6 +85,7 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
     with MapFile.open(map_path) as m:
         centres = m.centers
         sim = np.array(descriptors) @ m.descriptors.T
+        by_descriptor = np.argsort(-sim, axis=1, kind="stable")   # the same for every variant
 
         def r1(pick):   # Recall@1 of one answer per query, as voloc.recall (and eval-recall) counts it
             return recall_at_k(centres, None, truth, None, max_k=1, ranking=np.asarray(pick)[:, None])["recall_at_1"]
@@ -96,7 +97,6 @@ def evaluate(case, variants, ks, every: int, aggregator=None, sequence: bool = F
                                          variant.get("route_smooth", SMOOTH_STEPS), variant.get("route_path", True),
                                          variant.get("route_offset_m", 0.0))
             w = config.descriptor_weight
-            by_descriptor = np.argsort(-sim, axis=1, kind="stable")
             row = {"case": str(seq_dir), "variant": variant, "queries": len(truth), "descriptor_weight": w,
                    "descriptor_r1": r1(sim.argmax(1)),
                    "verify_all_r1": r1(verified_ranking(s, sim, w, by_descriptor)[:, 0]),
