@@ -29,6 +29,74 @@ def test_library_errors_become_exit_status_1_with_the_file_named(tmp_path, capsy
     assert not (tmp_path / "o").exists()
 
 
+def test_a_setting_error_is_a_value_error_and_a_voloc_error():
+    from voloc.errors import DatasetError, SettingError, VolocError
+
+    assert issubclass(SettingError, ValueError) and issubclass(SettingError, VolocError)
+    assert not issubclass(SettingError, DatasetError)   # no file is involved: the message names the setting
+    with pytest.raises(ValueError, match="--seed"):      # every existing `except ValueError` still catches it
+        raise SettingError("--seed must be a whole number >= 0, got -1")
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["sim", "loop", "--length", "-5"], "--length"),
+    (["sim", "loop", "--laps", "inf"], "--laps"),
+    (["sim", "loop", "--seed", "-3"], "--seed"),
+])
+def test_a_setting_out_of_range_is_a_usage_error_exit_2(tmp_path, capsys, argv, option):
+    """An option argparse's type lets through but the library refuses (a SettingError): exit status 2, as for
+    argparse's own usage errors, with the option and its value named and nothing written."""
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("voloc: error: ") and option in err and argv[-1] in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def _refusals():
+    """(call, the setting its message names): a setting out of range in each module that checks one."""
+    import numpy as np
+
+    from voloc.camview import ViewConfig, drive_neighbours
+    from voloc.checks import check_number
+    from voloc.freespace import free_raster, raster_centres
+    from voloc.index import DescriptorIndex
+    from voloc.qpc import QPCConfig
+    from voloc.route import Route
+    from voloc.verify import CandidateSpectra, SequenceFilter, VerifyConfig
+    from voloc.vo.tracker import VOConfig, config_from_preset
+
+    pts = np.zeros((4, 3))
+    return [
+        (lambda: check_number("x", -1, True, 0), "x must be an integer >= 0"),
+        (lambda: check_number("y", float("nan")), "y must be a finite number"),
+        (lambda: VerifyConfig(top_k=-1), "VerifyConfig.top_k"),
+        (lambda: VerifyConfig(cell_m=0.0), "VerifyConfig.cell_m"),
+        (lambda: SequenceFilter(gamma=1.0), "gamma"),
+        (lambda: CandidateSpectra(None, None, size=0), "size"),
+        (lambda: QPCConfig(box_m=(40.0, 40.0)), "QPCConfig.box_m"),
+        (lambda: VOConfig(camera_height_m=0.0), "VOConfig.camera_height_m"),
+        (lambda: config_from_preset("nope"), "unknown VO preset"),
+        (lambda: ViewConfig(voxel_m=-1.0), "ViewConfig.voxel_m"),
+        (lambda: drive_neighbours([], [], [], max_link_m=0.0), "max_link_m"),
+        (lambda: free_raster(pts, pts, cell_m=0.0), "cell_m"),
+        (lambda: raster_centres(np.zeros((2, 2), bool), cell_m=float("nan")), "cell_m"),
+        (lambda: Route.from_segments([], smooth=0), "smooth"),
+        (lambda: Route(np.zeros((0, 2)), np.zeros((0, 2))).near(np.zeros((1, 2)), reach_m=-1.0), "reach_m"),
+        (lambda: DescriptorIndex(np.ones((2, 4)), np.zeros((2, 3)), [0, 1], backend="gpu"), "backend"),
+    ]
+
+
+def test_settings_out_of_range_raise_setting_error_naming_the_setting():
+    import re
+
+    from voloc.errors import SettingError
+
+    for call, named in _refusals():
+        with pytest.raises(SettingError, match=re.escape(named)):
+            call()
+
+
 def test_eval_recall_refuses_bad_verifier_settings_by_name(tmp_path, capsys):
     for flag, value, field in (("--free-weight", "-1", "free_weight"), ("--route-gate", "nan", "route_gate_m")):
         argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",

@@ -17,7 +17,7 @@ import pytest
 
 from voloc import kitti
 from voloc.cli import main
-from voloc.errors import DatasetError, OutputExistsError
+from voloc.errors import DatasetError, OutputExistsError, SettingError
 from voloc.sim import cli as sim_cli
 from voloc.sim import twin as twin_mod
 from voloc.sim.trajectory import from_kitti_poses, procedural_loop
@@ -175,7 +175,7 @@ def short_poses(tmp_path):
 ])
 def test_twin_refuses_bad_options_before_writing_anything(tmp_path, short_poses, capsys, extra, words):
     out = tmp_path / "out"
-    assert main(_twin_args(short_poses, out, *extra)) == 1
+    assert main(_twin_args(short_poses, out, *extra)) == 2   # a SettingError: a usage error
     err = capsys.readouterr().err
     assert "Traceback" not in err and all(w in err for w in words), err
     assert not out.exists()
@@ -200,30 +200,33 @@ def test_twin_refuses_an_empty_pose_file(tmp_path, capsys):
 ])
 def test_loop_refuses_bad_options_before_writing_anything(tmp_path, capsys, extra, option):
     out = tmp_path / "out"
-    assert main(["sim", "loop", "--out", str(out), *extra]) == 1
+    assert main(["sim", "loop", "--out", str(out), *extra]) == 2   # a SettingError: a usage error
     err = capsys.readouterr().err
     assert option in err and "Traceback" not in err, err
     assert not out.exists()
 
 
 def test_the_api_refuses_seeds_that_do_not_reproduce_a_world():
-    with pytest.raises(DatasetError, match="--seed"):
+    with pytest.raises(SettingError, match="--seed"):
         procedural_loop(None)   # was a random loop named 'loopNone'
-    with pytest.raises(DatasetError, match="--seed"):
+    with pytest.raises(SettingError, match="--seed"):
         procedural_loop(1.5)
-    with pytest.raises(DatasetError, match="--seed"):
+    with pytest.raises(SettingError, match="--seed"):
         build_world(-1, _straight(40.0))
+    with pytest.raises(SettingError, match="--length") as info:
+        procedural_loop(0, length_m=0.0)
+    assert not isinstance(info.value, DatasetError)   # an option out of range: no dataset is involved
     with pytest.raises(DatasetError, match="no poses"):
         build_world(0, from_kitti_poses(np.zeros((0, 4, 4)), "empty"))
     for text in ("10", "a:b", "1:2:3"):
-        with pytest.raises(DatasetError, match="--frames"):
+        with pytest.raises(SettingError, match="--frames"):
             parse_frames(text)
     assert parse_frames("3:") == slice(3, None) and parse_frames(":7") == slice(None, 7)
 
 
 def test_bench_refuses_zero_frames(tmp_path, capsys):
     result = tmp_path / "bench.json"
-    assert main(["sim", "bench", "--frames", "0", "--json", str(result)]) == 1
+    assert main(["sim", "bench", "--frames", "0", "--json", str(result)]) == 2
     assert "--frames" in capsys.readouterr().err
     assert not result.exists()
 
@@ -231,7 +234,7 @@ def test_bench_refuses_zero_frames(tmp_path, capsys):
 def test_compare_real_refuses_zero_frames(tmp_path, kitti_root, capsys):
     seq = kitti_root / "sequences" / "04"
     result = tmp_path / "ratios.json"
-    assert main(["sim", "compare-real", str(seq), str(seq), "--frames", "0", "--json", str(result)]) == 1
+    assert main(["sim", "compare-real", str(seq), str(seq), "--frames", "0", "--json", str(result)]) == 2
     assert "--frames" in capsys.readouterr().err
     assert not result.exists()
 

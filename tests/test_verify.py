@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from voloc.errors import SettingError
 from voloc.index import Candidate
 from voloc.verify import BevVerifier, SequenceFilter, VerifyConfig, verified_answers
 
@@ -94,7 +95,7 @@ def test_road_alone_is_not_structure():
                                          ("yaw_step_deg", 7.0), ("yaw_step_deg", 25.0), ("yaw_step_deg", 720.0),
                                          ("screen_yaw_step_deg", 25.0), ("screen_yaw_step_deg", 360.0 / 7 + 1e-6)])
 def test_bad_config_names_the_field(field, value):
-    with pytest.raises(ValueError, match=f"VerifyConfig.{field} must"):
+    with pytest.raises(SettingError, match=f"VerifyConfig.{field} must"):   # a ValueError too
         VerifyConfig(**{field: value})
 
 
@@ -156,13 +157,14 @@ def test_a_fit_with_nothing_to_align_aligns_nothing():
 def test_sequence_filter_refuses_non_finite_settings(field, value):
     """A NaN tolerance would agree with nothing and turn the filter off silently; an infinite memory raised an
     OverflowError."""
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(SettingError, match=field):
         SequenceFilter(**{field: value})
 
 
 def test_bad_cloud_shape_is_a_clear_error():
-    with pytest.raises(ValueError, match="query cloud must be"):
+    with pytest.raises(ValueError, match="query cloud must be") as info:
         BevVerifier().query(np.zeros((10, 2)))
+    assert not isinstance(info.value, SettingError)   # bad data, not a setting out of range
 
 
 @pytest.mark.parametrize("cell,shift,dilate", [(1.0, 22.0, 1), (1.0, 22.0, 0), (1.0, 2.6, 2), (0.5, 10.0, 1),

@@ -30,6 +30,7 @@ import numpy as np
 
 from .atomic import write_json
 from .argtypes import positive_int
+from .errors import SettingError
 
 # The paper's query sizes (Table: data size per query), in MB.
 PAPER_QUERY_MB = {"DSO": 2.89, "VINS-Mono": 0.26, "ORB-SLAM3": 0.03, "LiDAR": 14.22}
@@ -82,7 +83,7 @@ def run_bandwidth(seq_dir=None, map_path=None, *, lidar_dir=None, poses=None, vo
     vo_s = time.perf_counter() - t0
     if limit is not None:
         if limit < 1:
-            raise ValueError(f"limit must be >= 1 query window, got {limit}")
+            raise SettingError(f"limit must be >= 1 query window, got {limit}")
         qpcs, truth = qpcs[:limit], truth[:limit]
     if not qpcs:
         raise DatasetError("the VO made no query windows from the drive", seq_dir)

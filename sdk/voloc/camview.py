@@ -56,6 +56,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .checks import finite
+from .errors import SettingError
 from .qpc import QPCConfig, refine
 from .route import MAX_LINK_M
 from .sim.trajectory import kitti_camera
@@ -85,7 +86,7 @@ class ViewConfig:
 
     def __post_init__(self):
         def bad(name: str, rule: str):
-            raise ValueError(f"ViewConfig.{name} must be {rule}, got {getattr(self, name)!r}")
+            raise SettingError(f"ViewConfig.{name} must be {rule}, got {getattr(self, name)!r}")
 
         for name in ("half_window_m", "every_m", "footprint", "voxel_m"):
             if not finite(getattr(self, name)) or getattr(self, name) <= 0:
@@ -116,7 +117,7 @@ def drive_neighbours(sequences, frames, centres, max_link_m: float = MAX_LINK_M)
     """For each sub-map, the indices of the key positions before and after it on its drive (-1: none): the same
     sequence, the neighbours in frame order, at most ``max_link_m`` away (``voloc.route``'s rule)."""
     if not finite(max_link_m) or max_link_m <= 0:
-        raise ValueError(f"drive_neighbours' max_link_m must be a positive number (metres), got {max_link_m!r}")
+        raise SettingError(f"drive_neighbours' max_link_m must be a positive number (metres), got {max_link_m!r}")
     centres = np.asarray(centres, np.float64).reshape(-1, 3)
     out = [(-1, -1)] * len(centres)
     by_sequence: dict[str, list[int]] = {}

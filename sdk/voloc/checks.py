@@ -1,6 +1,6 @@
 """Checks of settings shared by the configs (``VerifyConfig``, ``ViewConfig``, ``QPCConfig``, ``VOConfig``, the
 route, the free-space raster, the map server): is a value a finite real number, and is it one in its range. A
-setting out of range is refused with a ``ValueError`` that names it."""
+setting out of range is refused with a ``SettingError`` (a ``ValueError``) that names it."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import math
 import numbers
 
 import numpy as np
+
+from .errors import SettingError
 
 
 def finite(value) -> bool:
@@ -18,7 +20,7 @@ def finite(value) -> bool:
 
 def check_number(name: str, value, integer: bool = False, low: float | None = None, low_allowed: bool = True,
                  high: float | None = None, shown=None) -> None:
-    """``ValueError("{name} must be an integer / a finite number >= low (or in [low, high]), got ...")`` unless
+    """``SettingError("{name} must be an integer / a finite number >= low (or in [low, high]), got ...")`` unless
     ``value`` is one (``low`` None: any finite value; ``low_allowed`` False: above ``low``; ``shown``: what the
     message shows instead of ``value``)."""
     number = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
@@ -30,4 +32,4 @@ def check_number(name: str, value, integer: bool = False, low: float | None = No
         where = f" in {'[' if low_allowed else '('}{low}, {high}]"
     else:
         where = "" if low is None else f" {'>=' if low_allowed else '>'} {low}"
-    raise ValueError(f"{name} must be {kind}{where}, got {value if shown is None else shown!r}")
+    raise SettingError(f"{name} must be {kind}{where}, got {value if shown is None else shown!r}")

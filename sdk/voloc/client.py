@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CalibrationError, FrameError
+from .errors import CalibrationError, FrameError, SettingError
 from .verify import DEFAULT_DESCRIPTOR_WEIGHT, DEFAULT_SCREEN_K, DEFAULT_TOP_K as DEFAULT_VERIFY_K, verified_answers, \
     wrap_angle
 
@@ -143,7 +143,7 @@ class VOLocClient:
     def __init__(self, map_url, *, mode: str = "descriptor", api_key: str | None = None, camera=None,
                  config: ClientConfig | None = None, map_id: str | None = None):
         if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+            raise SettingError(f"mode must be one of {MODES}, got {mode!r}")
         self.mode = mode
         self.config = config or ClientConfig()
         self.camera = _camera_matrix(camera)
@@ -153,7 +153,7 @@ class VOLocClient:
         for name, low in (("verify_k", 0), ("top_k", 1)):   # top_k 0 answered OK with no answer, -1 dropped one
             value = getattr(self.config, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"ClientConfig.{name} must be an integer >= {low}, got {value!r}")
+                raise SettingError(f"ClientConfig.{name} must be an integer >= {low}, got {value!r}")
         from .verify import VerifyConfig
 
         VerifyConfig(descriptor_weight=self.config.descriptor_weight)   # checked now, not at the first query

@@ -1,8 +1,8 @@
 """Every exception voloc raises on purpose, in one place.
 
 Each names the offending file, field or value in its message. They subclass the built-in exception a caller
-would otherwise expect (``ValueError`` for bad data, ``ImportError`` for a missing extra) so that generic
-handlers keep working.
+would otherwise expect (``ValueError`` for bad data or a setting out of range, ``ImportError`` for a missing
+extra) so that generic handlers keep working.
 """
 
 from __future__ import annotations
@@ -25,6 +25,12 @@ class DatasetError(VolocError, ValueError):
         super().__init__(where + message)
         self.path = path
         self.line = line
+
+
+class SettingError(VolocError, ValueError):
+    """A setting, option or argument is out of its range or of the wrong kind (a config field, a keyword, a
+    command-line option); the message names it and the value. No file is involved: the command line reports it as
+    a usage error (exit status 2)."""
 
 
 class OutputExistsError(VolocError, FileExistsError):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from .checks import finite
+from .errors import SettingError
 
 FREE_CELL_M = 0.5      # raster cell
 FREE_MARGIN_M = 2.0    # a ray stops this far short of its point
@@ -32,11 +33,11 @@ def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL
     sampled every ``RAY_STEP_M`` or half a cell, whichever is shorter (0.25 m at the default 0.5 m cells)."""
     for name, value in (("half_m", half_m), ("cell_m", cell_m)):
         if not finite(value) or value <= 0:
-            raise ValueError(f"free_raster's {name} must be a positive number (metres), got {value!r}")
+            raise SettingError(f"free_raster's {name} must be a positive number (metres), got {value!r}")
     if not finite(margin_m) or margin_m < 0:
-        raise ValueError(f"free_raster's margin_m must be a finite number >= 0 (metres), got {margin_m!r}")
+        raise SettingError(f"free_raster's margin_m must be a finite number >= 0 (metres), got {margin_m!r}")
     if not finite(min_z_m):
-        raise ValueError(f"free_raster's min_z_m must be a finite height (metres, box frame), got {min_z_m!r}")
+        raise SettingError(f"free_raster's min_z_m must be a finite height (metres, box frame), got {min_z_m!r}")
     step = min(RAY_STEP_M, cell_m / 2)
     p, o = np.asarray(points, np.float64).reshape(-1, 3), np.asarray(origins, np.float64).reshape(-1, 3)
     if p.shape != o.shape:
@@ -62,7 +63,7 @@ def free_raster(points, origins, half_m: float = 20.0, cell_m: float = FREE_CELL
 def raster_centres(free: np.ndarray, cell_m: float = FREE_CELL_M) -> np.ndarray:
     """(M, 2) float32 box-frame centres of a raster's set cells (``cell_m`` metres)."""
     if not finite(cell_m) or cell_m <= 0:
-        raise ValueError(f"a free-space raster's cell_m must be a positive number (metres), got {cell_m!r}")
+        raise SettingError(f"a free-space raster's cell_m must be a positive number (metres), got {cell_m!r}")
     free = np.asarray(free, bool)
     if free.ndim != 2 or free.shape[0] != free.shape[1]:
         raise ValueError(f"a free-space raster must be square (side, side), got shape {free.shape}")

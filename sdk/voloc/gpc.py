@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import require
+from .errors import SettingError, require
 
 log = logging.getLogger("voloc.gpc")
 
@@ -108,7 +108,7 @@ def build_pyramid(points: np.ndarray, config: PyramidConfig | None = None) -> Py
     g = config.grid_sizes
     ratios = [g[i + 1] / g[i] for i in range(len(g) - 1)]
     if len(g) != 3 or any(abs(r - round(r)) > 1e-6 or round(r) < 2 for r in ratios):
-        raise ValueError(f"grid_sizes must be three nesting sizes (integer ratios >= 2), got {g}")
+        raise SettingError(f"grid_sizes must be three nesting sizes (integer ratios >= 2), got {g}")
 
     r1, r2 = round(ratios[0]), round(ratios[1])
     sub_bits, oct_bits = int(r1 ** 3 - 1).bit_length(), int(r2 ** 3 - 1).bit_length()

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import SettingError
+
 log = logging.getLogger("voloc.index")
 
 FAISS_MIN_SEGMENTS = 200_000
@@ -66,7 +68,7 @@ class DescriptorIndex:
         if not np.all(np.isfinite(d)):
             raise ValueError("descriptors contain NaN or inf")
         if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+            raise SettingError(f"backend must be one of {BACKENDS}, got {backend!r}")
         norms = np.linalg.norm(d, axis=1, keepdims=True)
         self._matrix = np.ascontiguousarray(d / np.where(norms > 0, norms, 1), dtype=np.float32)
         self._matrix.setflags(write=False)
@@ -116,9 +118,9 @@ class DescriptorIndex:
         elif isinstance(top_k, (list, tuple, np.ndarray)):
             ks = list(top_k)
         else:
-            raise ValueError(f"top_k must be a positive integer or one per query, got {top_k!r}")
+            raise SettingError(f"top_k must be a positive integer or one per query, got {top_k!r}")
         if len(ks) != len(qs):
-            raise ValueError(f"{len(qs)} queries but {len(ks)} top_k values")
+            raise SettingError(f"{len(qs)} queries but {len(ks)} top_k values")
         if not len(qs):
             return []
         qs = np.stack([self._check_query(q) for q in qs])
@@ -203,7 +205,7 @@ class DescriptorIndex:
 
 def _check_k(top_k) -> int:
     if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
-        raise ValueError(f"top_k must be a positive integer, got {top_k!r}")
+        raise SettingError(f"top_k must be a positive integer, got {top_k!r}")
     return int(top_k)
 
 

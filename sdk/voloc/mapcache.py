@@ -47,7 +47,7 @@ from urllib.parse import urlsplit
 
 from .atomic import _fsync_directory, write_atomic
 from .errors import (DownloadError, MapChangedError, MapFormatError, MapNotFoundError, OfflineError,
-                     RequestRejectedError, ServerError)
+                     RequestRejectedError, ServerError, SettingError)
 from .transport import DEFAULT_TIMEOUT, Progress, Transport
 
 log = logging.getLogger("voloc.mapcache")
@@ -71,7 +71,7 @@ def parse_map_url(url: str) -> tuple[str, str | None]:
 
     parts = urlsplit(url)
     if parts.scheme not in ("http", "https") or not parts.netloc:
-        raise ValueError(f"not an http(s) map URL: {url!r}")
+        raise SettingError(f"not an http(s) map URL: {url!r}")
     m = _MAP_PATH.match(parts.path)
     if m:
         return f"{parts.scheme}://{parts.netloc}{m['prefix']}", unquote(m["id"])

@@ -88,7 +88,7 @@ import zstandard
 
 from . import __version__
 from .atomic import write_atomic
-from .errors import MapFormatError
+from .errors import MapFormatError, SettingError
 
 log = logging.getLogger("voloc.mapfile")
 
@@ -178,16 +178,16 @@ def write_map(
     path = Path(path)
     if feature_levels is not None and not (isinstance(feature_levels, (int, np.integer))
                                            and 2 <= feature_levels <= FEATURE_LEVELS + 1):
-        raise ValueError(f"feature_levels must be an integer in 2..{FEATURE_LEVELS + 1} or None, "
-                         f"got {feature_levels!r}")
+        raise SettingError(f"feature_levels must be an integer in 2..{FEATURE_LEVELS + 1} or None, "
+                           f"got {feature_levels!r}")
     if created is not None and not isinstance(created, str):
-        raise ValueError(f"created must be an ISO 8601 string or None, got {created!r}")
+        raise SettingError(f"created must be an ISO 8601 string or None, got {created!r}")
     if not isinstance(map_id, str) or not map_id:
-        raise ValueError(f"map_id must be a non-empty string, got {map_id!r}")
+        raise SettingError(f"map_id must be a non-empty string, got {map_id!r}")
     if point_order not in POINT_CODINGS:
-        raise ValueError(f"point_order must be one of {sorted(POINT_CODINGS)}, got {point_order!r}")
+        raise SettingError(f"point_order must be one of {sorted(POINT_CODINGS)}, got {point_order!r}")
     if descriptor_dtype not in DESCRIPTOR_DTYPES:
-        raise ValueError(f"descriptor_dtype must be one of {sorted(DESCRIPTOR_DTYPES)}, got {descriptor_dtype!r}")
+        raise SettingError(f"descriptor_dtype must be one of {sorted(DESCRIPTOR_DTYPES)}, got {descriptor_dtype!r}")
     segments = list(segments)
     points = list(points)
     if not segments:
@@ -341,7 +341,7 @@ def _decode_points(raw: bytes, n: int, n_features: int, quant: tuple) -> np.ndar
 def _positive_vector(values, name: str) -> np.ndarray:
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
-        raise ValueError(f"{name} must be three positive finite numbers, got {values!r}")
+        raise SettingError(f"{name} must be three positive finite numbers, got {values!r}")
     return v
 
 
@@ -350,10 +350,10 @@ def _xyz_step(box: np.ndarray, xyz_step) -> np.ndarray:
         return box / XYZ_LEVELS
     step = np.broadcast_to(np.asarray(xyz_step, dtype=np.float64), (3,)).copy()
     if not np.all(np.isfinite(step)) or np.any(step <= 0):
-        raise ValueError(f"xyz_step must be positive, got {xyz_step!r}")
+        raise SettingError(f"xyz_step must be positive, got {xyz_step!r}")
     if np.any(box / step > XYZ_LEVELS + 1e-9):
-        raise ValueError(f"xyz_step {step.tolist()} is too fine for uint16 over the box {box.tolist()} "
-                         f"(minimum {(box / XYZ_LEVELS).tolist()})")
+        raise SettingError(f"xyz_step {step.tolist()} is too fine for uint16 over the box {box.tolist()} "
+                           f"(minimum {(box / XYZ_LEVELS).tolist()})")
     return step
 
 

@@ -33,6 +33,8 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
+from .errors import SettingError
+
 _FLANN_INDEX_KDTREE_SINGLE = 4
 _FLANN_CHECKS_UNLIMITED = -1
 _MIN_ROWS_PER_THREAD = 2048  # smaller blocks: the hand-over costs more than the search saves
@@ -65,7 +67,7 @@ def resolve_threads(threads: int) -> int:
     """``threads`` as a count: 0 means :func:`available_cores` (at most 8); a negative count is an error."""
     threads = int(threads)
     if threads < 0:
-        raise ValueError(f"threads must be >= 0 (0: the available cores), got {threads}")
+        raise SettingError(f"threads must be >= 0 (0: the available cores), got {threads}")
     return min(available_cores(), _MAX_THREADS) if threads == 0 else threads
 
 
@@ -168,7 +170,7 @@ class NeighborIndex:
         point, nearest first. ``k`` may not exceed the number of indexed points."""
         queries = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
         if not 1 <= k <= self.n:
-            raise ValueError(f"k must be in 1..{self.n} (the indexed points), got {k}")
+            raise SettingError(f"k must be in 1..{self.n} (the indexed points), got {k}")
         if len(queries) == 0:
             return np.zeros((0, k)), np.zeros((0, k), dtype=np.int64)
         return self._search(np.ascontiguousarray(queries - self._origin, dtype=np.float32), k)
@@ -232,7 +234,7 @@ class NeighborIndex:
         that prefer contiguous (M, k + 1) arrays to the (M, k) views. ``threads``: search row blocks on that many
         threads (0: :func:`resolve_threads`), the same answer."""
         if not 1 <= k < self.n:
-            raise ValueError(f"k must be in 1..{self.n - 1} (the other points), got {k}")
+            raise SettingError(f"k must be in 1..{self.n - 1} (the other points), got {k}")
         if rows is None:
             m, q32 = self.n, self._data
         else:

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .checks import check_number
+from .errors import SettingError
 from .freespace import free_raster
 from .neighbors import NeighborIndex, search_blocks
 from .refine_workspace import Workspace as _Workspace
@@ -43,7 +44,7 @@ PATH_SAMPLES = 5   # camera positions a QPC keeps along its window (ends include
 class QPCConfig:
     """Window and refine settings. Checked when made (and by the functions that use one: fields may be set
     later): a field out of its range (``_QPC_LIMITS``) or a ``box_m`` that is not three positive lengths raises
-    ValueError naming the field."""
+    SettingError (a ValueError) naming the field."""
 
     window_m: float = 40.0
     step_m: float = 20.0
@@ -60,14 +61,14 @@ class QPCConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ValueError naming the first field out of its range: a step of 0 m would cut windows for ever, a
+        """Raise SettingError naming the first field out of its range: a step of 0 m would cut windows for ever, a
         voxel or outlier K of 0 divide by zero, a negative window or voxel quietly give no windows or no
         de-duplication, a ``box_m`` of two values fail deep in the crop."""
         for name, (integer, low, low_allowed) in _QPC_LIMITS.items():
             check_number(f"QPCConfig.{name}", getattr(self, name), integer, low, low_allowed)
         box = self.box_m
         if isinstance(box, (str, bytes)) or not hasattr(box, "__len__") or len(box) != 3:
-            raise ValueError(f"QPCConfig.box_m must be three box lengths (x, y, z) in metres, got {box!r}")
+            raise SettingError(f"QPCConfig.box_m must be three box lengths (x, y, z) in metres, got {box!r}")
         for value in box:
             check_number("QPCConfig.box_m", value, False, 0, False, shown=box)
 

@@ -18,6 +18,7 @@ from collections import OrderedDict
 import numpy as np
 
 from .checks import finite
+from .errors import SettingError
 
 MAX_LINK_M = 45.0   # consecutive centres farther apart than this are not joined (two 20 m steps and some slack)
 SMOOTH_STEPS = 4    # straight pieces per link of the route's curve (Route.from_segments)
@@ -54,11 +55,11 @@ class Route:
         the drive's last window, whose camera runs past the last centre (the twin of 10's window 44). A centre
         chained to neither neighbour stays as a point (a zero-length link)."""
         if not finite(end_reach_m) or end_reach_m < 0:
-            raise ValueError(f"a route's end_reach_m must be >= 0 (0: none), got {end_reach_m!r}")
+            raise SettingError(f"a route's end_reach_m must be >= 0 (0: none), got {end_reach_m!r}")
         if not finite(max_link_m) or max_link_m <= 0:   # NaN would chain every gap, however long
-            raise ValueError(f"a route's max_link_m must be a positive number (metres), got {max_link_m!r}")
+            raise SettingError(f"a route's max_link_m must be a positive number (metres), got {max_link_m!r}")
         if not finite(smooth) or int(smooth) != smooth or smooth < 1:
-            raise ValueError(f"a route's smooth must be an integer >= 1 (1: the chords), got {smooth!r}")
+            raise SettingError(f"a route's smooth must be an integer >= 1 (1: the chords), got {smooth!r}")
         smooth = int(smooth)
         by_sequence: dict[str, list] = {}
         for s in segments:
@@ -147,7 +148,7 @@ class Route:
         searched (farther points get ``inf``). No points: two empty arrays."""
         if isinstance(reach_m, bool) or not isinstance(reach_m, (int, float, np.integer, np.floating)) \
                 or not reach_m >= 0:
-            raise ValueError(f"Route.near's reach_m must be a number >= 0 (inf: every link), got {reach_m!r}")
+            raise SettingError(f"Route.near's reach_m must be a number >= 0 (inf: every link), got {reach_m!r}")
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if not len(xy):
             return np.zeros(0), np.zeros(0)

@@ -58,7 +58,7 @@ import numpy as np
 
 from . import __version__
 from .checks import finite
-from .errors import MapFormatError, VolocError, WireFormatError, require
+from .errors import MapFormatError, SettingError, VolocError, WireFormatError, require
 from .freespace import FREE_CELL_M
 from .index import DescriptorIndex
 from . import wire
@@ -181,15 +181,15 @@ def create_app(map_paths: Sequence[str | os.PathLike] | str | os.PathLike, api_k
         map_paths = [map_paths]
     for name, value in (("verify_k", verify_k), ("screen_k", screen_k)):   # before any map is opened
         if int(value) != value or value < 0:
-            raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+            raise SettingError(f"{name} must be an integer >= 0, got {value!r}")
     for name, value, low in (("max_body_bytes", max_body_bytes, 1), ("batch_window", batch_window, 0)):
         if not finite(value) or value < low or (name == "max_body_bytes" and int(value) != value):
-            raise ValueError(f"{name} must be a finite number >= {low}, got {value!r}")
+            raise SettingError(f"{name} must be a finite number >= {low}, got {value!r}")
     if isinstance(api_keys, (str, bytes)):   # one key, not a key per character
         api_keys = [api_keys.decode() if isinstance(api_keys, bytes) else api_keys]
     from .verify import VerifyConfig
 
-    VerifyConfig(descriptor_weight=descriptor_weight)   # its own check (ValueError naming the field)
+    VerifyConfig(descriptor_weight=descriptor_weight)   # its own check (SettingError naming the field)
     maps: dict[str, ServedMap] = {}
     try:   # a bad map closes the ones opened before it
         for p in map_paths:

@@ -37,7 +37,7 @@ import requests
 from . import __version__
 from . import wire
 from .errors import (AuthenticationError, DownloadError, MapChangedError, MapNotFoundError, OfflineError,
-                     RequestRejectedError, ServerError)
+                     RequestRejectedError, ServerError, SettingError)
 
 log = logging.getLogger("voloc.transport")
 
@@ -58,9 +58,9 @@ class Transport:
                  backoff: float = 0.25, max_backoff: float = 4.0, max_retry_after: float = 30.0,
                  session: requests.Session | None = None, sleep: Callable[[float], None] = time.sleep):
         if not base_url.startswith(("http://", "https://")):
-            raise ValueError(f"base_url must be an http(s) URL, got {base_url!r}")
+            raise SettingError(f"base_url must be an http(s) URL, got {base_url!r}")
         if retries < 0:
-            raise ValueError(f"retries must be >= 0, got {retries}")
+            raise SettingError(f"retries must be >= 0, got {retries}")
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
         self.retries = int(retries)

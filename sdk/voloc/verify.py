@@ -95,6 +95,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from .checks import finite
+from .errors import SettingError
 from .freespace import FREE_CELL_M, raster_centres
 from .route import direction_bits
 
@@ -125,7 +126,7 @@ class VerifyConfig:
 
     def __post_init__(self):
         def bad(name: str, rule: str):
-            raise ValueError(f"VerifyConfig.{name} must be {rule}, got {getattr(self, name)!r}")
+            raise SettingError(f"VerifyConfig.{name} must be {rule}, got {getattr(self, name)!r}")
 
         for name in ("cell_m", "yaw_step_deg", "box_half_m", "screen_cell_m", "screen_yaw_step_deg"):
             if not finite(getattr(self, name)) or getattr(self, name) <= 0:
@@ -445,7 +446,7 @@ class CandidateSpectra:
 
     def __init__(self, verifier: BevVerifier, candidate_points, size: int = 256):
         if int(size) != size or size < 1:
-            raise ValueError(f"CandidateSpectra size must be an integer >= 1, got {size!r}")
+            raise SettingError(f"CandidateSpectra size must be an integer >= 1, got {size!r}")
         self.verifier, self.candidate_points, self.size = verifier, candidate_points, int(size)
         # the screen's own spectra (~45% the size at 1.5 m cells): enough for one query's screen
         self.screen = (None if verifier.screener is None else
@@ -536,15 +537,15 @@ class SequenceFilter:
     def __init__(self, gamma: float = 0.7, position_tol_m: float = 5.0, yaw_tol_deg: float = 15.0,
                  memory: int = 10, decay: float = 0.9, tol_growth: float = 0.3):
         if not finite(gamma) or not 0.0 <= gamma < 1.0:
-            raise ValueError(f"SequenceFilter gamma must be in [0, 1), got {gamma!r}")
+            raise SettingError(f"SequenceFilter gamma must be in [0, 1), got {gamma!r}")
         for name, value in (("position_tol_m", position_tol_m), ("yaw_tol_deg", yaw_tol_deg)):
             if not finite(value) or value <= 0:   # a NaN tolerance agrees with nothing: the filter would be off
-                raise ValueError(f"SequenceFilter tolerances must be finite and > 0, got {name}={value!r}")
+                raise SettingError(f"SequenceFilter tolerances must be finite and > 0, got {name}={value!r}")
         if not finite(memory) or int(memory) != memory or memory < 1:
-            raise ValueError(f"SequenceFilter needs memory >= 1 windows (an integer), got memory={memory!r}")
+            raise SettingError(f"SequenceFilter needs memory >= 1 windows (an integer), got memory={memory!r}")
         if not finite(decay) or not 0.0 < decay <= 1.0 or not finite(tol_growth) or tol_growth < 0:
-            raise ValueError(f"SequenceFilter needs decay in (0, 1] and a finite tol_growth >= 0, got "
-                             f"decay={decay!r}, tol_growth={tol_growth!r}")
+            raise SettingError(f"SequenceFilter needs decay in (0, 1] and a finite tol_growth >= 0, got "
+                               f"decay={decay!r}, tol_growth={tol_growth!r}")
         self.gamma, self.position_tol_m, self.yaw_tol = gamma, position_tol_m, np.deg2rad(yaw_tol_deg)
         self.memory, self.decay, self.tol_growth = int(memory), decay, tol_growth
         self._past = []            # the last windows, oldest first: (positions (H, 2), yaws (H,), values (H,), travel)

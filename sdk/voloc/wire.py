@@ -76,7 +76,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import zstandard
 
-from .errors import WireFormatError
+from .errors import SettingError, WireFormatError
 from .freespace import FREE_CELL_M
 from .mapfile import XYZ_LEVELS, _decode_points, _encode_points
 
@@ -166,7 +166,7 @@ class QPCRequest:
 def encode_descriptor_request(descriptor, top_k: int = 5, prior=None, dtype: str = "int8") -> bytes:
     """The request body for ``descriptor`` (D,), finite; ``dtype`` "int8" (default), "float16" or "float32"."""
     if dtype not in DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        raise SettingError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     v = _check_vector(descriptor)
     top_k = _check_top_k(top_k)
     prior = make_prior(prior)
@@ -285,7 +285,7 @@ def encode_qpc_request(points, top_k: int = 5, prior=None, *, xyz_step: float = 
     if not np.all(np.isfinite(pts)):
         raise ValueError("points contain NaN or inf")
     if not (xyz_step > 0 and math.isfinite(xyz_step)):
-        raise ValueError(f"xyz_step must be positive, got {xyz_step}")
+        raise SettingError(f"xyz_step must be positive, got {xyz_step}")
     top_k = _check_top_k(top_k)
     prior = make_prior(prior)
     if heading is not None and not math.isfinite(heading):
@@ -430,7 +430,7 @@ def _int8_codes(v: np.ndarray) -> tuple[np.ndarray, float]:
     return codes, scale
 
 
-def _check_top_k(top_k, error: type[Exception] = ValueError) -> int:
+def _check_top_k(top_k, error: type[Exception] = SettingError) -> int:
     if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or not 1 <= top_k <= MAX_TOP_K:
         raise error(f"top_k must be an integer in 1..{MAX_TOP_K}, got {top_k!r}")
     return int(top_k)

@@ -17,13 +17,13 @@ from .twin import SimSpec, write_sequence
 
 def run_bench(frames: int = 40, workers: int | None = None, plot: Path | None = None, seed: int = 0) -> dict:
     """Render ``frames`` frames of the twin of KITTI 07 (a procedural loop when no pose file is found) into a
-    temporary folder and time it. Memory is the peak resident size of the parent plus each worker. DatasetError
+    temporary folder and time it. Memory is the peak resident size of the parent plus each worker. SettingError
     for fewer than 1 frame."""
-    from ..errors import DatasetError
+    from ..errors import SettingError
     from .cli import kitti_data_root
 
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise DatasetError(f"--frames must be a whole number >= 1, got {frames!r}")
+        raise SettingError(f"--frames must be a whole number >= 1, got {frames!r}")
     root = kitti_data_root()
     pose_file = root / "poses" / "07.txt" if root else None
     if pose_file is not None and pose_file.is_file():

@@ -13,7 +13,7 @@ from collections.abc import Iterable, Sequence
 import cv2
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import SettingError
 from ..kitti import KittiSequence
 
 log = logging.getLogger(__name__)
@@ -227,13 +227,13 @@ def compare_sequences(sim_seq: KittiSequence, real_seq: KittiSequence,
 
     Returns ``orb_keypoints_ratio``, ``orb_track_ratio``, ``lidar_points_ratio``, ``far_returns_ratio`` (NaN where
     either sequence has no scans), and the raw statistics under ``"sim"`` and ``"real"``. ``frames`` selects the
-    same frames of both: None for all of each, an int for the first n of each, or explicit indices. DatasetError
+    same frames of both: None for all of each, an int for the first n of each, or explicit indices. SettingError
     for an int below 1 or no indices.
     """
     if isinstance(frames, (int, np.integer)) and frames < 1:
-        raise DatasetError(f"--frames must be at least 1 (the first N frames of each sequence), got {frames}")
+        raise SettingError(f"--frames must be at least 1 (the first N frames of each sequence), got {frames}")
     if frames is not None and not isinstance(frames, (int, np.integer)) and not len(frames):
-        raise DatasetError("frames selects no frame: give at least one index")
+        raise SettingError("frames selects no frame: give at least one index")
     sim = sequence_stats(sim_seq, frames)
     real = sequence_stats(real_seq, frames)
     if sim["lidar"] is None or real["lidar"] is None:

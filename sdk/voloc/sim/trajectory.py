@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ..checks import finite
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 
 # Camera intrinsics and image sizes of the KITTI odometry sequences (P0 of each group's calib.txt).
 _KITTI_CAMERAS = {
@@ -36,14 +36,14 @@ VELODYNE_HEIGHT = 1.73  # metres above the road (KITTI setup); the camera sits 1
 
 
 def check_seed(seed) -> int:
-    """``seed`` as an int, or DatasetError naming --seed: a world or loop is reproducible only from a whole number
+    """``seed`` as an int, or SettingError naming --seed: a world or loop is reproducible only from a whole number
     >= 0 (numpy's seeding refuses negative ones, and None would give a random, unrepeatable one)."""
     try:
         value = operator.index(seed)
     except TypeError:
-        raise DatasetError(f"--seed must be a whole number >= 0, got {seed!r}") from None
+        raise SettingError(f"--seed must be a whole number >= 0, got {seed!r}") from None
     if value < 0:
-        raise DatasetError(f"--seed must be a whole number >= 0, got {value}")
+        raise SettingError(f"--seed must be a whole number >= 0, got {value}")
     return value
 
 
@@ -187,14 +187,14 @@ def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_
     """A closed, wobbly road loop driven ``laps`` times, so its start is revisited.
 
     The loop is a smooth closed curve through random control points around a circle; the drive advances
-    ``step_m`` metres per frame (10 m/s at KITTI's 10 Hz) with a gentle hill profile. Raises DatasetError for a
+    ``step_m`` metres per frame (10 m/s at KITTI's 10 Hz) with a gentle hill profile. Raises SettingError for a
     seed that is not a whole number >= 0, a length, laps or step that is not a finite number > 0, or a drive of
     fewer than 2 frames.
     """
     seed = check_seed(seed)
     for option, value in (("--length", length_m), ("--laps", laps), ("step_m", step_m)):
         if not (finite(value) and value > 0):
-            raise DatasetError(f"{option} must be a finite number > 0, got {value!r}")
+            raise SettingError(f"{option} must be a finite number > 0, got {value!r}")
     rng = np.random.default_rng(seed)
     radius = length_m / (2 * np.pi)
     n_ctrl = 9
@@ -216,7 +216,7 @@ def procedural_loop(seed: int, length_m: float = 600.0, laps: float = 1.3, step_
     closed = np.concatenate([dense, dense[:1]])
     s = np.arange(0, laps * loop_len, step_m)
     if len(s) < 2:
-        raise DatasetError(f"a loop of --length {length_m:g} m driven --laps {laps:g} times is {laps * loop_len:.2f} "
+        raise SettingError(f"a loop of --length {length_m:g} m driven --laps {laps:g} times is {laps * loop_len:.2f} "
                            f"m long: {len(s)} frame at {step_m:g} m per frame, and a drive needs at least 2")
     s_mod = s % loop_len
     xy = np.stack([np.interp(s_mod, s_dense, closed[:, k]) for k in range(2)], 1)

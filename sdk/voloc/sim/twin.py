@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from .. import __version__
-from ..errors import DatasetError, OutputExistsError
+from ..errors import OutputExistsError, SettingError
 from ..kitti import Calib, frame_paths, write_sequence_meta
 from .trajectory import Trajectory, check_seed, kitti_camera
 from .world import World, build_world
@@ -51,7 +51,7 @@ class SimSpec:
 
 
 def parse_frames(text: str | None) -> slice:
-    """'0:500' -> slice(0, 500); '100:' -> slice(100, None); None -> everything. DatasetError for anything else."""
+    """'0:500' -> slice(0, 500); '100:' -> slice(100, None); None -> everything. SettingError for anything else."""
     if not text:
         return slice(None)
     parts = text.split(":")
@@ -60,7 +60,7 @@ def parse_frames(text: str | None) -> slice:
             raise ValueError
         start, stop = (int(p) if p.strip() else None for p in parts)
     except ValueError:
-        raise DatasetError(f"--frames must look like START:STOP with whole numbers (e.g. 0:500 or 100:), "
+        raise SettingError(f"--frames must look like START:STOP with whole numbers (e.g. 0:500 or 100:), "
                            f"got {text!r}") from None
     return slice(start, stop)
 
@@ -70,14 +70,14 @@ def _frames_text(frames: slice) -> str:
 
 
 def check_spec(spec: SimSpec) -> None:
-    """DatasetError, naming the option, for a spec that would write an empty or unreproducible sequence: a seed
+    """SettingError, naming the option, for a spec that would write an empty or unreproducible sequence: a seed
     that is not a whole number >= 0, neither camera nor LiDAR, or a frame range with no frame of the trajectory."""
     check_seed(spec.seed)
     if not (spec.camera or spec.lidar):
-        raise DatasetError("--no-camera and --no-lidar together leave nothing to render: drop one of them")
+        raise SettingError("--no-camera and --no-lidar together leave nothing to render: drop one of them")
     if not len(spec.frame_indices):
         n = len(spec.trajectory)
-        raise DatasetError(f"--frames {_frames_text(spec.frames)} selects no frame of trajectory "
+        raise SettingError(f"--frames {_frames_text(spec.frames)} selects no frame of trajectory "
                            f"{spec.trajectory.name!r}, which has {n} poses (frames 0:{n})")
 
 
@@ -142,7 +142,7 @@ def write_sequence(
 ) -> dict:
     """Render ``spec`` into ``out_root/sequences/<name>`` and ``out_root/poses/<name>.txt``.
 
-    Raises DatasetError for a spec :func:`check_spec` refuses and OutputExistsError if the sequence (or its pose
+    Raises SettingError for a spec :func:`check_spec` refuses and OutputExistsError if the sequence (or its pose
     file) exists and ``overwrite`` is false, both before anything is written. Returns a summary dict (frames,
     seconds, frames_per_s, per-stage seconds per frame, world counts), also written to
     ``sequences/<name>/sim.json``. The temporary folders of earlier runs of ``name`` that were killed (their

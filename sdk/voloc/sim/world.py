@@ -284,8 +284,8 @@ class _Mesh:
 
 
 def build_world(seed: int, traj: Trajectory) -> World:
-    """Generate the world of ``seed`` around ``traj``. Deterministic: same inputs, same world. Raises DatasetError
-    for a seed that is not a whole number >= 0 or a trajectory without poses."""
+    """Generate the world of ``seed`` around ``traj``. Deterministic: same inputs, same world. Raises SettingError
+    for a seed that is not a whole number >= 0, DatasetError for a trajectory without poses."""
     seed = check_seed(seed)
     if not len(traj):
         raise DatasetError(f"trajectory {traj.name!r} has no poses: a world needs at least one")

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from ..checks import check_number
-from ..errors import CalibrationError, FrameError
+from ..errors import CalibrationError, FrameError, SettingError
 from ..frames import FLOAT_UNIT_MAX
 from .bundle import bundle_adjust
 from .features import GridDetector
@@ -45,7 +45,7 @@ class VOConfig:
     """Tracker settings. ``camera_height_m`` is the camera's height above the road (KITTI: 1.65 m).
 
     Checked when made (and by :class:`VisualOdometry`): a numeric field out of its range (``_LIMITS``) raises
-    ValueError naming the field."""
+    SettingError (a ValueError) naming the field."""
 
     camera_height_m: float = 1.65
     max_features: int = 1000
@@ -87,7 +87,7 @@ class VOConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ValueError naming the first numeric field that is not a finite number in its range (see
+        """Raise SettingError naming the first numeric field that is not a finite number in its range (see
         ``_LIMITS``): a zero or negative camera height or window would otherwise run and quietly give wrong or
         unscaled poses."""
         for name, (integer, low, high, low_allowed) in _LIMITS.items():
@@ -149,7 +149,7 @@ PRESETS: dict[str, dict] = {
 
 def config_from_preset(name: str = "kitti", **overrides) -> VOConfig:
     if name not in PRESETS:
-        raise ValueError(f"unknown VO preset {name!r}; known: {sorted(PRESETS)}")
+        raise SettingError(f"unknown VO preset {name!r}; known: {sorted(PRESETS)}")
     return VOConfig(**{**PRESETS[name], **overrides})
 
 
