@@ -157,6 +157,124 @@ def test_revisits_keep_a_box_open_until_the_return_pass():
     assert n_with[0] > n_first[0]
 
 
+def _loop_drive():
+    """A drive out and back along the street (box 0 waits for the return pass) with scans fixed per frame."""
+    rng = np.random.default_rng(3)
+    world = street(rng, n=60_000, length=70.0)
+    out_and_back = np.r_[np.arange(0.0, 60.0, 3.0), np.arange(60.0, -1.0, -3.0)]
+    poses = np.stack([yaw_pose(x, 0.1 * np.sin(x), 0.02 * x) for x in out_and_back])
+    make = make_scans(world, poses, rng, per_scan=3_000)
+    scans = [make(i) for i in range(len(poses))]
+    return poses, (lambda i: scans[i]), SubmapConfig(max_range=15.0)
+
+
+def test_boxes_waiting_for_a_revisit_are_spilled_to_disk_and_give_the_same_points(tmp_path):
+    poses, scan, config = _loop_drive()
+    in_memory = list(submaps_from_scans(scan, poses, "loop", config, spill_after=None))
+    parked = []
+
+    def progress(done, total):
+        parked.append(sum(1 for _ in tmp_path.rglob("box*.npz")))
+
+    spilled = list(submaps_from_scans(scan, poses, "loop", config, progress, spill_after=2, spill_dir=tmp_path))
+    assert max(parked) >= 1  # box 0 (at least) waited on disk for the way back
+    assert parked[-1] == 0 and list(tmp_path.iterdir()) == []  # the folder is gone with the generator
+    assert [s for s, _ in spilled] == [s for s, _ in in_memory]
+    for (_, a), (_, b) in zip(spilled, in_memory):
+        assert a.tobytes() == b.tobytes()  # to the bit: the voxel sums are integers
+
+
+def test_voxel_sums_do_not_depend_on_the_order_or_the_merging_of_the_points():
+    from voloc.mapbuild import _VoxelBox
+
+    rng = np.random.default_rng(4)
+    config = SubmapConfig()
+    chunks = [rng.normal(0, [8, 8, 2], (n, 3)).astype(np.float32) for n in (5_000, 20_000, 300, 9_000)]
+    chunks += [np.round(c, 1) for c in chunks]  # points on the voxel faces, and many to one voxel
+    origin = np.array([1000.25, -3000.5, 12.0])
+
+    def cut(order, merge_every):
+        box = _VoxelBox(origin + [0.3, -0.2, 1.0], config)
+        for j, i in enumerate(order):
+            box.add(chunks[i], origin)
+            if j % merge_every == 0:
+                box._merge()
+        return box.points()
+
+    reference = cut(range(len(chunks)), 100)
+    assert reference.tobytes() == cut([5, 2, 7, 0, 3, 1, 6, 4], 1).tobytes()
+    assert reference.tobytes() == cut([7, 6, 5, 4, 3, 2, 1, 0], 3).tobytes()
+
+
+def test_spill_settings_are_checked_before_any_scan(tmp_path):
+    from voloc.errors import DatasetError, SettingError
+
+    poses, scan, config = _loop_drive()
+    for bad in (0, -1, 2.5, True, "3"):
+        with pytest.raises(SettingError, match="spill_after"):
+            next(submaps_from_scans(scan, poses, "loop", config, spill_after=bad))
+    reference = list(submaps_from_scans(scan, poses, "loop", config, spill_after=None))
+    numpy_int = list(submaps_from_scans(scan, poses, "loop", config, spill_after=np.int64(2), spill_dir=tmp_path))
+    assert [p.tobytes() for _, p in numpy_int] == [p.tobytes() for _, p in reference]
+    scans_read = []
+    (tmp_path / "a-file").write_text("")
+    for where in (tmp_path / "missing" / "deeper", tmp_path / "a-file"):
+        with pytest.raises(DatasetError, match="TMPDIR") as err:
+            next(submaps_from_scans(lambda i: scans_read.append(i) or scan(i), poses, "loop", config, spill_dir=where))
+        assert str(where) in str(err.value)
+    assert scans_read == []  # refused up front, not hours into a drive
+
+
+def test_a_spill_that_cannot_be_written_keeps_the_boxes_in_memory(tmp_path, monkeypatch, caplog):
+    from pathlib import Path
+
+    from voloc import mapbuild
+
+    poses, scan, config = _loop_drive()
+    reference = list(submaps_from_scans(scan, poses, "loop", config, spill_after=None))
+    calls, savez = [], np.savez
+
+    def disk_full_after_two(path, **arrays):   # two boxes on disk, then the disk is full
+        calls.append(path)
+        if len(calls) <= 2:
+            return savez(path, **arrays)
+        Path(path).write_bytes(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(mapbuild.np, "savez", disk_full_after_two)
+    with caplog.at_level("WARNING", logger="voloc.mapbuild"):
+        out = list(submaps_from_scans(scan, poses, "loop", config, spill_after=2, spill_dir=tmp_path))
+    assert len(calls) == 3 and "No space left" in caplog.text and "stay in memory" in caplog.text
+    assert [p.tobytes() for _, p in out] == [p.tobytes() for _, p in reference]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_spilling_a_box_twice_keeps_its_voxels(tmp_path):
+    from voloc.mapbuild import _VoxelBox
+
+    box = _VoxelBox(np.zeros(3), SubmapConfig())
+    box.add(np.random.default_rng(5).normal(0, 5, (1000, 3)).astype(np.float32), np.zeros(3))
+    before = box.points()
+    box.spill(tmp_path / "a.npz")
+    box.spill(tmp_path / "b.npz")
+    assert box.points().tobytes() == before.tobytes()
+
+
+def test_a_run_that_fails_midway_removes_its_spill_folder(tmp_path):
+    poses, scan, config = _loop_drive()
+    seen = []
+
+    def failing(i):
+        seen.append(len(list(tmp_path.rglob("box*.npz"))))
+        if i == 20:  # on the way back, boxes of the way out wait on disk
+            raise OSError("unreadable scan 20")
+        return scan(i)
+
+    with pytest.raises(OSError, match="scan 20"):
+        list(submaps_from_scans(failing, poses, "loop", config, spill_after=2, spill_dir=tmp_path))
+    assert seen[-1] >= 1 and list(tmp_path.iterdir()) == []
+
+
 def test_through_kitti_layout_files(tmp_path):
     """Sequence files (calib Tr, world_from_cam0 poses, velodyne .bin) -> the same sub-maps as the poses say."""
     rng = np.random.default_rng(2)
@@ -192,3 +310,27 @@ def test_real_kitti_04_excerpt(kitti_root):
         # the road (densest height band) lies about 1.85 m above the floor of the box
         hist, edges = np.histogram(points[:, 2], bins=np.arange(-7.5, 7.6, 0.1))
         assert edges[np.argmax(hist)] == pytest.approx(-7.5 + 1.85, abs=0.4)
+
+
+def test_mapbuild_bench_cuts_a_loop_both_ways_with_the_same_sub_maps(tmp_path):
+    import json
+
+    from voloc.cli import main
+    from voloc.sim.trajectory import procedural_loop
+    from voloc.mapbuildbench import run_mapbuild_bench
+
+    loop = procedural_loop(0, length_m=1200.0, laps=1.3, step_m=4.0).map_from_velo  # back at its start after 300
+    result = run_mapbuild_bench(loop, points=400, spill_after=20, every=10)
+    assert result["identical"] and result["scans"] == len(loop)
+    assert result["open_boxes_max"] > result["in_reach_boxes_max"]  # boxes wait for the second lap
+    assert result["spilled"]["spill_after"] == 20 and result["in_memory"]["spill_after"] is None
+    assert result["spilled"]["on_disk_max"] >= 1 and result["in_memory"]["on_disk_max"] == 0
+    assert result["in_memory"]["curve"][-1][0] == len(loop)
+
+    poses = tmp_path / "loop.txt"
+    np.savetxt(poses, procedural_loop(1, length_m=200.0, laps=1.2, step_m=2.0).kitti_poses[:, :3].reshape(-1, 12))
+    out, png = tmp_path / "b.json", tmp_path / "b.png"
+    assert main(["bench", "mapbuild", "--poses", str(poses), "--points", "300", "--json", str(out),
+                 "--plot", str(png)]) == 0  # with its progress bar
+    saved = json.loads(out.read_text())
+    assert saved["drive"] == str(poses) and saved["identical"] and png.stat().st_size > 1000

@@ -14,7 +14,7 @@ import os
 import sys
 
 from . import __version__
-from .errors import VolocError
+from .errors import SettingError, VolocError
 
 # Modules that define ``register(subparsers)``. One line per stage.
 COMMAND_MODULES = [
@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "voloc.servercli",
     "voloc.recallcli",
     "voloc.bandwidthbench",
+    "voloc.mapbuildbench",
 ]
 
 
@@ -56,9 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The ``voloc`` command: 0 done, 1 a library error (printed, naming its file or value), 2 a usage error,
-    130 interrupted (Ctrl-C, while the commands load too); a closed output pipe (``voloc map info M | head``) ends
-    it quietly."""
+    """The ``voloc`` command: 0 done, 1 a library error (printed, naming its file or value), 2 a usage error or a
+    setting out of range (argparse's, or a ``SettingError`` naming the option and its value), 130 interrupted
+    (Ctrl-C, while the commands load too); a closed output pipe (``voloc map info M | head``) ends it quietly."""
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -71,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return 2
         return int(args.func(args) or 0)
+    except SettingError as exc:   # an option out of range that argparse's types let through: a usage error
+        print(f"voloc: error: {exc}", file=sys.stderr)
+        return 2
     except VolocError as exc:
         print(f"voloc: error: {exc}", file=sys.stderr)
         return 1

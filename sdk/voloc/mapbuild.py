@@ -28,9 +28,14 @@ verified R@1 (re-rank 50) is 100 / 80.0 / 60.2 at 50 m, 100 / 87.3 / 65.2 at 80 
 (the HDL-64E's reach); 80 m also makes smaller maps than 120 m (``tools/export/README.md``, "The whole map").
 
 With ``revisits=True`` a box also takes the scans of a later pass through it (loops), which keeps the box open
-until then; ``revisits=False`` uses only the pass that contains the key frame. So memory is bounded on a drive
-without loops only: boxes waiting for their revisit stay open (measured on KITTI 00's poses: up to 160 boxes open
-at once with revisits, 18 without; a box holds ~6-30 MB), a few GB on the longest looping drives.
+until then; ``revisits=False`` uses only the pass that contains the key frame. A box that waits more than
+``spill_after`` scans (100 by default, 10 s of KITTI) for its next pass is written to a temporary folder (~40 bytes
+a voxel; ``spill_dir``, else ``$TMPDIR``: on a tmpfs that saves no memory) and read back when that pass begins, so
+memory holds the boxes in reach and those about to be reached again. On KITTI 00's poses 160 boxes are open at
+once with revisits (18 without), of which at most 49 are in reach of one scan; ``voloc bench mapbuild`` measured a
+peak of 0.76 GB spilling against 2.3 GB all in memory (``README.md``, "Cutting sub-maps"). The voxel sums are
+integers (fixed point, 2^-24 m), so a sub-map is the same to the bit however its scans are merged or spilled. Where
+a spill cannot be written (disk full), the box stays in memory and spilling stops, with a warning.
 
 Segments are yielded in the order they are completed (by their last reaching scan, which is key order on a
 drive without loops); ``Segment.id`` is the key index, so ``sorted(..., key=lambda s: s[0].id)`` restores it.
@@ -40,6 +45,8 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
@@ -47,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import DatasetError, SettingError
 from .mapfile import MapWriteReport, Segment, unusable_points
 
 log = logging.getLogger("voloc.mapbuild")
@@ -54,6 +62,8 @@ log = logging.getLogger("voloc.mapbuild")
 KITTI_SENSOR_HEIGHT = 1.73  # m, HDL-64E above the road on the KITTI car
 
 ProgressFn = Callable[[int, int], None]  # (scans done, scans in total)
+SPILL_AFTER = 100  # scans: a box whose next reaching scan is farther away waits on disk, not in memory
+FIXED_POINT = 2.0 ** 24  # voxel sums in integer units of 2^-24 m: exact, so independent of the order of adding
 
 
 @dataclass(frozen=True)
@@ -72,8 +82,8 @@ class SubmapConfig:
 
     def __post_init__(self):
         if not (math.isfinite(self.max_range) and self.max_range > self.min_range):
-            raise ValueError(f"max_range must be a finite number of metres above min_range ({self.min_range:g}), "
-                             f"got {self.max_range!r}")
+            raise SettingError(f"max_range must be a finite number of metres above min_range "
+                               f"({self.min_range:g}), got {self.max_range!r}")
 
     @property
     def z_offset(self) -> float:
@@ -120,7 +130,11 @@ def reach_mask(sensor_positions: np.ndarray, centers: np.ndarray, config: Submap
 
 
 class _VoxelBox:
-    """Sparse voxel hash of one box: per occupied voxel the sum of its points (box-relative) and their count."""
+    """Sparse voxel hash of one box: per occupied voxel the sum of its points (box-relative, fixed point) and their
+    count. Points wait in a buffer (float32) until it outgrows the hash (``merge_factor`` times its voxels, at
+    least ``merge_min`` points); ``spill`` parks the hash in a file."""
+
+    merge_factor, merge_min = 1, 1 << 19  # KITTI 00 (bench mapbuild): half the memory of 4x, 3% slower
 
     def __init__(self, center: np.ndarray, config: SubmapConfig):
         self.center = center
@@ -128,13 +142,15 @@ class _VoxelBox:
         self.voxel = config.voxel
         self.dims = np.ceil(2 * self.half / self.voxel).astype(np.int64)
         self.keys = np.zeros(0, dtype=np.int64)
-        self.sums = np.zeros((0, 3), dtype=np.float32)  # box-relative, |x| < 20 m: float32 sums are exact enough
-        self.counts = np.zeros(0, dtype=np.int32)
+        self.sums = np.zeros((0, 3), dtype=np.int64)  # FIXED_POINT units: a 40 m box's |x| < 2^29, so 2^34 points
+        self.counts = np.zeros(0, dtype=np.int64)
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_n = 0
+        self._spilled: Path | None = None
 
     def add(self, local: np.ndarray, origin: np.ndarray) -> None:
         """Add points given as ``local`` (n, 3) float32 offsets from ``origin`` (the scanner, map frame)."""
+        self._restore()
         shift = (origin - self.center).astype(np.float32)
         hx, hy, hz = self.half.astype(np.float32)
         x, y, z = local[:, 0] + shift[0], local[:, 1] + shift[1], local[:, 2] + shift[2]
@@ -147,15 +163,16 @@ class _VoxelBox:
         keys = (idx[:, 0] * self.dims[1] + idx[:, 1]) * self.dims[2] + idx[:, 2]
         self._pending.append((keys, rel))
         self._pending_n += len(keys)
-        if self._pending_n > max(4 * len(self.keys), 1 << 21):  # amortised: merge when the buffer outgrows the hash
+        if self._pending_n > max(self.merge_factor * len(self.keys), self.merge_min):  # amortised
             self._merge()
 
     def _merge(self) -> None:
         if not self._pending:
             return
         keys = np.concatenate([self.keys] + [k for k, _ in self._pending])
-        sums = np.concatenate([self.sums] + [p for _, p in self._pending])
-        counts = np.concatenate([self.counts, np.ones(self._pending_n, dtype=np.int32)])
+        fixed = [np.rint(p.astype(np.float64) * FIXED_POINT).astype(np.int64) for _, p in self._pending]
+        sums = np.concatenate([self.sums] + fixed)
+        counts = np.concatenate([self.counts, np.ones(self._pending_n, dtype=np.int64)])
         self._pending, self._pending_n = [], 0
         order = np.argsort(keys)
         keys = keys[order]
@@ -169,9 +186,37 @@ class _VoxelBox:
 
     def points(self) -> np.ndarray:
         """(N, 3) float32 voxel barycentres relative to the box centre, in voxel-key order."""
+        self._restore()
         self._merge()
-        pts = self.sums.astype(np.float64) / self.counts[:, None]
+        pts = self.sums / (FIXED_POINT * self.counts[:, None].astype(np.float64))
         return np.clip(pts, -self.half, self.half).astype(np.float32)
+
+    def spill(self, path: Path) -> None:
+        """Merge, write the hash to ``path`` and let go of it until the next ``add`` or ``points``. Where the file
+        cannot be written the box is left as it was (in memory) and the OSError raised."""
+        if self._spilled is not None:
+            return
+        self._merge()
+        try:
+            np.savez(path, keys=self.keys, sums=self.sums, counts=self.counts)
+        except OSError:
+            Path(path).unlink(missing_ok=True)
+            raise
+        self.keys, self.sums, self.counts = (np.zeros((0,) + a.shape[1:], a.dtype)
+                                             for a in (self.keys, self.sums, self.counts))
+        self._spilled = Path(path)
+
+    @property
+    def in_memory(self) -> bool:
+        return self._spilled is None
+
+    def _restore(self) -> None:
+        if self._spilled is None:
+            return
+        with np.load(self._spilled) as saved:
+            self.keys, self.sums, self.counts = saved["keys"], saved["sums"], saved["counts"]
+        self._spilled.unlink()
+        self._spilled = None
 
 
 # ------------------------------------------------------------------------------------------------- the stage
@@ -183,14 +228,19 @@ def submaps_from_scans(
     sequence: str = "",
     config: SubmapConfig | None = None,
     progress: ProgressFn | None = None,
+    spill_after: int | None = SPILL_AFTER,
+    spill_dir: str | Path | None = None,
 ) -> Iterator[tuple[Segment, np.ndarray]]:
     """Sub-maps of a drive given ``scan(i)`` -> (N, >=3) points in velodyne frame i and (n, 4, 4) ``map_from_velo``.
 
     Yields ``(Segment, points)`` with points (N, 3) float32 relative to the box centre, each box as soon as it is
     complete (see the module docstring); boxes with fewer than ``config.min_points`` voxels are skipped with a
-    warning. ``progress(done, total)`` is called after every scan.
+    warning. ``progress(done, total)`` is called after every scan. A box whose next reaching scan is more than
+    ``spill_after`` scans away waits in a temporary folder (under ``spill_dir``, else the system's), removed when
+    the generator ends; ``spill_after=None`` keeps every box in memory. The points are the same either way.
     """
     config = config or SubmapConfig()
+    spill_after = _check_spill_after(spill_after)
     map_from_velo = np.asarray(map_from_velo, dtype=np.float64)
     if map_from_velo.ndim != 3 or map_from_velo.shape[1:] != (4, 4):
         raise ValueError(f"map_from_velo must be (n, 4, 4), got {map_from_velo.shape}")
@@ -209,20 +259,36 @@ def submaps_from_scans(
     last = np.where(reach.any(axis=0), n - 1 - reach[::-1].argmax(axis=0), -1)
     log.info("sequence %s: %d scans, %d key positions", sequence, n, len(keys))
 
-    # 2. Stream the scans once: each goes into the open boxes it reaches; a box is emitted after its last scan.
+    # 2. Stream the scans once: each goes into the open boxes it reaches; a box is emitted after its last scan,
+    #    and waits on disk while its next pass is more than spill_after scans away.
     open_boxes: dict[int, _VoxelBox] = {}
-    for i in range(n):
-        for k in np.flatnonzero(first == i):
-            open_boxes[int(k)] = _VoxelBox(centers[k], config)
-        targets = [k for k in open_boxes if reach[i, k]]
-        if targets:
-            local = _scan_local(scan(i), map_from_velo[i], config)
-            for k in targets:
-                open_boxes[k].add(local, sensors[i])
-        for k in np.flatnonzero(last == i):
-            yield from _emit(int(k), open_boxes.pop(int(k)), keys, sequence, config)
-        if progress is not None:
-            progress(i + 1, n)
+    folder = _spill_folder(spill_dir) if spill_after is not None and len(keys) > 1 else None
+    spilling = folder is not None
+    try:
+        for i in range(n):
+            for k in np.flatnonzero(first == i):
+                open_boxes[int(k)] = _VoxelBox(centers[k], config)
+            targets = [k for k in open_boxes if reach[i, k]]
+            if targets:
+                local = _scan_local(scan(i), map_from_velo[i], config)
+                for k in targets:
+                    open_boxes[k].add(local, sensors[i])
+            for k in np.flatnonzero(last == i):
+                yield from _emit(int(k), open_boxes.pop(int(k)), keys, sequence, config)
+            for k in targets if spilling else ():
+                if k in open_boxes and not reach[i + 1, k] and np.argmax(reach[i + 1:, k]) >= spill_after:
+                    try:
+                        open_boxes[k].spill(folder / f"box{k}.npz")
+                    except OSError as exc:   # those already on disk are read back as usual
+                        log.warning("cannot spill sub-map %d to %s (%s): the boxes waiting for a revisit stay in "
+                                    "memory from here on", k, folder, exc)
+                        spilling = False
+                        break
+            if progress is not None:
+                progress(i + 1, n)
+    finally:
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def window_cloud(scan: Callable[[int], np.ndarray], map_from_velo: np.ndarray, frames, center: np.ndarray,
@@ -238,14 +304,12 @@ def window_cloud(scan: Callable[[int], np.ndarray], map_from_velo: np.ndarray, f
     return box.points()
 
 
-def submaps(seq, config: SubmapConfig | None = None,
-            progress: ProgressFn | None = None) -> Iterator[tuple[Segment, np.ndarray]]:
+def submaps(seq, config: SubmapConfig | None = None, progress: ProgressFn | None = None,
+            spill_after: int | None = SPILL_AFTER, spill_dir=None) -> Iterator[tuple[Segment, np.ndarray]]:
     """Sub-maps of a :class:`voloc.kitti.KittiSequence` (velodyne scans + poses + Tr): :func:`submaps_from_scans`."""
     if not seq.velodyne_paths:
-        from .errors import DatasetError
-
         raise DatasetError("sequence has no Velodyne scans (velodyne/)", seq.seq_dir)
-    yield from submaps_from_scans(seq.scan, seq.map_from_velo, seq.name, config, progress)
+    yield from submaps_from_scans(seq.scan, seq.map_from_velo, seq.name, config, progress, spill_after, spill_dir)
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
@@ -264,6 +328,28 @@ def _scan_local(scan: np.ndarray, map_from_velo: np.ndarray, config: SubmapConfi
     for d in range(3):  # three axpy's: much faster than a (n, 3) @ (3, 3) matmul in numpy
         out[:, d] = rot[d, 0] * x + rot[d, 1] * y + rot[d, 2] * z
     return out
+
+
+def _check_spill_after(spill_after):
+    if spill_after is None:
+        return None
+    try:
+        value = None if isinstance(spill_after, bool) else operator.index(spill_after)
+    except TypeError:
+        value = None
+    if value is None or value < 1:
+        raise SettingError(f"spill_after must be a whole number of scans >= 1 or None, got {spill_after!r}")
+    return value
+
+
+def _spill_folder(spill_dir) -> Path:
+    """A new folder (absolute) for the boxes waiting for a revisit, under ``spill_dir`` or the system's temp."""
+    try:
+        return Path(tempfile.mkdtemp(prefix="voloc-submaps-", dir=spill_dir)).resolve()
+    except OSError as exc:
+        where = spill_dir if spill_dir is not None else tempfile.gettempdir()
+        raise DatasetError(f"cannot make a folder for the sub-maps waiting for a revisit ({exc.strerror}); pass "
+                           "spill_dir or set TMPDIR to a writable folder", where) from exc
 
 
 def _emit(k: int, box: _VoxelBox, keys: np.ndarray, sequence: str, config: SubmapConfig):
