@@ -101,8 +101,11 @@ def test_eval_recall_refuses_bad_verifier_settings_by_name(tmp_path, capsys):
     for flag, value, field in (("--free-weight", "-1", "free_weight"), ("--route-gate", "nan", "route_gate_m")):
         argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
                 str(tmp_path / "r.json"), flag, value]
-        assert main(argv) == 1
+        assert main(argv) == 2
         assert field in capsys.readouterr().err
+    assert main(["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
+                 str(tmp_path / "r.json"), "--verify-k", "-1"]) == 2
+    assert "--verify-k must be >= 0" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
 
 
@@ -136,7 +139,7 @@ def test_build_map_refuses_bad_or_conflicting_options_before_any_work(tmp_path, 
 def test_eval_recall_refuses_submaps_without_the_lidar_query_and_bench_query_an_empty_run(tmp_path, capsys):
     argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
             str(tmp_path / "r.json"), "--submaps", str(tmp_path)]
-    assert main(argv) == 1
+    assert main(argv) == 2
     assert "--lidar" in capsys.readouterr().err
     for flag in ("--repeat", "--points"):
         assert main(["bench", "query", "--json", str(tmp_path / "q.json"), flag, "0"]) == 2
@@ -162,7 +165,7 @@ def test_serve_refuses_a_bad_descriptor_weight(tmp_path, capsys):
     pytest.importorskip("fastapi")
     (tmp_path / "m.vlmap").write_bytes(b"x")   # refused before the map is opened
     for value in ("-0.5", "nan"):
-        assert main(["serve", str(tmp_path / "m.vlmap"), "--descriptor-weight", value]) == 1
+        assert main(["serve", str(tmp_path / "m.vlmap"), "--descriptor-weight", value]) == 2   # a usage error
         assert "--descriptor-weight must be >= 0" in capsys.readouterr().err
 
 
@@ -176,7 +179,7 @@ def test_serve_with_several_workers_refuses_a_bad_map_before_starting_them(tmp_p
     assert main(["serve", str(tmp_path / "m.vlmap"), "--workers", "2", "--aggregator", "none"]) == 1
     assert "m.vlmap" in capsys.readouterr().err
     for value in ("0", "-1"):
-        assert main(["serve", str(tmp_path / "m.vlmap"), "--max-body-bytes", value]) == 1
+        assert main(["serve", str(tmp_path / "m.vlmap"), "--max-body-bytes", value]) == 2   # a usage error
         assert "--max-body-bytes must be >= 1" in capsys.readouterr().err
 
 
@@ -296,5 +299,5 @@ def test_build_map_records_how_a_sub_map_folder_was_cut(tmp_path):
 def test_eval_recall_client_refuses_verifier_settings_it_cannot_pass_on(tmp_path, capsys):
     argv = ["eval-recall", "--map", str(tmp_path / "none.vlmap"), "--queries", str(tmp_path), "--json",
             str(tmp_path / "r.json"), "--client", "--free-weight", "0.3"]
-    assert main(argv) == 1
+    assert main(argv) == 2
     assert "--client" in capsys.readouterr().err and not (tmp_path / "r.json").exists()

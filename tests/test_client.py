@@ -129,6 +129,23 @@ def test_bad_input(kitti_root, real04_map, tmp_path):
         VOLocClient(tmp_path / "missing.vlmap", mode="offline")
 
 
+def test_client_config_refuses_bad_settings_when_made():
+    from voloc.errors import SettingError
+
+    bad = [({"top_k": 0}, "ClientConfig.top_k must be an integer >= 1"), ({"verify_k": -1}, "verify_k"),
+           ({"screen_k": -5}, "ClientConfig.screen_k"), ({"screen_k": 2.5}, "screen_k"),
+           ({"descriptor_weight": -1}, "ClientConfig.descriptor_weight"),
+           ({"descriptor_weight": float("nan")}, "descriptor_weight"), ({"threads": -1}, "threads"),
+           ({"retries": -1}, "retries"), ({"camera_height_m": 0}, "camera_height_m"),
+           ({"descriptor_dtype": "int4"}, "descriptor_dtype"), ({"vo_preset": "tum"}, "vo_preset"),
+           ({"timeout": (3, -1)}, "timeout"), ({"timeout": "fast"}, "timeout"), ({"timeout": (1, 2, 3)}, "timeout")]
+    for kwargs, message in bad:
+        with pytest.raises(SettingError, match=message):
+            ClientConfig(**kwargs)
+    ok = ClientConfig(top_k=np.int64(3), timeout=10.0, screen_k=0, descriptor_weight=0)
+    assert ok.top_k == 3
+
+
 def test_answer_entries_with_bad_peaks_are_refused_by_name():
     from voloc.client import Match
 

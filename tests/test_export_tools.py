@@ -178,6 +178,7 @@ def test_export_aggregator_refuses_a_cache_without_parity_clouds_before_replacin
 
 def test_a_failed_requantize_keeps_the_int8_file_and_the_card(tmp_path):
     pytest.importorskip("onnx")
+    pytest.importorskip("torch")   # export_aggregator imports it
     import export_aggregator
 
     out = tmp_path / "out"

@@ -122,6 +122,28 @@ class ClientConfig:
     encoder_path: str | None = None       # default: the shipped int8 models
     aggregator_path: str | None = None
 
+    def __post_init__(self):   # a bad setting is refused here, not at the first query (SettingError)
+        from .checks import check_number, finite
+        from .vo.tracker import PRESETS
+        from .wire import DTYPES
+
+        for name, low in (("top_k", 1), ("verify_k", 0), ("screen_k", 0), ("threads", 0), ("retries", 0)):
+            check_number(f"ClientConfig.{name}", getattr(self, name), integer=True, low=low)
+        check_number("ClientConfig.descriptor_weight", self.descriptor_weight, low=0)
+        check_number("ClientConfig.camera_height_m", self.camera_height_m, low=0, low_allowed=False)
+        if self.descriptor_dtype not in DTYPES:
+            raise SettingError(f"ClientConfig.descriptor_dtype must be one of {sorted(DTYPES)}, "
+                               f"got {self.descriptor_dtype!r}")
+        if self.vo_preset not in PRESETS:
+            raise SettingError(f"ClientConfig.vo_preset must be one of {sorted(PRESETS)}, got {self.vo_preset!r}")
+        try:
+            timeouts = [self.timeout] if isinstance(self.timeout, (int, float)) else list(self.timeout)
+        except TypeError:
+            timeouts = [None]
+        if not 1 <= len(timeouts) <= 2 or not all(finite(t) and t > 0 for t in timeouts):
+            raise SettingError(f"ClientConfig.timeout must be seconds > 0 (connect, read) or one number, "
+                               f"got {self.timeout!r}")
+
 
 def _camera_matrix(camera) -> np.ndarray | None:
     if camera is None:
@@ -150,13 +172,6 @@ class VOLocClient:
         self.map_url = str(map_url)
         self._encoder, self._grid = None, None   # online: the server's maps are built with the defaults
         self._index = self._transport = self._map = self._verifier = self._spectra = self._route = None
-        for name, low in (("verify_k", 0), ("top_k", 1)):   # top_k 0 answered OK with no answer, -1 dropped one
-            value = getattr(self.config, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise SettingError(f"ClientConfig.{name} must be an integer >= {low}, got {value!r}")
-        from .verify import VerifyConfig
-
-        VerifyConfig(descriptor_weight=self.config.descriptor_weight)   # checked now, not at the first query
         self.map_id, self.map_version = map_id, None
         if mode == "offline":
             self._open_offline(api_key)

@@ -192,22 +192,22 @@ def _eval_recall(args) -> int:
     verify_k = VerifyConfig().top_k if args.verify_k is None else args.verify_k
     if verify_k < 0:
         print(f"voloc: error: --verify-k must be >= 0, got {verify_k}", file=sys.stderr)
-        return 1
+        return 2
     if args.submaps and not args.lidar:
         print("voloc: error: --submaps is the Scan Context baseline's database, which runs on the LiDAR query: "
               "pass --lidar SEQ_DIR too", file=sys.stderr)
-        return 1
+        return 2
     chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight, "screen_k": args.screen_k,
               "descriptor_weight": args.descriptor_weight}
     if args.client and (args.verify_k is not None or any(v is not None for v in chosen.values())):
         print("voloc: error: --client runs the client with its own defaults; leave out --route-gate, --free-weight, "
               "--screen-k, --descriptor-weight and --verify-k", file=sys.stderr)
-        return 1
+        return 2
     try:
         verify_config = VerifyConfig(top_k=verify_k, **{k: v for k, v in chosen.items() if v is not None})
     except ValueError as exc:
         print(f"voloc: error: --route-gate / --free-weight / --screen-k / --descriptor-weight: {exc}", file=sys.stderr)
-        return 1
+        return 2
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors
         db_pos = np.array([s.center for s in m.segments], np.float64)

@@ -69,7 +69,7 @@ def _serve(args) -> int:
             return 1
     if args.max_body_bytes is not None and args.max_body_bytes < 1:
         print(f"voloc: error: --max-body-bytes must be >= 1, got {args.max_body_bytes}", file=sys.stderr)
-        return 1
+        return 2
     max_body = args.max_body_bytes or DEFAULT_MAX_BODY_BYTES
     try:
         keys = read_api_keys(args.api_key_file) if args.api_key_file else None
@@ -80,7 +80,7 @@ def _serve(args) -> int:
                         ("--descriptor-weight", args.descriptor_weight)):
         if not value >= 0:   # NaN too
             print(f"voloc: error: {flag} must be >= 0, got {value}", file=sys.stderr)
-            return 1
+            return 2
     agg_arg = None if (args.aggregator or "").lower() == "none" else (args.aggregator or "default")
     options = dict(host=args.host, port=args.port, log_level=args.log_level, access_log=False)
     aggregator = aggregator_from_arg(agg_arg)
