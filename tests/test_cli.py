@@ -167,6 +167,9 @@ def test_serve_refuses_a_bad_descriptor_weight(tmp_path, capsys):
     for value in ("-0.5", "nan"):
         assert main(["serve", str(tmp_path / "m.vlmap"), "--descriptor-weight", value]) == 2   # a usage error
         assert "--descriptor-weight must be >= 0" in capsys.readouterr().err
+    for value in ("-5", "inf"):   # was a traceback, then a message naming the keyword in seconds
+        assert main(["serve", str(tmp_path / "m.vlmap"), "--batch-window-ms", value]) == 2
+        assert f"--batch-window-ms must be >= 0, got {float(value)}" in capsys.readouterr().err
 
 
 def test_serve_with_several_workers_refuses_a_bad_map_before_starting_them(tmp_path, capsys, monkeypatch):

@@ -137,13 +137,25 @@ def test_client_config_refuses_bad_settings_when_made():
            ({"descriptor_weight": -1}, "ClientConfig.descriptor_weight"),
            ({"descriptor_weight": float("nan")}, "descriptor_weight"), ({"threads": -1}, "threads"),
            ({"retries": -1}, "retries"), ({"camera_height_m": 0}, "camera_height_m"),
-           ({"descriptor_dtype": "int4"}, "descriptor_dtype"), ({"vo_preset": "tum"}, "vo_preset"),
-           ({"timeout": (3, -1)}, "timeout"), ({"timeout": "fast"}, "timeout"), ({"timeout": (1, 2, 3)}, "timeout")]
+           ({"descriptor_dtype": "int4"}, "descriptor_dtype"), ({"timeout": (3, -1)}, "timeout"),
+           ({"timeout": "fast"}, "timeout"), ({"timeout": (1, 2, 3)}, "timeout"), ({"timeout": (5,)}, "timeout"),
+           ({"timeout": [3, 30]}, "timeout"), ({"timeout": float("inf")}, "timeout")]
     for kwargs, message in bad:
         with pytest.raises(SettingError, match=message):
             ClientConfig(**kwargs)
-    ok = ClientConfig(top_k=np.int64(3), timeout=10.0, screen_k=0, descriptor_weight=0)
-    assert ok.top_k == 3
+    for timeout in (10.0, np.int64(10), None, (3.05, None), (3, 30)):   # what requests takes
+        assert ClientConfig(timeout=timeout).timeout is timeout
+    ok = ClientConfig(top_k=np.int64(3), screen_k=400.0, retries=2.0, descriptor_weight=0)
+    assert ok.top_k == 3 and ok.screen_k == 400 and type(ok.screen_k) is int and ok.retries == 2
+
+
+def test_a_client_checks_its_config_again_when_it_takes_it(real04_map):
+    from voloc.errors import SettingError
+
+    config = ClientConfig()
+    config.top_k = 0   # top_k 0 answered OK with no answer, -1 dropped the last match
+    with pytest.raises(SettingError, match="ClientConfig.top_k"):
+        VOLocClient(real04_map, mode="offline", config=config)
 
 
 def test_answer_entries_with_bad_peaks_are_refused_by_name():

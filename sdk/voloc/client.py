@@ -122,27 +122,32 @@ class ClientConfig:
     encoder_path: str | None = None       # default: the shipped int8 models
     aggregator_path: str | None = None
 
-    def __post_init__(self):   # a bad setting is refused here, not at the first query (SettingError)
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Refuse a bad setting (SettingError naming it): when the config is made and when a client takes it
+        (fields may be set in between). Whole floats of the integer settings become ints. The VO preset is
+        checked when a session starts, the server's limits (top_k <= 100 in descriptor mode) at its query."""
         from .checks import check_number, finite
-        from .vo.tracker import PRESETS
         from .wire import DTYPES
 
         for name, low in (("top_k", 1), ("verify_k", 0), ("screen_k", 0), ("threads", 0), ("retries", 0)):
-            check_number(f"ClientConfig.{name}", getattr(self, name), integer=True, low=low)
+            value = getattr(self, name)
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+                setattr(self, name, value)
+            check_number(f"ClientConfig.{name}", value, integer=True, low=low)
         check_number("ClientConfig.descriptor_weight", self.descriptor_weight, low=0)
         check_number("ClientConfig.camera_height_m", self.camera_height_m, low=0, low_allowed=False)
         if self.descriptor_dtype not in DTYPES:
             raise SettingError(f"ClientConfig.descriptor_dtype must be one of {sorted(DTYPES)}, "
                                f"got {self.descriptor_dtype!r}")
-        if self.vo_preset not in PRESETS:
-            raise SettingError(f"ClientConfig.vo_preset must be one of {sorted(PRESETS)}, got {self.vo_preset!r}")
-        try:
-            timeouts = [self.timeout] if isinstance(self.timeout, (int, float)) else list(self.timeout)
-        except TypeError:
-            timeouts = [None]
-        if not 1 <= len(timeouts) <= 2 or not all(finite(t) and t > 0 for t in timeouts):
-            raise SettingError(f"ClientConfig.timeout must be seconds > 0 (connect, read) or one number, "
-                               f"got {self.timeout!r}")
+        seconds = lambda t: t is None or (finite(t) and t > 0)   # noqa: E731  (None: wait for ever, as requests)
+        timeout = self.timeout
+        if not (seconds(timeout) or (isinstance(timeout, tuple) and len(timeout) == 2 and all(map(seconds, timeout)))):
+            raise SettingError(f"ClientConfig.timeout must be seconds > 0, None, or a (connect, read) tuple of "
+                               f"them, got {timeout!r}")
 
 
 def _camera_matrix(camera) -> np.ndarray | None:
@@ -168,6 +173,7 @@ class VOLocClient:
             raise SettingError(f"mode must be one of {MODES}, got {mode!r}")
         self.mode = mode
         self.config = config or ClientConfig()
+        self.config.validate()   # its fields may have been set since it was made
         self.camera = _camera_matrix(camera)
         self.map_url = str(map_url)
         self._encoder, self._grid = None, None   # online: the server's maps are built with the defaults

@@ -77,8 +77,8 @@ def _serve(args) -> int:
         print(f"voloc: error: API key file: {exc}", file=sys.stderr)
         return 1
     for flag, value in (("--verify-k", args.verify_k), ("--screen-k", args.screen_k),
-                        ("--descriptor-weight", args.descriptor_weight)):
-        if not value >= 0:   # NaN too
+                        ("--descriptor-weight", args.descriptor_weight), ("--batch-window-ms", args.batch_window_ms)):
+        if not 0 <= value < float("inf"):   # NaN too
             print(f"voloc: error: {flag} must be >= 0, got {value}", file=sys.stderr)
             return 2
     agg_arg = None if (args.aggregator or "").lower() == "none" else (args.aggregator or "default")
