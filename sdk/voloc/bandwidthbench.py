@@ -224,15 +224,9 @@ def _cli(args) -> int:
     if args.seq and not args.map:
         print("voloc: error: --seq needs --map MAP.vlmap (build one with voloc build-map)", file=sys.stderr)
         return 2
-    close = lambda: None  # noqa: E731
-    progress = None
-    if not args.no_progress:
-        try:
-            from .demo import tqdm_progress
+    from .demo import optional_progress
 
-            progress, close = tqdm_progress()
-        except ImportError:
-            pass
+    progress, close = optional_progress(not args.no_progress)
     try:
         result = run_bandwidth(args.seq, args.map, lidar_dir=args.lidar, poses=args.poses, vo_cache=args.vo_cache,
                                limit=args.limit, progress=progress)

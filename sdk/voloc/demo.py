@@ -435,6 +435,16 @@ def tqdm_progress():
     return progress, close
 
 
+def optional_progress(wanted: bool = True):
+    """``tqdm_progress()`` when ``wanted`` and tqdm is installed, else ``(None, a no-op close)``."""
+    if wanted:
+        try:
+            return tqdm_progress()
+        except ImportError:
+            pass
+    return None, lambda: None
+
+
 def _cli(args) -> int:
     progress, close = tqdm_progress()
     t0 = time.perf_counter()

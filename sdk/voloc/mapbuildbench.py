@@ -188,15 +188,9 @@ def _cli(args) -> int:
     drive, map_from_velo = _drive(args.poses)
     if args.limit:
         map_from_velo = map_from_velo[:args.limit]
-    close = lambda: None  # noqa: E731
-    progress = None
-    if not args.no_progress:
-        try:
-            from .demo import tqdm_progress
+    from .demo import optional_progress
 
-            progress, close = tqdm_progress()
-        except ImportError:
-            pass
+    progress, close = optional_progress(not args.no_progress)
     try:
         result = run_mapbuild_bench(map_from_velo, args.points, args.spill_after, progress=progress)
     finally:
