@@ -73,6 +73,27 @@ def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
     assert VerifyConfig().descriptor_weight == 0.2   # on by default since session 21
 
 
+def test_a_shift_weight_prefers_fits_that_keep_the_query_near_the_candidates_centre():
+    """VerifyConfig.shift_weight: the same fits, ranked by score - s x |shift| / max_shift_m (opt-in)."""
+    world = town(seed=2)
+    rng = np.random.default_rng(5)
+    centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
+    query = crop(world, np.array(centres[7]) + [5.0, 3.0], np.deg2rad(-75.0))
+    query = query[rng.random(len(query)) < 0.25]
+    cands = [Candidate(i, i, (*centres[i], 4.0), 0.5) for i in rng.permutation(len(centres))]
+    points = lambda row: crop(world, centres[row])   # noqa: E731
+    plain = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0)).rerank(query, cands, points)
+    assert VerifyConfig().shift_weight == 0.0
+    for s in (0.1, 3.0):
+        ranked = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0, shift_weight=s)).rerank(query, cands, points)
+        fused = [a.score - s * np.hypot(*a.shift) / 22.0 for _, a in ranked]
+        assert fused == sorted(fused, reverse=True)
+        assert {c.row: a for c, a in ranked} == {c.row: a for c, a in plain}   # the same fits
+    heavy = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0, shift_weight=3.0)).rerank(query, cands, points)
+    assert [c.row for c, _ in heavy] != [c.row for c, _ in plain]
+    assert np.hypot(*heavy[0][1].shift) <= min(np.hypot(*a.shift) for _, a in plain[:3])
+
+
 def test_road_alone_is_not_structure():
     """Points below min_z (the road) are ignored: a flat query scores 0 everywhere instead of matching all."""
     rng = np.random.default_rng(4)
@@ -86,6 +107,7 @@ def test_road_alone_is_not_structure():
                                          ("top_k", 2.5), ("dilate_cells", -1), ("screen_k", -1),
                                          ("screen_cell_m", 0.0), ("screen_yaw_step_deg", float("inf")),
                                          ("descriptor_weight", -0.1), ("descriptor_weight", float("nan")),
+                                         ("shift_weight", -1.0), ("shift_weight", float("inf")),
                                          ("min_z_m", float("nan")), ("min_z_m", None), ("top_k", float("inf")),
                                          ("top_k", float("nan")), ("screen_k", None), ("peaks", float("inf")),
                                          ("peaks", True), ("dilate_cells", None), ("dilate_cells", 1.5),

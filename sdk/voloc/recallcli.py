@@ -54,6 +54,8 @@ def register(subparsers) -> None:
     p.add_argument("--descriptor-weight", type=float, default=None, metavar="W",
                    help="verification ranks its candidates by fit score + W x descriptor cosine (a tie-breaker; "
                    "default: VerifyConfig's, 0.2; 0: the fit alone)")
+    p.add_argument("--shift-weight", type=float, default=None, metavar="S",
+                   help="... less S x the fit's shift from the candidate's centre / 22 m (opt-in; default 0)")
     p.add_argument("--client", action="store_true",
                    help="also run what an app gets: VOLocClient offline on the map, the frames streamed through a "
                    "session (each window's cloud holds only what the VO had when it closed), with and without the "
@@ -198,15 +200,16 @@ def _eval_recall(args) -> int:
               "pass --lidar SEQ_DIR too", file=sys.stderr)
         return 2
     chosen = {"route_gate_m": args.route_gate, "free_weight": args.free_weight, "screen_k": args.screen_k,
-              "descriptor_weight": args.descriptor_weight}
+              "descriptor_weight": args.descriptor_weight, "shift_weight": args.shift_weight}
     if args.client and (args.verify_k is not None or any(v is not None for v in chosen.values())):
         print("voloc: error: --client runs the client with its own defaults; leave out --route-gate, --free-weight, "
-              "--screen-k, --descriptor-weight and --verify-k", file=sys.stderr)
+              "--screen-k, --descriptor-weight, --shift-weight and --verify-k", file=sys.stderr)
         return 2
     try:
         verify_config = VerifyConfig(top_k=verify_k, **{k: v for k, v in chosen.items() if v is not None})
     except ValueError as exc:
-        print(f"voloc: error: --route-gate / --free-weight / --screen-k / --descriptor-weight: {exc}", file=sys.stderr)
+        print(f"voloc: error: --route-gate / --free-weight / --screen-k / --descriptor-weight / --shift-weight: "
+              f"{exc}", file=sys.stderr)
         return 2
     with MapFile.open(args.map) as m:
         db_desc = m.descriptors

@@ -123,6 +123,8 @@ class VerifyConfig:
     screen_cell_m: float = 1.5         # the screen's grid cell ...
     screen_yaw_step_deg: float = 15.0  # ... and yaw step (the same verification, ~1/3 the cost a candidate)
     descriptor_weight: float = DEFAULT_DESCRIPTOR_WEIGHT   # verified ranked by fit + this x descriptor cosine
+    shift_weight: float = 0.0    # ... - this x |shift| / max_shift_m: a fit placing the query far from the
+    #                              candidate's centre overlaps it only in part (opt-in, session 22: see README)
 
     def __post_init__(self):
         def bad(name: str, rule: str):
@@ -144,7 +146,7 @@ class VerifyConfig:
                 bad(name, f"an integer >= {low}")
             object.__setattr__(self, name, int(value))   # 50.0 is 50 (it slices the shortlist)
         for name, zero in (("route_gate_m", "no gate"), ("free_weight", "no free-space term"),
-                           ("descriptor_weight", "fit score alone")):
+                           ("descriptor_weight", "fit score alone"), ("shift_weight", "no shift penalty")):
             if not finite(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, f">= 0 (0: {zero})")
         if not finite(self.route_heading_deg) or not 0 < self.route_heading_deg <= 180:
@@ -207,7 +209,7 @@ class BevVerifier:
         self.screener = None   # the coarse verifier of the screen, the same in all but grid, yaws and peaks
         if c.top_k and c.screen_k > c.top_k:
             self.screener = BevVerifier(replace(c, cell_m=c.screen_cell_m, yaw_step_deg=c.screen_yaw_step_deg,
-                                                peaks=1, screen_k=0, descriptor_weight=0.0))
+                                                peaks=1, screen_k=0, descriptor_weight=0.0, shift_weight=0.0))
 
     def query(self, points, heading: float | None = None, path=None, free=None,
               free_cell_m: float = FREE_CELL_M) -> QueryGrids:
@@ -375,19 +377,19 @@ class BevVerifier:
         """``candidates`` (objects with a ``row`` and a ``position``, e.g. ``index.Candidate``), best first by
         descriptor, re-ordered by alignment score (ties keep the descriptor's order; with
         ``descriptor_weight`` w > 0 by score + w x the candidate's descriptor cosine, its ``score``, a tie-breaker
-        between fits of near-equal score). ``candidate_points(row)``
-        returns a candidate's compressed points (N, 3+F) in its box frame; ``spectra(row)``, when given (a
-        ``CandidateSpectra`` of this verifier), its spectrum instead. ``route``, ``heading`` and ``path`` (the
-        camera's, in the query box frame): the route gate's (``align``); ``free``: the query's free space
-        (``QPC.free``, cells of ``free_cell_m``)."""
+        between fits of near-equal score; with ``shift_weight`` s > 0 less s x |shift| / ``max_shift_m``).
+        ``candidate_points(row)`` returns a candidate's compressed points (N, 3+F) in its box frame;
+        ``spectra(row)``, when given (a ``CandidateSpectra`` of this verifier), its spectrum instead. ``route``,
+        ``heading`` and ``path`` (the camera's, in the query box frame): the route gate's (``align``); ``free``:
+        the query's free space (``QPC.free``, cells of ``free_cell_m``)."""
         q = self.query(points, heading, path, free, free_cell_m)
         spectrum = spectra or (lambda row: self.candidate(candidate_points(row)))
         scored = [(c, self.align(q, spectrum(c.row), c.position, route)) for c in candidates]
-        w = self.config.descriptor_weight
+        w, sw = self.config.descriptor_weight, self.config.shift_weight / (self.config.max_shift_m or 1.0)
 
-        def rank(k):   # the fit's score (+ w x the descriptor's cosine), then the descriptor's order
+        def rank(k):   # the fit's score (+ w x the descriptor's cosine - the shift penalty), then the descriptor's
             candidate, alignment = scored[k]
-            return -(alignment.score + w * getattr(candidate, "score", 0.0)), k
+            return -(alignment.score + w * getattr(candidate, "score", 0.0) - sw * math.hypot(*alignment.shift)), k
 
         order = sorted(range(len(scored)), key=rank)
         return [scored[k] for k in order]
