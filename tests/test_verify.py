@@ -50,16 +50,21 @@ def test_rerank_puts_the_true_place_first_among_distractors(yaw_step, margin):
     assert scores == sorted(scores, reverse=True)
 
 
-def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
-    """VerifyConfig.descriptor_weight: the same candidates and fits, ranked by score + w x cosine."""
+def _town_candidates(rng, cosine=None):
+    """A sparse turned query of a town and its 15 sub-map candidates (descriptor cosines ``cosine``, else 0.5)."""
     world = town(seed=2)
-    rng = np.random.default_rng(3)
     centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
     query = crop(world, np.array(centres[7]) + [5.0, 3.0], np.deg2rad(-75.0))
     query = query[rng.random(len(query)) < 0.25]
-    cosine = rng.uniform(0.0, 1.0, len(centres))
+    cosine = np.full(len(centres), 0.5) if cosine is None else cosine(len(centres))
     cands = [Candidate(i, i, (*centres[i], 4.0), float(cosine[i])) for i in rng.permutation(len(centres))]
-    points = lambda row: crop(world, centres[row])   # noqa: E731
+    return query, cands, lambda row: crop(world, centres[row])
+
+
+def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
+    """VerifyConfig.descriptor_weight: the same candidates and fits, ranked by score + w x cosine."""
+    rng = np.random.default_rng(3)
+    query, cands, points = _town_candidates(rng, lambda n: rng.uniform(0.0, 1.0, n))
     plain = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0)).rerank(query, cands, points)
     for w in (0.0, 0.2, 5.0):
         ranked = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=w)).rerank(query, cands, points)
@@ -75,13 +80,7 @@ def test_a_descriptor_weight_breaks_near_ties_of_the_fit_by_the_descriptor():
 
 def test_a_shift_weight_prefers_fits_that_keep_the_query_near_the_candidates_centre():
     """VerifyConfig.shift_weight: the same fits, ranked by score - s x |shift| / max_shift_m (opt-in)."""
-    world = town(seed=2)
-    rng = np.random.default_rng(5)
-    centres = [(x, y) for x in (-80.0, -40.0, 0.0, 40.0, 80.0) for y in (-60.0, 0.0, 60.0)]
-    query = crop(world, np.array(centres[7]) + [5.0, 3.0], np.deg2rad(-75.0))
-    query = query[rng.random(len(query)) < 0.25]
-    cands = [Candidate(i, i, (*centres[i], 4.0), 0.5) for i in rng.permutation(len(centres))]
-    points = lambda row: crop(world, centres[row])   # noqa: E731
+    query, cands, points = _town_candidates(np.random.default_rng(5))
     plain = BevVerifier(VerifyConfig(screen_k=0, descriptor_weight=0)).rerank(query, cands, points)
     assert VerifyConfig().shift_weight == 0.0
     for s in (0.1, 3.0):
