@@ -126,6 +126,13 @@ def reach_mask(sensor_positions: np.ndarray, centers: np.ndarray, config: Submap
     return np.linalg.norm(gap, axis=2) <= config.max_range
 
 
+def reach_span(reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per box of a (n_frames, K) ``reach_mask``: its first and last reaching scan (n and -1 where none); the
+    cutter holds a box open from the first until the last."""
+    n, seen = len(reach), reach.any(axis=0)
+    return np.where(seen, reach.argmax(axis=0), n), np.where(seen, n - 1 - reach[::-1].argmax(axis=0), -1)
+
+
 # -------------------------------------------------------------------------------------------- voxel accumulator
 
 
@@ -206,10 +213,6 @@ class _VoxelBox:
                                              for a in (self.keys, self.sums, self.counts))
         self._spilled = Path(path)
 
-    @property
-    def in_memory(self) -> bool:
-        return self._spilled is None
-
     def _restore(self) -> None:
         if self._spilled is None:
             return
@@ -255,8 +258,7 @@ def submaps_from_scans(
     reach = reach_mask(sensors, centers, config) if len(keys) else np.zeros((n, 0), dtype=bool)
     if not config.revisits:
         reach = _same_pass(reach, keys)
-    first = np.where(reach.any(axis=0), reach.argmax(axis=0), n)
-    last = np.where(reach.any(axis=0), n - 1 - reach[::-1].argmax(axis=0), -1)
+    first, last = reach_span(reach)
     log.info("sequence %s: %d scans, %d key positions", sequence, n, len(keys))
 
     # 2. Stream the scans once: each goes into the open boxes it reaches; a box is emitted after its last scan,

@@ -38,7 +38,7 @@ import numpy as np
 
 from .argtypes import positive_int
 from .atomic import write_json
-from .mapbuild import SPILL_AFTER, SubmapConfig, box_centers, key_frames, reach_mask, submaps_from_scans
+from .mapbuild import SPILL_AFTER, SubmapConfig, box_centers, key_frames, reach_mask, reach_span, submaps_from_scans
 
 
 class SyntheticCity:
@@ -80,7 +80,7 @@ def run_mapbuild_bench(map_from_velo: np.ndarray, points: int = 100_000, spill_a
     sensors = map_from_velo[:, :3, 3]
     keys = key_frames(sensors, config.key_spacing)
     reach = reach_mask(sensors, box_centers(map_from_velo, keys, config), config)
-    first, last = reach.argmax(axis=0), len(reach) - 1 - reach[::-1].argmax(axis=0)
+    first, last = reach_span(reach)
     scan_ids = np.arange(len(reach))[:, None]
     open_boxes = ((scan_ids >= first) & (scan_ids < last)).sum(axis=1)  # after scan i, as the cutter holds them
     city = SyntheticCity(map_from_velo)
