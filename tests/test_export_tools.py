@@ -415,3 +415,28 @@ def test_make_pseudo_queries_reuses_a_finished_folder_only_with_its_settings(tmp
     assert mpq.main(base) == 0
     with pytest.raises(SystemExit, match="recorded_heights"):
         mpq.main(base + ["--recorded-heights"])
+
+
+def test_extra_worlds_join_the_training_pool_and_test_drives_are_refused(tmp_path, agg_cache, capsys):
+    pytest.importorskip("torch")
+    import shutil
+
+    import train_aggregator
+    from train_aggregator import extra_worlds
+
+    assert extra_worlds("") == [] and extra_worlds(" 00s7, 05s7 ") == ["00s7", "05s7"]
+    for bad in ("07s7", "10s3", "00", "x0s7"):   # test drives in any world, a plain twin, no twin's number
+        with pytest.raises(SystemExit, match=f"--extra-worlds.*{bad} not a training twin's drive"):
+            extra_worlds(bad)
+    shutil.copy(agg_cache / "map-01.npz", agg_cache / "map-00s7.npz")   # 00's drive in another world
+    init = _tiny_aggregator(tmp_path / "init.pt")
+    argv = ["--cache", str(agg_cache), "--stage", "pretrain", "--init", str(init), "--steps", "1", "--places", "8",
+            "--max-points", "32", "--threads", "1"]
+    assert train_aggregator.main(argv + ["--out", str(tmp_path / "a"), "--extra-worlds", "00s7"]) == 0
+    assert "pretrain: 120 anchors" in capsys.readouterr().out   # 40 + 40 + the extra world's 40
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["train_sequences"][-1] == "00s7"
+    # holding a twin out holds out its drive in every world
+    held = ["--out", str(tmp_path / "b"), "--extra-worlds", "00s7", "--hold-out", "00"]
+    assert train_aggregator.main(argv + held) == 0
+    assert "pretrain: 40 anchors" in capsys.readouterr().out

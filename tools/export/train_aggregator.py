@@ -360,6 +360,18 @@ def held_out(text: str) -> list[str]:
     return names
 
 
+def extra_worlds(text: str) -> list[str]:
+    """``--extra-worlds``: comma-separated cache names of more training worlds, each a training twin's drive in
+    another world (``00s7``: 00's poses, world seed 7, cached as ``map-00s7.npz``). A name must start with a
+    training twin's number: 07's or 10's drive in any world is the test set's drive and is refused."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n[:2] not in TRAIN_SEQS or n in TRAIN_SEQS]
+    if bad:
+        raise SystemExit(f"--extra-worlds {text!r}: {', '.join(bad)} not a training twin's drive in another world "
+                         f"(a name like 00s7 that starts with one of {', '.join(TRAIN_SEQS)})")
+    return names
+
+
 def save_checkpoint(path: Path, model, opt, step: int, args, history, resume: dict | None = None) -> None:
     """``last.pt``, written whole (``write_atomic``); ``resume``: the generators, order and banks to go on from."""
     write_atomic(path, [torch_bytes({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
@@ -399,6 +411,9 @@ def main(argv=None) -> int:
     ap.add_argument("--crop-anchors", type=float, default=0.0, help="pre-training: probability of cutting an "
                     "anchor sub-map to a random half-plane (the partial view of a VO query; default 0: never)")
     ap.add_argument("--hold-out", default="", help="comma-separated training twins to leave out (validation)")
+    ap.add_argument("--extra-worlds", default="", help="comma-separated cache names of more training worlds: the "
+                    "training twins' drives rendered in other worlds (e.g. 00s7,05s7 for CACHE/map-00s7.npz, "
+                    "made by make_submaps.py --seed 7 and aggregator_data.py, files renamed); never 07's or 10's")
     ap.add_argument("--lr", type=float, default=None, help="default 3e-4 pre-training, 1e-4 fine-tuning")
     ap.add_argument("--max-points", type=int, default=640)
     ap.add_argument("--bank-every", type=int, default=75)
@@ -417,13 +432,14 @@ def main(argv=None) -> int:
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     held = held_out(args.hold_out)
+    extra = [n for n in extra_worlds(args.extra_worlds) if n[:2] not in held]
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     cache, out = Path(args.cache), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    seqs = [q for q in TRAIN_SEQS if q not in held]
+    seqs = [q for q in TRAIN_SEQS if q not in held] + extra
     maps = Pool(cache, args.maps, seqs)
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
