@@ -433,10 +433,15 @@ def test_extra_worlds_join_the_training_pool_and_test_drives_are_refused(tmp_pat
     argv = ["--cache", str(agg_cache), "--stage", "pretrain", "--init", str(init), "--steps", "1", "--places", "8",
             "--max-points", "32", "--threads", "1"]
     assert train_aggregator.main(argv + ["--out", str(tmp_path / "a"), "--extra-worlds", "00s7"]) == 0
-    assert "pretrain: 120 anchors" in capsys.readouterr().out   # 40 + 40 + the extra world's 40
+    out = capsys.readouterr().out
+    assert "pretrain: 120 anchors" in out   # 40 + 40 + the extra world's 40
+    assert "map: no clouds of 02, 03, 04, 05, 06, 08, 09 in" in out
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["train_sequences"][-1] == "00s7"
     # holding a twin out holds out its drive in every world
     held = ["--out", str(tmp_path / "b"), "--extra-worlds", "00s7", "--hold-out", "00"]
     assert train_aggregator.main(argv + held) == 0
     assert "pretrain: 40 anchors" in capsys.readouterr().out
+    # a named extra world without a cache file is refused (the training twins without one are only named)
+    with pytest.raises(SystemExit, match=r"--extra-worlds: no map clouds for 05s7 .*map-05s7\.npz"):
+        train_aggregator.main(argv + ["--out", str(tmp_path / "c"), "--extra-worlds", "00s7,05s7"])

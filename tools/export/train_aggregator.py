@@ -81,6 +81,7 @@ class Pool:
             if not found:
                 raise SystemExit(f"no {k} clouds in {cache} for {list(seqs)}")
             self.sets += found
+        self.missing = sorted({s for k in self.kinds for s in seqs if not (cache / f"{k}-{s}.npz").is_file()})
         self.kind = kind
         self.index = [(k, i) for k, cs in enumerate(self.sets) for i in range(len(cs))]
         self.world = np.array([self.sets[k].seq for k, _ in self.index])  # the twin each cloud belongs to
@@ -441,6 +442,11 @@ def main(argv=None) -> int:
 
     seqs = [q for q in TRAIN_SEQS if q not in held] + extra
     maps = Pool(cache, args.maps, seqs)
+    if lost := [n for n in extra if n in maps.missing]:   # named on the command line, so not skipped silently
+        raise SystemExit(f"--extra-worlds: no {args.maps} clouds for {', '.join(lost)} in {cache} "
+                         f"(expected {', '.join(f'{k}-{n}.npz' for n in lost for k in maps.kinds)})")
+    if maps.missing:
+        print(f"{args.maps}: no clouds of {', '.join(maps.missing)} in {cache}; training without them")
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
     else:
