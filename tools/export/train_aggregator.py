@@ -76,12 +76,18 @@ class Pool:
     def __init__(self, cache: Path, kind: str, seqs):
         self.kinds = kind.split(",")
         self.sets = []
+        self.missing: dict[str, list[str]] = {}   # world -> its cache files that are not there (left out)
         for k in self.kinds:  # every kind named must be there: a misspelt one would shrink the pool silently
-            found = [CloudSet(p) for s in seqs if (p := cache / f"{k}-{s}.npz").is_file()]
+            found = []
+            for s in seqs:
+                p = cache / f"{k}-{s}.npz"
+                if p.is_file():
+                    found.append(CloudSet(p))
+                else:
+                    self.missing.setdefault(s, []).append(p.name)
             if not found:
                 raise SystemExit(f"no {k} clouds in {cache} for {list(seqs)}")
             self.sets += found
-        self.missing = sorted({s for k in self.kinds for s in seqs if not (cache / f"{k}-{s}.npz").is_file()})
         self.kind = kind
         self.index = [(k, i) for k, cs in enumerate(self.sets) for i in range(len(cs))]
         self.world = np.array([self.sets[k].seq for k, _ in self.index])  # the twin each cloud belongs to
@@ -444,9 +450,9 @@ def main(argv=None) -> int:
     maps = Pool(cache, args.maps, seqs)
     if lost := [n for n in extra if n in maps.missing]:   # named on the command line, so not skipped silently
         raise SystemExit(f"--extra-worlds: no {args.maps} clouds for {', '.join(lost)} in {cache} "
-                         f"(expected {', '.join(f'{k}-{n}.npz' for n in lost for k in maps.kinds)})")
+                         f"(expected {', '.join(f for n in lost for f in maps.missing[n])})")
     if maps.missing:
-        print(f"{args.maps}: no clouds of {', '.join(maps.missing)} in {cache}; training without them")
+        print(f"{args.maps}: no clouds of {', '.join(sorted(maps.missing))} in {cache}; training without them")
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
     else:
