@@ -445,3 +445,20 @@ def test_extra_worlds_join_the_training_pool_and_test_drives_are_refused(tmp_pat
     # a named extra world without a cache file is refused (the training twins without one are only named)
     with pytest.raises(SystemExit, match=r"--extra-worlds: no map clouds for 05s7 .*map-05s7\.npz"):
         train_aggregator.main(argv + ["--out", str(tmp_path / "c"), "--extra-worlds", "00s7,05s7"])
+
+
+def test_finetune_names_the_twins_without_query_clouds(tmp_path, agg_cache, capsys):
+    """Fine-tuning reads query clouds of only the twins that have them; the others are named, not dropped silently."""
+    pytest.importorskip("torch")
+    import shutil
+
+    import train_aggregator
+
+    shutil.copy(agg_cache / "map-00.npz", agg_cache / "qref-00.npz")   # queries where the sub-maps are
+    init = _tiny_aggregator(tmp_path / "init.pt")
+    argv = ["--cache", str(agg_cache), "--out", str(tmp_path / "ft"), "--stage", "finetune", "--init", str(init),
+            "--steps", "1", "--places", "8", "--max-points", "32", "--threads", "1"]
+    assert train_aggregator.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "qref: no clouds of 01, 02, 03, 04, 05, 06, 08, 09 in" in out
+    assert "finetune: 40 anchors (qref)" in out

@@ -97,6 +97,12 @@ class Pool:
         self.feature_dropout = 0.0  # probability that a training cloud comes with its GPC features zeroed
         self.crop = 0.0  # probability that an anchor cloud is cut to a random half-plane (a camera's partial view)
 
+    def report_missing(self, cache: Path) -> None:
+        """Name the worlds this pool trains without (no cache file of theirs), so a run never shrinks silently."""
+        if self.missing:
+            print(f"{','.join(self.kinds)}: no clouds of {', '.join(sorted(self.missing))} in {cache}; "
+                  "training without them", flush=True)
+
     def __len__(self) -> int:
         return len(self.index)
 
@@ -451,12 +457,12 @@ def main(argv=None) -> int:
     if lost := [n for n in extra if n in maps.missing]:   # named on the command line, so not skipped silently
         raise SystemExit(f"--extra-worlds: no {args.maps} clouds for {', '.join(lost)} in {cache} "
                          f"(expected {', '.join(f for n in lost for f in maps.missing[n])})")
-    if maps.missing:
-        print(f"{args.maps}: no clouds of {', '.join(sorted(maps.missing))} in {cache}; training without them")
+    maps.report_missing(cache)
     if args.stage == "pretrain":
         anchors, targets = maps, [maps]
     else:
         anchors = Pool(cache, args.queries, seqs)
+        anchors.report_missing(cache)   # the query clouds: camera twins are often rendered for a few drives only
         targets = [maps] + ([anchors] if args.loss == "combined" else [])
     lr = args.lr or (3e-4 if args.stage == "pretrain" else 1e-4)
     head_lr = lr * (10.0 if args.stage == "finetune" else 1.0)
