@@ -462,3 +462,74 @@ def test_finetune_names_the_twins_without_query_clouds(tmp_path, agg_cache, caps
     out = capsys.readouterr().out
     assert "qref: no clouds of 01, 02, 03, 04, 05, 06, 08, 09 in" in out
     assert "finetune: 40 anchors (qref)" in out
+
+
+# --------------------------------------------------------------------------------------------------- road frames
+
+
+def test_road_angles_follow_the_drive_and_leave_a_lone_sub_map_to_its_principal_axis():
+    from road_frame import path_angle, submap_road_angles, to_road_frame
+
+    a = np.radians(30.0)
+    along = np.c_[np.cos(a), np.sin(a), 0.0] * (20.0 * np.arange(4))[:, None]
+    centres = np.concatenate([along, [[500.0, 500.0, 0.0]]])   # the last one: another pass, 500 m away
+    shuffled = [2, 1, 3, 0, 4]                 # files in another order than the drive's: frames give its order
+    angles = submap_road_angles(centres[shuffled], np.array(shuffled))
+    assert np.allclose(angles[:4], a)
+    assert np.allclose(submap_road_angles(centres[:4][::-1], np.arange(4)), a - np.pi)   # driven the other way
+    assert np.isnan(angles[4])
+    assert np.isclose(path_angle(np.array([[0.0, 0.0], [1.0, -1.0]])), -np.pi / 4)
+    assert np.isnan(path_angle(np.zeros((5, 2))))
+    road = np.c_[np.linspace(-15, 15, 31) * np.cos(a), np.linspace(-15, 15, 31) * np.sin(a), np.ones(31), np.ones(31)]
+    turned = to_road_frame(road, a)
+    assert np.allclose(turned[:, 1], 0.0, atol=1e-5) and np.allclose(turned[:, 2:], 1.0)   # along x; rest kept
+    assert np.allclose(to_road_frame(road, np.nan)[:, 1], 0.0, atol=1e-5)   # no angle: the principal axis
+
+
+def test_a_cache_in_road_frames_gives_every_yaw_variant_the_same_cloud(tmp_path):
+    """The variants of aggregator_data.py are the cloud under seeded yaws; turned into the road frame they are one
+    cloud again. A query cache needs query_roads.py's angles, and without them says so."""
+    from aggregator_data import CloudSet, rotate_crop, variant_yaw
+
+    rng = np.random.default_rng(0)
+    base = [np.c_[rng.uniform(-8, 8, (50, 2)), rng.uniform(-3, 3, 50)] for _ in range(3)]
+    centres = np.c_[np.arange(3) * 20.0, np.zeros(3), np.zeros(3)]   # a drive along +x
+    for kind in ("map", "qref"):
+        clouds = [np.c_[rotate_crop(b, variant_yaw("05", k, v, kind)), np.zeros((50, 3))]
+                  for k, b in enumerate(base) for v in range(3)]
+        np.savez(tmp_path / f"{kind}-05.npz", points=np.concatenate(clouds).astype(np.float32),
+                 offsets=np.cumsum([0] + [len(c) for c in clouds]), centres=centres, keys=np.arange(3),
+                 frames=np.arange(3), variants=3)
+    maps = CloudSet(tmp_path / "map-05.npz")
+    for i in range(3):
+        assert all(np.allclose(maps.cloud(i, v, road=True)[:, :3], base[i], atol=1e-4) for v in range(3))
+    queries = CloudSet(tmp_path / "qref-05.npz")
+    with pytest.raises(SystemExit, match="query_roads.py"):
+        queries.cloud(0, 1, road=True)
+    np.save(tmp_path / "qref-05.road.npy", np.full(3, np.pi / 2))   # these windows' cameras drove along +y
+    turned = CloudSet(tmp_path / "qref-05.npz").cloud(2, 2, road=True)[:, :3]
+    assert np.allclose(turned, np.c_[base[2][:, 1], -base[2][:, 0], base[2][:, 2]], atol=1e-4)
+
+
+def test_a_road_frame_run_keeps_the_model_unturned_and_refuses_queries_without_angles(tmp_path, agg_cache, capsys):
+    torch = pytest.importorskip("torch")
+    import shutil
+
+    import train_aggregator
+
+    init = _tiny_aggregator(tmp_path / "init.pt")
+    argv = ["--cache", str(agg_cache), "--out", str(tmp_path / "pre"), "--stage", "pretrain", "--init", str(init),
+            "--steps", "1", "--places", "8", "--max-points", "32", "--threads", "1", "--road-frame"]
+    assert train_aggregator.main(argv) == 0
+    ck = torch.load(tmp_path / "pre" / "last.pt", weights_only=False)
+    assert ck["config"]["canonical"] is False   # the clouds come turned; the model's own axis turn is off
+    shutil.copy(agg_cache / "map-00.npz", agg_cache / "qref-00.npz")
+    argv[argv.index("pretrain")] = "finetune"
+    argv[argv.index(str(tmp_path / "pre"))] = str(tmp_path / "ft")
+    with pytest.raises(SystemExit, match="no road angles for qref-00"):
+        train_aggregator.main(argv)
+    import export_aggregator   # the runtime feeds clouds unturned: such a model is refused, nothing written
+
+    with pytest.raises(SystemExit, match="road-frame model"):
+        export_aggregator.main(["--checkpoint", str(tmp_path / "pre" / "last.pt"), "--out", str(tmp_path / "e")])
+    assert not (tmp_path / "e").exists()

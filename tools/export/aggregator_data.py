@@ -121,13 +121,42 @@ class CloudSet:
             self.variants = int(d["variants"])
         name = Path(path).stem
         self.kind, self.seq = name.split("-", 1)
+        self.road = self._road_angles(Path(path))
+
+    def _road_angles(self, path: Path) -> np.ndarray | None:
+        """(n, variants) the drive's direction at each cloud in each variant's frame (``road_frame``): sub-maps
+        from their key positions, query clouds from the sidecar ``<kind>-<seq>.road.npy`` (``query_roads.py``);
+        None for a query cache without one. A linked cache file's yaws are those of the file it links to."""
+        from road_frame import submap_road_angles
+
+        real = path.resolve()
+        kind, seq = real.stem.split("-", 1)
+        if kind in SUBMAP_KINDS:
+            base = submap_road_angles(self.centres, self.frames)
+        else:
+            side = real.with_name(real.stem + ".road.npy")
+            if not side.is_file():
+                return None
+            base = np.load(side)
+            if len(base) != len(self.keys):
+                raise SystemExit(f"{side}: {len(base)} road angles for {len(self.keys)} clouds")
+        yaws = np.array([[variant_yaw(seq, int(k), v, kind) for v in range(self.variants)] for k in self.keys])
+        return base[:, None] + yaws
 
     def __len__(self) -> int:
         return len(self.keys)
 
-    def cloud(self, i: int, v: int = 0) -> np.ndarray:
+    def cloud(self, i: int, v: int = 0, road: bool = False) -> np.ndarray:
+        """Cloud ``i`` in variant ``v``; ``road``: turned into its road frame (``road_frame.to_road_frame``)."""
         j = i * self.variants + v
-        return self.points[self.offsets[j]:self.offsets[j + 1]]
+        c = self.points[self.offsets[j]:self.offsets[j + 1]]
+        if not road:
+            return c
+        if self.road is None:
+            raise SystemExit(f"{self.kind}-{self.seq}: no road angles (run query_roads.py for its query clouds)")
+        from road_frame import to_road_frame
+
+        return to_road_frame(c, self.road[i, v])
 
 
 def main(argv=None) -> int:

@@ -106,10 +106,13 @@ class FeatureTNet(nn.Module):
 
 class Aggregator(nn.Module):
     def __init__(self, dim: int = 128, latents: int = 64, heads: int = 4, self_layers: int = 4, blocks: int = 2,
-                 tnet_dim: int = 32, point_dim: int = 64, fourier: int = 0):
+                 tnet_dim: int = 32, point_dim: int = 64, fourier: int = 0, canonical: bool = True):
         super().__init__()
         self.config = dict(dim=dim, latents=latents, heads=heads, self_layers=self_layers, blocks=blocks,
                            tnet_dim=tnet_dim, point_dim=point_dim, fourier=fourier)
+        if not canonical:   # the caller turns each cloud into its road frame (road_frame.py); kept out otherwise
+            self.config["canonical"] = False
+        self.canonical = canonical
         # sin and cos of the (yaw-canonical) xyz at pi * 2^k, k < fourier: periods from the whole box down to
         # 1/2^(fourier-1) of it (2.5 m across a 40 m box at 6), so the point MLP can tell fine layout apart
         self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(fourier, dtype=torch.float32), persistent=False)
@@ -127,7 +130,7 @@ class Aggregator(nn.Module):
     def forward(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N, 6) -> (B, 256): the embeddings of the yaw-canonical cloud and of it turned by 180 degrees, summed
         and normalised, so the descriptor is exactly invariant to the principal axis's sign."""
-        canon = canonical_yaw(points, valid)
+        canon = canonical_yaw(points, valid) if self.canonical else points
         flipped = torch.cat([-canon[..., :2], canon[..., 2:]], dim=-1)
         b = points.shape[0]
         both = torch.cat([canon, flipped], dim=0)

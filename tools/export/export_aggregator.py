@@ -306,6 +306,9 @@ def main(argv=None) -> int:
         ap.error("--checkpoint is required (or --requantize)")
     torch.set_num_threads(1)
     state = average_checkpoints(args.checkpoint)
+    if state["config"].get("canonical", True) is False:   # voloc feeds clouds as they are: it would be fed wrongly
+        raise SystemExit(f"{args.checkpoint[0]}: a road-frame model (train_aggregator.py --road-frame) takes clouds "
+                         "turned into their road frame, which voloc's runtime does not do; not exported")
     model = Aggregator(**state["config"])
     model.load_state_dict(state["model"])
     model.eval()

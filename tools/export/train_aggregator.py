@@ -35,7 +35,10 @@ refreshed every ``--bank-every`` steps plus 6 random ones, of which the 4 neares
 In pre-training the two positives are the anchor itself under another yaw and a neighbouring sub-map (< 20 m;
 they are ~20 m apart, so some have none: then the anchor twice). Augmentation: one of the
 cached yaw variants at random, a random subset of ``--max-points`` points, and a scale jitter of +-5% on query
-clouds (the VO's metric scale error). Checkpoints every ``--save-every`` (50) steps (``last.pt``); a run resumes
+clouds (the VO's metric scale error). ``--road-frame`` (session 26, not shipped): every cloud turned into its road
+frame (``road_frame.py``) and by +-``--road-jitter`` degrees, the model's principal-axis turn off (config
+``canonical: False``; ``export_aggregator.py`` refuses such a model, since the runtime does not turn its clouds).
+Checkpoints every ``--save-every`` (50) steps (``last.pt``); a run resumes
 where it stopped: the checkpoint holds the random generators' states, the position in the anchors' order and the
 descriptor banks (refreshed at the multiples of ``--bank-every`` only), so an interrupted run that is started again
 with the same arguments ends with the weights of an uninterrupted one (bit for bit on one CPU thread).
@@ -60,6 +63,7 @@ from aggregator_model import Aggregator, count_parameters  # noqa: E402
 from aggregator_tuples import (NEG_M, info_nce, negative_mask, partners, pick_places,  # noqa: E402
                                quadruplet_loss, second_negative)
 from export_files import TEST_SEQUENCES, torch_bytes  # noqa: E402
+from road_frame import to_road_frame  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
 from voloc.atomic import write_atomic, write_json  # noqa: E402
@@ -96,6 +100,7 @@ class Pool:
         self.bank: np.ndarray | None = None  # descriptors of every cloud, refreshed during training
         self.feature_dropout = 0.0  # probability that a training cloud comes with its GPC features zeroed
         self.crop = 0.0  # probability that an anchor cloud is cut to a random half-plane (a camera's partial view)
+        self.road_jitter: float | None = None   # radians: clouds in their road frame, turned by +- this at random
 
     def report_missing(self, cache: Path) -> None:
         """Name the worlds this pool trains without (no cache file of theirs), so a run never shrinks silently."""
@@ -113,7 +118,11 @@ class Pool:
         v = rng.integers(cs.variants) if variant is None else variant
         c = cs.cloud(i, v)
         if len(c) == 0:
-            c = cs.cloud(i, 0)
+            c, v = cs.cloud(i, 0), 0
+        if self.road_jitter is not None:
+            if cs.road is None:
+                raise SystemExit(f"--road-frame: no road angles for {cs.kind}-{cs.seq} (query_roads.py)")
+            c = to_road_frame(c, cs.road[i, v] + rng.uniform(-self.road_jitter, self.road_jitter))
         if anchor and self.crop and rng.random() < self.crop:
             c = half_view(c, rng)
         if len(c) > max_points:
@@ -436,6 +445,10 @@ def main(argv=None) -> int:
     ap.add_argument("--nce-weight", type=float, default=0.0, help="add W x an InfoNCE term over every in-batch "
                     "negative to the quadruplet loss (--mining batch; default 0: the quadruplet loss alone)")
     ap.add_argument("--monitor-every", type=int, default=0, help="print the 07/10 recall every N steps (0: off)")
+    ap.add_argument("--road-frame", action="store_true", help="feed every cloud in its road frame (road_frame.py: "
+                    "the drive's direction along x) instead of the model's principal-axis turn; query caches need "
+                    "query_roads.py's angles")
+    ap.add_argument("--road-jitter", type=float, default=10.0, help="--road-frame: random turn, +- degrees")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
@@ -476,7 +489,10 @@ def main(argv=None) -> int:
     elif args.init and args.init != "none":
         ck = torch.load(args.init, weights_only=False)
         print(f"initialised from {args.init}")
-    model = Aggregator(**ck["config"]) if ck else Aggregator(fourier=args.fourier)
+    config = dict(ck["config"]) if ck else {"fourier": args.fourier}
+    if args.road_frame:
+        config["canonical"] = False
+    model = Aggregator(**config)
     if ck:
         model.load_state_dict(ck["model"])
     opt = torch.optim.AdamW([{"params": [p for n, p in model.named_parameters() if not n.startswith("head.")],
@@ -485,6 +501,7 @@ def main(argv=None) -> int:
     pools = list({id(x): x for x in [anchors, *targets]}.values())  # each pool once
     for pool in pools:
         pool.feature_dropout = args.feature_dropout
+        pool.road_jitter = math.radians(args.road_jitter) if args.road_frame else None
     anchors.crop = args.crop_anchors if args.stage == "pretrain" else 0.0
     banked = [anchors] if args.mining == "batch" else pools  # the pools whose descriptor bank the mining reads
     order, running = Epochs(len(anchors), rng), []

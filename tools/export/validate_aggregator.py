@@ -44,7 +44,8 @@ from voloc.recall import TRUE_POSITIVE_RADIUS_M, recall_at_k  # noqa: E402
 
 @torch.no_grad()
 def descriptors(model, cs: CloudSet, variant: int) -> np.ndarray:
-    clouds = [aggregator_input(c[:, :3], c[:, 3:]) for c in (cs.cloud(i, variant) for i in range(len(cs)))]
+    road = getattr(model, "canonical", True) is False   # a road-frame model: its clouds turned by the caller
+    clouds = [aggregator_input(c[:, :3], c[:, 3:]) for c in (cs.cloud(i, variant, road) for i in range(len(cs)))]
     return embed(model, clouds).numpy()
 
 
