@@ -19,6 +19,7 @@ Re-running skips the files that exist.
 from __future__ import annotations
 
 import argparse
+import functools
 import io
 import sys
 import time
@@ -121,15 +122,17 @@ class CloudSet:
             self.variants = int(d["variants"])
         name = Path(path).stem
         self.kind, self.seq = name.split("-", 1)
-        self.road = self._road_angles(Path(path))
+        self.path = Path(path)
 
-    def _road_angles(self, path: Path) -> np.ndarray | None:
+    @functools.cached_property
+    def road(self) -> np.ndarray | None:
         """(n, variants) the drive's direction at each cloud in each variant's frame (``road_frame``): sub-maps
         from their key positions, query clouds from the sidecar ``<kind>-<seq>.road.npy`` (``query_roads.py``);
-        None for a query cache without one. A linked cache file's yaws are those of the file it links to."""
+        None for a query cache without one. A linked cache file's yaws are those of the file it links to. Made on
+        first use: only road-frame runs read it."""
         from road_frame import submap_road_angles
 
-        real = path.resolve()
+        real = self.path.resolve()
         kind, seq = real.stem.split("-", 1)
         if kind in SUBMAP_KINDS:
             base = submap_road_angles(self.centres, self.frames)
@@ -146,17 +149,21 @@ class CloudSet:
     def __len__(self) -> int:
         return len(self.keys)
 
+    def road_angle(self, i: int, v: int) -> float:
+        """Cloud ``i``'s road direction in variant ``v``'s frame; ``SystemExit`` naming the cache without any."""
+        if self.road is None:
+            raise SystemExit(f"no road angles for {self.kind}-{self.seq} (run query_roads.py for its query clouds)")
+        return float(self.road[i, v])
+
     def cloud(self, i: int, v: int = 0, road: bool = False) -> np.ndarray:
         """Cloud ``i`` in variant ``v``; ``road``: turned into its road frame (``road_frame.to_road_frame``)."""
         j = i * self.variants + v
         c = self.points[self.offsets[j]:self.offsets[j + 1]]
         if not road:
             return c
-        if self.road is None:
-            raise SystemExit(f"{self.kind}-{self.seq}: no road angles (run query_roads.py for its query clouds)")
         from road_frame import to_road_frame
 
-        return to_road_frame(c, self.road[i, v])
+        return to_road_frame(c, self.road_angle(i, v))
 
 
 def main(argv=None) -> int:

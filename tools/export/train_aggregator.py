@@ -120,9 +120,7 @@ class Pool:
         if len(c) == 0:
             c, v = cs.cloud(i, 0), 0
         if self.road_jitter is not None:
-            if cs.road is None:
-                raise SystemExit(f"--road-frame: no road angles for {cs.kind}-{cs.seq} (query_roads.py)")
-            c = to_road_frame(c, cs.road[i, v] + rng.uniform(-self.road_jitter, self.road_jitter))
+            c = to_road_frame(c, cs.road_angle(i, v) + rng.uniform(-self.road_jitter, self.road_jitter))
         if anchor and self.crop and rng.random() < self.crop:
             c = half_view(c, rng)
         if len(c) > max_points:
