@@ -15,6 +15,7 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 TRAIN_CAMERA=${TRAIN_CAMERA:-"06 09 05 03 00 08"} # camera twins rendered for fine-tuning queries (03: validation)
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-700}
 FINETUNE_STEPS=${FINETUNE_STEPS:-500}
+LONG_STEPS=${LONG_STEPS:-2000}       # the shipped model (session 27): row full fine-tuned 2,000 more steps
 ALL_MAPS="00 01 02 03 04 05 06 07 08 09 10"
 
 # 1. camera twins (same worlds as the LiDAR twins: seed 0) and the test twins' camera and LiDAR; the shipped models
@@ -44,12 +45,14 @@ $T --out "$DATA/runs/base" --stage finetune --init none --fourier 6 --loss vtol 
 $T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss vtol --queries qraw --steps "$FINETUNE_STEPS" $FT
 $T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS" $FT
 $T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS" $FT
+# the shipped model since session 27 (98 min at two threads); it ran against 80 m sub-maps (make_submaps.py's default)
+$T --out "$DATA/runs/long" --stage finetune --init "$DATA/runs/full/last.pt" --loss combined --queries qref --steps "$LONG_STEPS" $FT
 
 # 5. export each row, build the test maps with it and run the benchmark (rows 1-3 use unrefined queries)
-for row in base tl tl_combined full; do
+for row in base tl tl_combined full long; do
   out="$DATA/export/$row"
   python "$HERE/export_aggregator.py" --checkpoint "$DATA/runs/$row/last.pt" --out "$out" --cache "$DATA/aggcache"
-  flag=""; [ "$row" = full ] || flag="--unrefined"
+  flag=""; [ "$row" = full ] || [ "$row" = long ] || flag="--unrefined"
   for s in 07 10; do
     voloc build-map --submaps "$DATA/submaps/$s" --out "$out/$s.vlmap" --aggregator "$out/aggregator.onnx" --force --no-progress
     voloc eval-recall --map "$out/$s.vlmap" --queries "$DATA/twins_test/sequences/$s" --lidar "$DATA/twins_lidar/sequences/$s" \
@@ -57,4 +60,4 @@ for row in base tl tl_combined full; do
       --aggregator-fp32 "$out/aggregator.onnx" --json "$out/recall_$s.json" --plot "$out/recall_$s.png" $flag
   done
 done
-echo "ablation results in $DATA/export/*/recall_*.json; copy $DATA/export/full/aggregator*.onnx to models/"
+echo "ablation results in $DATA/export/*/recall_*.json; copy $DATA/export/long/aggregator*.onnx to models/"
