@@ -10,8 +10,8 @@ twins against their 80 m maps, Recall@1:
 |---|---|---|---|---|
 | Scan Context, raw sub-maps | 27.3 | 13.3 | 14.5 | 18.6 |
 | Scan Context, camera views | 57.6 | 35.6 | 26.4 | 22.4 |
-| shipped aggregator, sub-maps | 27.3 | 20.0 | 13.6 | 6.8 |
-| shipped aggregator, camera views | 30.3 | 31.1 | 11.8 | 8.1 |
+| the 2026-12-14 aggregator, sub-maps | 27.3 | 20.0 | 13.6 | 6.8 |
+| the 2026-12-14 aggregator, camera views | 30.3 | 31.1 | 11.8 | 8.1 |
 
 The handcrafted descriptor gains on every twin; the shipped aggregator, trained to match queries with
 sub-maps, gains on the test twins and not on the validation twins (05, 08), so the default stays. Fine-tunes of
