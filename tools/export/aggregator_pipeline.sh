@@ -4,8 +4,10 @@
 #   tools/export/aggregator_pipeline.sh DATA        # DATA: a scratch folder with room for ~10 GB
 #
 # Needs the export extra (pip install -e ".[export,sim,bench]") and the LiDAR sub-maps of the training twins in
-# DATA/submaps (tools/export/make_submaps.py --max-range 50 --recorded-heights for the shipped models; see README.md
-# in this folder).
+# DATA/submaps (tools/export/make_submaps.py --max-range 50 --recorded-heights for rows pretrain to full, the
+# 2026-12-14 model; see README.md in this folder). The shipped model's row long ran against 80 m sub-maps
+# (make_submaps.py's default) with the same query clouds: this script reads one DATA/submaps for every row, so a
+# faithful row long needs its cache remade from 80 m sub-maps first (README.md, session 27).
 # Every step skips finished work, so the script can be re-run after an interruption. On a 2-core machine: ~1 h of
 # camera rendering, ~15 min of VO, ~30 min of GPC caching, then the training runs (see PRETRAIN_STEPS /
 # FINETUNE_STEPS).
@@ -45,7 +47,7 @@ $T --out "$DATA/runs/base" --stage finetune --init none --fourier 6 --loss vtol 
 $T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss vtol --queries qraw --steps "$FINETUNE_STEPS" $FT
 $T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS" $FT
 $T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS" $FT
-# the shipped model since session 27 (98 min at two threads); it ran against 80 m sub-maps (make_submaps.py's default)
+# the shipped model since session 27 (98 min at two threads; its sub-maps: see the top of this script)
 $T --out "$DATA/runs/long" --stage finetune --init "$DATA/runs/full/last.pt" --loss combined --queries qref --steps "$LONG_STEPS" $FT
 
 # 5. export each row, build the test maps with it and run the benchmark (rows 1-3 use unrefined queries)
