@@ -86,6 +86,41 @@ def test_a_card_section_is_replaced_in_place_and_the_others_kept():
     assert card_span(prose, "## Aggregator") == (len(prose), len(prose))   # a heading starts a line
 
 
+def _agg_section(sha: str, text: str) -> str:
+    return (f"## Aggregator (place descriptor)\n\nExported 2026-12-18T19:56:09+00:00 by the exporter.\n\n"
+            f"| file | bytes | SHA-256 |\n|---|---|---|\n| `aggregator.onnx` | 10 | `{sha}` |\n\n{text}\n")
+
+
+def test_a_replaced_card_section_keeps_its_history_and_becomes_its_newest_entry():
+    from export_files import file_sha, split_history, with_card_section
+
+    old_sha, new_sha = "a" * 64, "b" * 64
+    hand_kept = "### The previous model (shipped 2026-12-14 to 2026-12-18)\n\nits card, as it was\n"
+    old = _agg_section(old_sha, "### Selection\n\nold notes") + "\n" + hand_kept
+    card = GPC_CARD + old + "\n## Later\n\nkept\n"
+    assert file_sha(old, "aggregator.onnx") == old_sha and file_sha(old, "gpc_encoder.onnx") is None
+    assert split_history(old)[1] == hand_kept
+
+    new = with_card_section(card, "## Aggregator", _agg_section(new_sha, "new notes"), model_file="aggregator.onnx")
+    start = new.index("## Aggregator")
+    own, history = split_history(new[start:new.index("## Later")])
+    assert "new notes" in own and "old notes" not in own and new.endswith("\n\n## Later\n\nkept\n")
+    entries = history.split("### The previous model")[1:]
+    assert len(entries) == 2   # the replaced text first (newest), then the hand-kept entry word for word
+    assert entries[0].startswith(" (exported 2026-12-18, replaced ") and f"`{old_sha}`" in entries[0]
+    assert "\n#### Selection\n\nold notes" in entries[0]   # its own subheadings one level down
+    assert "### The previous model" + entries[1] == hand_kept + "\n"
+
+    # the same model again (a re-export, a re-run): its text is replaced, no entry is added, history kept
+    again = with_card_section(new, "## Aggregator", _agg_section(new_sha, "newer notes"), model_file="aggregator.onnx")
+    assert again.count("### The previous model") == 2 and "newer notes" in again and "new notes" not in again
+    # history=False: the old behaviour, the whole section replaced
+    whole = with_card_section(new, "## Aggregator", _agg_section(new_sha, "x"), model_file="aggregator.onnx",
+                              history=False)
+    assert "### The previous model" not in whole
+    assert whole == GPC_CARD + _agg_section(new_sha, "x") + "\n## Later\n\nkept\n"
+
+
 # --------------------------------------------------------------------------------------------------- export_gpc
 
 
@@ -174,6 +209,28 @@ def test_export_aggregator_refuses_a_cache_without_parity_clouds_before_replacin
     assert golden["aggregator.int8.onnx"]["sha256"] == file_sha256(out / "aggregator.int8.onnx")
     assert f"`{file_sha256(out / 'aggregator.onnx')}`" in card
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty_cache", "out", "tiny.pt"]
+
+
+def test_export_aggregator_moves_the_replaced_models_card_into_its_history(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import export_aggregator
+
+    from voloc.gpc import file_sha256
+
+    out = tmp_path / "out"
+    assert export_aggregator.main(["--checkpoint", str(_tiny_aggregator(tmp_path / "a.pt", seed=0)), "--out", str(out),
+                                   "--notes", "model A's notes"]) == 0
+    first = file_sha256(out / "aggregator.onnx")
+    assert export_aggregator.main(["--checkpoint", str(_tiny_aggregator(tmp_path / "b.pt", seed=1)), "--out", str(out),
+                                   "--notes", "model B's notes"]) == 0
+    second = file_sha256(out / "aggregator.onnx")
+    card = (out / "MODEL_CARD.md").read_text()
+    own, history = card.split("### The previous model")
+    assert first != second and f"`{second}`" in own and "model B's notes" in own and "model A's notes" not in own
+    assert f"`{first}`" in history and "model A's notes" in history
+    assert export_aggregator.main(["--checkpoint", str(tmp_path / "a.pt"), "--out", str(out), "--no-history"]) == 0
+    assert "### The previous model" not in (out / "MODEL_CARD.md").read_text()
 
 
 def test_a_failed_requantize_keeps_the_int8_file_and_the_card(tmp_path):

@@ -6,7 +6,9 @@ Writes ``OUT/aggregator.onnx`` (fp32; input ``points`` (1, N, 6) with a dynamic 
 (1, 256)), ``OUT/aggregator.int8.onnx`` (onnxruntime ``quantize_dynamic``: QUInt8 weights, one scale per output
 channel; the attention matmuls between two activations stay float), ``OUT/aggregator_golden.json`` (the
 descriptors of both files on a fixed seeded input, pinned by the tests) and the ``## Aggregator`` section of
-``OUT/MODEL_CARD.md`` (files, bytes, SHA-256, parameters, training record, parity). With ``--cache``, parity is
+``OUT/MODEL_CARD.md`` (files, bytes, SHA-256, parameters, training record, parity; the section's history, its
+``### The previous model ...`` subsections, is kept, and the text it replaces becomes the newest entry when it
+described another ``aggregator.onnx``: ``--no-history`` drops both). With ``--cache``, parity is
 measured on real compressed clouds (sub-maps and query clouds of 07 and 10; a cache without any is refused): the
 cosine between torch, fp32 and int8 descriptors. Everything is made and checked in a temporary folder beside
 ``OUT`` and renamed into ``OUT`` only once the parity check and the golden descriptors are done, so a failed
@@ -294,6 +296,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--cache", type=Path, help="aggregator_data.py cache for the parity clouds")
     ap.add_argument("--notes", default="", help="a paragraph for the model card (training summary, results)")
+    ap.add_argument("--no-history", action="store_true", help="replace OUT/MODEL_CARD.md's aggregator section "
+                    "whole; by default its history is kept and, for a new aggregator.onnx, the old text becomes "
+                    "its newest entry (### The previous model ...)")
     args = ap.parse_args(argv)
     if args.requantize:
         print(json.dumps(requantize(args.out, args.parity_maps), indent=2))
@@ -322,7 +327,8 @@ def main(argv=None) -> int:
         _write(tmp / "aggregator_golden.json", json.dumps(golden, indent=1) + "\n")
         write_json(tmp / "aggregator_parity.json", report)
         section = card_section(model, state, args, report, fp32_path, int8_path)
-        write_card_section(args.out / "MODEL_CARD.md", CARD_HEADING, section, dest=tmp / "MODEL_CARD.md")
+        write_card_section(args.out / "MODEL_CARD.md", CARD_HEADING, section, dest=tmp / "MODEL_CARD.md",
+                           model_file="aggregator.onnx", history=not args.no_history)
         publish(tmp, args.out, ["aggregator.onnx", "aggregator.int8.onnx", "aggregator_golden.json",
                                 "aggregator_parity.json", "MODEL_CARD.md"])
     print(json.dumps(report, indent=2))

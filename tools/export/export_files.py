@@ -2,15 +2,20 @@
 
 ``staged(out)`` is a temporary folder beside ``out`` that an exporter writes its graphs into and runs its checks
 on; ``publish`` then renames each file into ``out`` (a failed check leaves ``out`` as it was). ``card_span`` and
-``write_card_section`` replace one ``## `` section of a model card and keep the others. ``torch_bytes`` is a
-checkpoint as bytes, for ``voloc.atomic.write_atomic``. ``TEST_SEQUENCES`` are the benchmark's test twins.
+``write_card_section`` replace one ``## `` section of a model card and keep the others; a replaced section's
+history (its ``### The previous model ...`` subsections) is kept, and a section that described another model file
+becomes the newest history entry, so shipping a model does not erase what the card said of the one before.
+``torch_bytes`` is a checkpoint as bytes, for ``voloc.atomic.write_atomic``. ``TEST_SEQUENCES`` are the
+benchmark's test twins.
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import io
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -18,6 +23,8 @@ from pathlib import Path
 from voloc.atomic import write_atomic
 
 TEST_SEQUENCES = ("07", "10")  # the benchmark's test twins: never trained on, never used to choose a checkpoint
+HISTORY_HEADING = "### The previous model"   # where a card section's kept history begins
+_FILE_ROW = re.compile(r"^\| `(?P<name>[^`]+)` \| \d+ \| `(?P<sha>[0-9a-f]{64})` \|$", re.M)
 
 
 @contextlib.contextmanager
@@ -54,24 +61,59 @@ def card_span(text: str, heading: str) -> tuple[int, int]:
     return start, len(text) if end < 0 else end + 1
 
 
-def with_card_section(text: str, heading: str, section: str, append: bool = True) -> str:
+def split_history(section: str) -> tuple[str, str]:
+    """A card section cut where its history begins, at its first ``### The previous model`` heading: (its own text,
+    its history, '' when it has none)."""
+    at = section.find("\n" + HISTORY_HEADING)
+    return (section, "") if at < 0 else (section[:at + 1], section[at + 1:])
+
+
+def file_sha(section: str, name: str) -> str | None:
+    """The SHA-256 that a card section's file table gives ``name`` (``| `name` | bytes | `sha` |``), or None."""
+    return next((m["sha"] for m in _FILE_ROW.finditer(section) if m["name"] == name), None)
+
+
+def as_history(own: str, today: str | None = None) -> str:
+    """A replaced section's own text as a history entry: its ``## `` heading becomes ``### The previous model
+    (exported D, replaced D)``, its own subheadings go one level down; the rest is kept word for word."""
+    body = own.split("\n", 1)[1] if "\n" in own else ""
+    exported = re.search(r"^Exported (\d{4}-\d{2}-\d{2})", body, re.M)
+    when = (f"exported {exported[1]}, " if exported else "") + f"replaced {today or dt.date.today().isoformat()}"
+    lines = ["#" + line if line.startswith("###") else line for line in body.splitlines()]
+    return f"{HISTORY_HEADING} ({when})\n\n" + "\n".join(lines).strip("\n") + "\n"
+
+
+def with_card_section(text: str, heading: str, section: str, append: bool = True, model_file: str | None = None,
+                      history: bool = True) -> str:
     """The model card ``text`` with its ``heading`` section replaced by ``section``, every other section kept as it
-    is. Without one: ``append`` puts it at the end, else before the first ``## `` section (or at the end)."""
+    is. Without one: ``append`` puts it at the end, else before the first ``## `` section (or at the end).
+
+    With ``history`` the old section's history follows the new text, and when ``model_file`` (e.g.
+    ``aggregator.onnx``) has another SHA-256 in the old section's file table than in ``section``, the old section's
+    own text goes first in it (``as_history``). ``history=False`` replaces the old section whole."""
     start, end = card_span(text, heading)
     if start < end:
+        own, kept = split_history(text[start:end])
+        entries = [section]
+        if history and model_file and file_sha(own, model_file) not in (None, file_sha(section, model_file)):
+            entries.append(as_history(own))
+        if history and kept.strip():
+            entries.append(kept)
         rest = text[end:]
-        return text[:start] + section.rstrip("\n") + "\n" + ("\n" + rest if rest else "")
+        block = "\n\n".join(e.strip("\n") for e in entries)
+        return text[:start] + block + "\n" + ("\n" + rest if rest else "")
     if append or "\n## " not in "\n" + text:
         return text.rstrip("\n") + "\n\n" + section
     first = ("\n" + text).index("\n## ")
     return text[:first] + section.rstrip("\n") + "\n\n" + text[first:]
 
 
-def write_card_section(card: Path, heading: str, section: str, append: bool = True, dest: Path | None = None) -> str:
+def write_card_section(card: Path, heading: str, section: str, append: bool = True, dest: Path | None = None,
+                       model_file: str | None = None, history: bool = True) -> str:
     """``with_card_section`` of the card file ``card`` (a new card: a title only), written to ``dest`` (default
     ``card``) through ``write_atomic``; returns the new text."""
     text = card.read_text() if card.is_file() else "# voloc models\n"
-    new = with_card_section(text, heading, section, append)
+    new = with_card_section(text, heading, section, append, model_file=model_file, history=history)
     write_atomic(dest or card, [new.encode()])
     return new
 

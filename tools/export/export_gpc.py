@@ -8,9 +8,10 @@ Writes ``DIR/gpc_encoder.onnx`` (fp32), ``DIR/gpc_encoder.int8.onnx`` (onnxrunti
 weights with ``reduce_range=True``, i.e. 7-bit, which avoids the int16 accumulation overflow of AVX2 without
 VNNI; activations quantized per call; the matmuls on coordinates stay float, see ``float_only_matmuls``),
 ``DIR/gpc_decoder.onnx`` (fp32), ``DIR/parity.json`` and ``DIR/MODEL_CARD.md`` (its ``## GPC`` section: files,
-bytes, SHA-256, parameters, training, parity; the card's other sections are kept). Everything is made and
-checked in a temporary folder beside ``DIR`` and renamed into ``DIR`` only once the parity check has run, so a
-failed export leaves ``DIR`` as it was.
+bytes, SHA-256, parameters, training, parity; the card's other sections and this one's history are kept, the
+replaced text of another encoder becoming its newest history entry; ``--no-history`` drops both). Everything is
+made and checked in a temporary folder beside ``DIR`` and renamed into ``DIR`` only once the parity check has run,
+so a failed export leaves ``DIR`` as it was.
 
 Parity, on each parity cloud (sub-maps of the given sequences, or .npy (N, 3) clouds): max and mean absolute
 difference of the encoder features, torch vs ONNX fp32 vs ONNX int8; chamfer (metres) of the decoded cloud to
@@ -247,6 +248,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-range", type=float, default=PARITY_MAX_RANGE, metavar="M",
                     help=f"cut the --parity sequences with LiDAR points within M of their scanner (default "
                          f"{PARITY_MAX_RANGE:g}: the shipped GPC's training and card)")
+    ap.add_argument("--no-history", action="store_true", help="replace the card's GPC section whole; by default "
+                    "its history is kept and, for a new gpc_encoder.onnx, the old text becomes its newest entry")
     args = ap.parse_args(argv)
     if not args.max_range > 0:
         ap.error(f"--max-range must be > 0 m, got {args.max_range:g}")
@@ -280,7 +283,7 @@ def main(argv=None) -> int:
         section = model_card(files, model, training, report)
         write_json(tmp / "parity.json", report)
         write_card_section(args.out / "MODEL_CARD.md", CARD_HEADING, section, append=False,
-                           dest=tmp / "MODEL_CARD.md")
+                           dest=tmp / "MODEL_CARD.md", model_file="gpc_encoder.onnx", history=not args.no_history)
         publish(tmp, args.out, [p.name for p in files.values()] + ["parity.json", "MODEL_CARD.md"])
     print(section)
     return 0
