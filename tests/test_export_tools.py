@@ -121,6 +121,64 @@ def test_a_replaced_card_section_keeps_its_history_and_becomes_its_newest_entry(
     assert whole == GPC_CARD + _agg_section(new_sha, "x") + "\n## Later\n\nkept\n"
 
 
+# ---------------------------------------------------------------------------------------- aggregator_pipeline.sh
+
+
+def _run_pipeline(tmp_path, data, env_extra=None):
+    """aggregator_pipeline.sh with `python` and `voloc` replaced by shims that log their arguments: the commands
+    the one-command reproduction would run, in order, without running them."""
+    import os
+    import subprocess
+
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    log = tmp_path / "commands.log"
+    for name in ("python", "voloc"):
+        shim = bin_dir / name
+        shim.write_text(f'#!/usr/bin/env bash\necho "{name} $*" >> "{log}"\n')
+        shim.chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if k != "POSES"}
+    env.update(PATH=f"{bin_dir}:{os.environ['PATH']}", **(env_extra or {}))
+    run = subprocess.run(["bash", str(ROOT / "tools/export/aggregator_pipeline.sh"), str(data)], env=env,
+                         capture_output=True, text=True, timeout=60)
+    return run, log.read_text().splitlines() if log.is_file() else []
+
+
+def test_the_pipelines_row_long_trains_and_is_measured_on_80_m_sub_maps(tmp_path):
+    data = tmp_path / "data"
+    (data / "aggcache").mkdir(parents=True)
+    (data / "aggcache" / "qref-05.npz").write_bytes(b"x")
+    run, commands = _run_pipeline(tmp_path, data)   # no 80 m sub-maps and no POSES: refused, naming them
+    assert run.returncode == 2 and "00 01 03 04 05 06 08 09 07 10" in run.stderr and "POSES" in run.stderr
+    assert not any("train_aggregator.py" in c for c in commands)
+
+    run, commands = _run_pipeline(tmp_path, data, {"POSES": str(tmp_path)})   # cut when missing
+    cut = [c for c in commands if "make_submaps.py" in c]
+    assert cut and f"--poses {tmp_path} --out {data}/submaps80 --sequences 00 01 03 04 05 06 08 09 07 10" in cut[0]
+    assert "--max-range" not in cut[0] and "--recorded-heights" not in cut[0]   # as session 24 cut them
+
+    for s in ("00", "01", "03", "04", "05", "06", "08", "09", "07", "10"):
+        (data / "submaps80" / s).mkdir(parents=True, exist_ok=True)
+        (data / "submaps80" / s / "DONE").write_text("{}")
+    (tmp_path / "commands.log").unlink()
+    run, commands = _run_pipeline(tmp_path, data)
+    assert run.returncode == 0, run.stderr
+    assert not any("make_submaps.py" in c for c in commands)
+    assert (data / "aggcache80" / "qref-05.npz").resolve() == (data / "aggcache" / "qref-05.npz").resolve()
+    train = {c.split("--out ")[1].split()[0].rsplit("/", 1)[1]: c for c in commands if "train_aggregator.py" in c}
+    assert sorted(train) == ["base", "full", "long", "pretrain", "tl", "tl_combined"]
+    assert f"--cache {data}/aggcache80 " in train["long"] and f"--init {data}/runs/full/last.pt" in train["long"]
+    assert "--steps 2000" in train["long"] and "--queries qref" in train["long"]
+    assert all(f"--cache {data}/aggcache " in c for row, c in train.items() if row != "long")
+    built = [c for c in commands if c.startswith("voloc build-map")]
+    assert [c for c in built if "/export/long/" in c] == [
+        f"voloc build-map --submaps {data}/submaps80/{s} --out {data}/export/long/{s}.vlmap --aggregator "
+        f"{data}/export/long/aggregator.onnx --force --no-progress" for s in ("07", "10")]
+    assert all(f"{data}/submaps/" in c for c in built if "/export/long/" not in c)
+    exported = [c for c in commands if "export_aggregator.py" in c and "runs/long/" in c]
+    assert exported and exported[0].endswith(f"--cache {data}/aggcache80")
+
+
 # --------------------------------------------------------------------------------------------------- export_gpc
 
 
