@@ -445,7 +445,11 @@ def test_requantize_remakes_the_shipped_int8_file_from_the_fp32_graph(tmp_path):
     assert report["clouds"] == 3 and report["cosine_fp32_int8_min"] > 0.9999
     made = Aggregator(tmp_path / "aggregator.int8.onnx")
     assert made.sha256 == golden()["aggregator.int8.onnx"]["sha256"]
-    assert json.loads((tmp_path / "aggregator_golden.json").read_text()) == golden()
+    remade, shipped = json.loads((tmp_path / "aggregator_golden.json").read_text()), golden()
+    assert remade.keys() == shipped.keys() and remade["input"] == shipped["input"]
+    for name, atol in (("aggregator.onnx", 1e-5), ("aggregator.int8.onnx", 1e-4)):   # as the golden test: the
+        assert remade[name]["sha256"] == shipped[name]["sha256"]           # last float digits follow the CPU
+        np.testing.assert_allclose(remade[name]["descriptor"], shipped[name]["descriptor"], atol=atol)
     after = (tmp_path / "MODEL_CARD.md").read_text()
     aggregator_at = card.index("## Aggregator")
     assert after[:aggregator_at] == card[:aggregator_at]   # the GPC's section untouched
