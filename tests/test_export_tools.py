@@ -648,3 +648,115 @@ def test_a_road_frame_run_keeps_the_model_unturned_and_refuses_queries_without_a
     with pytest.raises(SystemExit, match="road-frame model"):
         export_aggregator.main(["--checkpoint", str(tmp_path / "pre" / "last.pt"), "--out", str(tmp_path / "e")])
     assert not (tmp_path / "e").exists()
+
+
+# --------------------------------------------------------------------------------------------------- bad input
+
+
+def test_train_aggregator_refuses_another_runs_checkpoint_and_what_is_not_one(tmp_path, agg_cache):
+    torch = pytest.importorskip("torch")
+    import train_aggregator
+
+    init = _tiny_aggregator(tmp_path / "init.pt")
+    def argv(stage="pretrain", steps="2", threads="1"):
+        return ["--cache", str(agg_cache), "--out", str(tmp_path / "run"), "--init", str(init), "--steps", steps,
+                "--places", "8", "--max-points", "32", "--threads", threads, "--stage", stage]
+
+    assert train_aggregator.main(argv()) == 0
+    before = (tmp_path / "run" / "last.pt").read_bytes()
+    with pytest.raises(SystemExit, match=r"last.pt is another run's \(--stage 'pretrain' then, 'finetune' now\)"):
+        train_aggregator.main(argv(stage="finetune"))
+    with pytest.raises(SystemExit, match=r"\(--steps 2 then, 4 now\)"):   # the cosine schedule spans --steps
+        train_aggregator.main(argv(steps="4"))
+    assert (tmp_path / "run" / "last.pt").read_bytes() == before
+    assert train_aggregator.main(argv(threads="2")) == 0   # how fast it runs may change
+
+    (tmp_path / "notes.pt").write_text("not a checkpoint")
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    for path, said in ((tmp_path / "notes.pt", "not a torch checkpoint"), (tmp_path / "missing.pt", "no such file"),
+                       (tmp_path / "other.pt", r"not a train_aggregator.py checkpoint .*has \['weights'\]")):
+        with pytest.raises(SystemExit, match=f"--init {path}: {said}"):
+            train_aggregator.main(["--cache", str(agg_cache), "--out", str(tmp_path / "new"), "--init", str(path),
+                                   "--stage", "pretrain", "--steps", "2", "--places", "8", "--threads", "1"])
+    for flag, value in (("--steps", "0"), ("--max-points", "0"), ("--threads", "0")):
+        with pytest.raises(SystemExit, match=f"{flag} must be >= .*, got {value}"):
+            train_aggregator.main(["--cache", str(agg_cache), "--out", str(tmp_path / "new"), "--stage", "pretrain",
+                                   flag, value])
+
+
+def test_a_non_finite_loss_stops_training_before_the_weights_change(tmp_path, agg_cache, monkeypatch):
+    torch = pytest.importorskip("torch")
+    import train_aggregator
+
+    init = _tiny_aggregator(tmp_path / "init.pt")
+    argv = ["--cache", str(agg_cache), "--out", str(tmp_path / "run"), "--init", str(init), "--stage", "pretrain",
+            "--steps", "4", "--save-every", "2", "--places", "8", "--max-points", "32", "--threads", "1"]
+    real, calls = train_aggregator.batch_loss, []
+
+    def nan_at_step_3(*args, **kwargs):
+        calls.append(1)
+        loss = real(*args, **kwargs)
+        return loss * float("nan") if len(calls) == 3 else loss
+
+    monkeypatch.setattr(train_aggregator, "batch_loss", nan_at_step_3)
+    with pytest.raises(SystemExit, match="loss nan at step 3: stopped"):
+        train_aggregator.main(argv)
+    saved = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert saved["step"] == 2 and all(torch.isfinite(v).all() for v in saved["model"].values())
+
+
+def test_train_gpc_does_not_overwrite_a_run_without_resume(tmp_path):
+    pytest.importorskip("torch")
+    import train_gpc
+
+    data = _submap_folder(tmp_path / "S" / "05", "05", 0)
+    assert train_gpc.main(_gpc_args([data], tmp_path / "run", 2)) == 0
+    before = (tmp_path / "run" / "last.pt").read_bytes()
+    with pytest.raises(SystemExit, match="run/last.pt exists: add --resume"):
+        train_gpc.main(_gpc_args([data], tmp_path / "run", 1))
+    assert (tmp_path / "run" / "last.pt").read_bytes() == before
+    with pytest.raises(SystemExit):   # argparse: exit 2, the message on stderr
+        train_gpc.main(_gpc_args([data], tmp_path / "other", 0))
+    (tmp_path / "junk.pt").write_text("junk")
+    import export_gpc
+
+    with pytest.raises(SystemExit, match=f"--checkpoint {tmp_path / 'junk.pt'}: not a torch checkpoint"):
+        export_gpc.main(["--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "exported")])
+    assert not (tmp_path / "exported").exists()
+
+
+def test_the_data_scripts_check_every_name_before_the_first_long_step(tmp_path, capsys):
+    import aggregator_data
+    import make_queries
+    import make_submaps
+
+    poses = tmp_path / "poses"
+    poses.mkdir()
+    (poses / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(SystemExit):
+        make_submaps.main(["--poses", str(poses), "--out", str(tmp_path / "S"), "--sequences", "00", "7"])
+    assert "--sequences 7: no 7.txt in --poses" in capsys.readouterr().err and not (tmp_path / "S").exists()
+
+    twins = tmp_path / "twins"
+    (twins / "sequences" / "05").mkdir(parents=True)
+    with pytest.raises(SystemExit):
+        make_queries.main(["--twins", str(twins), "--out", str(tmp_path / "Q"), "05"])   # no poses/05.txt
+    assert "05: no camera twin" in capsys.readouterr().err and not (tmp_path / "Q").exists()
+    (twins / "poses").mkdir()
+    (twins / "poses" / "05.txt").write_text("")
+    (tmp_path / "Q" / "05").mkdir(parents=True)
+    (tmp_path / "Q" / "05" / "DONE").write_text(json.dumps({"windows": 3, "step_m": 5.0}))
+    with pytest.raises(SystemExit, match="cut every 5 m, not --step 20"):
+        make_queries.main(["--twins", str(twins), "--out", str(tmp_path / "Q"), "--step", "20", "05"])
+    with pytest.raises(SystemExit):
+        make_queries.main(["--twins", str(twins), "--out", str(tmp_path / "Q"), "--step", "0", "05"])
+    assert "--step must be > 0 m, got 0" in capsys.readouterr().err
+
+    for extra, said in ((["--kinds", "maps"], "--kinds maps: not one of map, view, qraw, qref"),
+                        (["--variants", "0"], "--variants must be >= 1, got 0"),
+                        (["--kinds", "map", "--submaps", str(tmp_path / "none")], "--submaps .*none: no such folder")):
+        argv = ["--submaps", str(tmp_path), "--queries", str(tmp_path), "--out", str(tmp_path / "C"), *extra, "00"]
+        with pytest.raises(SystemExit):
+            aggregator_data.main(argv)
+        assert __import__("re").search(said, capsys.readouterr().err), said
+    assert not (tmp_path / "C").exists()

@@ -101,7 +101,8 @@ def build(kind: str, seq: str, submaps: Path, queries: Path, out: Path, variants
         keys.append(key)
         frames.append(frame)
     if not keys:
-        raise SystemExit(f"no {kind} clouds for sequence {seq}")
+        where = submaps / seq if kind in SUBMAP_KINDS else queries / seq
+        raise SystemExit(f"no {kind} clouds for sequence {seq} in {where}")
     buf = io.BytesIO()
     np.savez(buf, points=np.concatenate(clouds).astype(np.float32), offsets=np.array(offsets, np.int64),
              centres=np.array(centres, np.float64), keys=np.array(keys, np.int64), frames=np.array(frames, np.int64),
@@ -176,11 +177,20 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", type=int, default=3)
     ap.add_argument("--encoder", default=None, help="GPC encoder (default: the shipped int8 one)")
     args = ap.parse_args(argv)
+    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
+    if unknown := [k for k in kinds if k not in KINDS]:
+        ap.error(f"--kinds {','.join(unknown)}: not one of {', '.join(KINDS)}")
+    if args.variants < 1:
+        ap.error(f"--variants must be >= 1, got {args.variants}")
+    for flag, folder, used in (("--submaps", args.submaps, set(kinds) & set(SUBMAP_KINDS)),
+                               ("--queries", args.queries, set(kinds) - set(SUBMAP_KINDS))):
+        if used and not Path(folder).is_dir():
+            ap.error(f"{flag} {folder}: no such folder (read for --kinds {','.join(sorted(used))})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     encoder = GPCEncoder(args.encoder or default_encoder_path(), threads=1)
     for seq in args.sequences:
-        for kind in args.kinds.split(","):
+        for kind in kinds:
             src = Path(args.submaps if kind in SUBMAP_KINDS else args.queries) / seq
             if kind not in SUBMAP_KINDS and not (src / "DONE").is_file():
                 print(f"{kind}-{seq}: no finished query folder {src}, skipped", flush=True)

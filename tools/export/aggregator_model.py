@@ -30,6 +30,7 @@ is explicit and the ONNX graph is plain MatMul/Softmax that onnxruntime quantize
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -188,3 +189,19 @@ def canonical_yaw(points: torch.Tensor, valid: torch.Tensor | None = None) -> to
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def load_checkpoint(path: Path, what: str) -> dict:
+    """A train_aggregator.py checkpoint (``model``, ``config``, ``step``; ``export_aggregator.py --to-checkpoint``
+    writes one from an ONNX file), or SystemExit naming ``what`` and the file."""
+    if not path.is_file():
+        raise SystemExit(f"{what} {path}: no such file")
+    try:
+        ck = torch.load(path, weights_only=False, map_location="cpu")
+    except Exception as exc:   # pickle, zip or torch errors alike: not a checkpoint
+        raise SystemExit(f"{what} {path}: not a torch checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ck, dict) or not {"model", "config", "step"} <= set(ck):
+        keys = sorted(ck) if isinstance(ck, dict) else type(ck).__name__
+        raise SystemExit(f"{what} {path}: not a train_aggregator.py checkpoint (needs model, config and step; "
+                         f"has {keys})")
+    return ck

@@ -48,7 +48,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from aggregator_model import Aggregator, count_parameters  # noqa: E402
+from aggregator_model import Aggregator, count_parameters, load_checkpoint  # noqa: E402
 from export_files import card_span, publish, staged, torch_bytes, write_card_section  # noqa: E402
 
 from voloc.aggregate import Aggregator as OnnxAggregator  # noqa: E402
@@ -226,7 +226,7 @@ def average_checkpoints(paths: list[Path]) -> dict:
     """The uniform weight average of training checkpoints of one architecture: ``{"model", "config", "step",
     "args"}`` with ``step`` the sum and ``args`` the list of each run's arguments. Refuses checkpoints of different
     architectures, or whose parameters differ in names or shapes, naming the file."""
-    states = [torch.load(p, weights_only=False, map_location="cpu") for p in paths]
+    states = [load_checkpoint(Path(p), "--checkpoint") for p in paths]
     first = states[0]
     for path, st in zip(paths[1:], states[1:]):
         if st["config"] != first["config"]:
@@ -236,7 +236,7 @@ def average_checkpoints(paths: list[Path]) -> dict:
     model = {k: sum(st["model"][k].double() for st in states).div(len(states)).to(v.dtype)
              for k, v in first["model"].items()}
     return {"model": model, "config": first["config"], "step": sum(st["step"] for st in states),
-            "args": [st["args"] for st in states] if len(states) > 1 else first["args"]}
+            "args": [st.get("args") for st in states] if len(states) > 1 else first.get("args")}
 
 
 def _write(path: Path, text: str) -> None:

@@ -257,9 +257,9 @@ def main(argv=None) -> int:
 
     training: dict = {}
     if args.checkpoint:
-        from train_gpc import build_model
+        from train_gpc import build_model, load_checkpoint
 
-        state = torch.load(args.checkpoint, weights_only=False, map_location="cpu")
+        state = load_checkpoint(args.checkpoint, "--checkpoint")
         model = build_model(state["model_config"])
         model.load_state_dict(state["model"])
         training = {"checkpoint": str(args.checkpoint), "step": state["step"],

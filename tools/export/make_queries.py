@@ -63,10 +63,22 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--step", type=float, default=5.0, help="m of travel between window starts (default 5)")
     args = ap.parse_args(argv)
+    if not args.step > 0:
+        ap.error(f"--step must be > 0 m, got {args.step:g}")
     twins = Path(args.twins)
+    missing = [n for n in args.sequences if not (twins / "sequences" / n).is_dir()
+               or not (twins / "poses" / f"{n}.txt").is_file()]
+    if missing:   # every name checked before the first VO run, which takes minutes
+        have = sorted(p.name for p in (twins / "sequences").iterdir()) if (twins / "sequences").is_dir() else []
+        ap.error(f"{' '.join(missing)}: no camera twin (sequences/NAME and poses/NAME.txt) in --twins {twins}"
+                 + (f"; it has {' '.join(have)}" if have else ""))
     for name in args.sequences:
         out = Path(args.out) / name
         if (out / "DONE").is_file():
+            done = json.loads((out / "DONE").read_text())
+            if done.get("step_m", args.step) != args.step:
+                raise SystemExit(f"{out}: cut every {done['step_m']:g} m, not --step {args.step:g}: "
+                                 "choose another --out (or delete the folder)")
             print(f"{name}: done already")
             continue
         out.mkdir(parents=True, exist_ok=True)

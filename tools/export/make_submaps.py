@@ -109,6 +109,13 @@ def main(argv=None) -> int:
         config = SubmapConfig(max_range=args.max_range)
     except ValueError as exc:
         ap.error(f"--max-range: {exc}")
+    if args.workers < 1:
+        ap.error(f"--workers must be >= 1, got {args.workers}")
+    missing = [seq for seq in args.sequences if not (args.poses / f"{seq}.txt").is_file()]
+    if missing:   # every name checked before the first cut, which takes minutes to hours
+        have = sorted(p.stem for p in args.poses.glob("*.txt")) if args.poses.is_dir() else []
+        ap.error(f"--sequences {' '.join(missing)}: no {' / '.join(f'{s}.txt' for s in missing)} in --poses "
+                 f"{args.poses} (" + (f"it has {' '.join(have)})" if have else "no pose files there)"))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     for seq in args.sequences:
         info = cut_sequence(args.poses / f"{seq}.txt", seq, args.out, args.seed, args.workers, config,

@@ -41,7 +41,9 @@ frame (``road_frame.py``) and by +-``--road-jitter`` degrees, the model's princi
 Checkpoints every ``--save-every`` (50) steps (``last.pt``); a run resumes
 where it stopped: the checkpoint holds the random generators' states, the position in the anchors' order and the
 descriptor banks (refreshed at the multiples of ``--bank-every`` only), so an interrupted run that is started again
-with the same arguments ends with the weights of an uninterrupted one (bit for bit on one CPU thread).
+with the same arguments ends with the weights of an uninterrupted one (bit for bit on one CPU thread). A
+``last.pt`` in ``--out`` that other arguments wrote (another stage, ``--init``, cache, schedule...) is refused,
+naming them; a non-finite loss stops the run before it touches the weights.
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import SUBMAP_KINDS, CloudSet  # noqa: E402
-from aggregator_model import Aggregator, count_parameters  # noqa: E402
+from aggregator_model import Aggregator, count_parameters, load_checkpoint  # noqa: E402
 from aggregator_tuples import (NEG_M, info_nce, negative_mask, partners, pick_places,  # noqa: E402
                                quadruplet_loss, second_negative)
 from export_files import TEST_SEQUENCES, torch_bytes  # noqa: E402
@@ -392,6 +394,20 @@ def extra_worlds(text: str) -> list[str]:
     return names
 
 
+# a run's arguments that a resumed run may change: where it writes and how fast, not what it trains
+RESUMABLE_CHANGES = ("out", "threads", "save_every", "monitor_every")
+
+
+def refuse_another_run(last: Path, before: dict, now: dict) -> None:
+    """Starting again in a folder whose ``last.pt`` another command wrote would go on with that run's weights under
+    this one's name (``--init`` ignored, config.json rewritten): refused, naming the arguments that differ."""
+    differ = [k for k in now if k in before and k not in RESUMABLE_CHANGES and before[k] != now[k]]
+    if differ:
+        said = ", ".join(f"--{k.replace('_', '-')} {before[k]!r} then, {now[k]!r} now" for k in differ)
+        raise SystemExit(f"{last} is another run's ({said}): a run goes on only with its own arguments; "
+                         "choose another --out (or --init it from this last.pt)")
+
+
 def save_checkpoint(path: Path, model, opt, step: int, args, history, resume: dict | None = None) -> None:
     """``last.pt``, written whole (``write_atomic``); ``resume``: the generators, order and banks to go on from."""
     write_atomic(path, [torch_bytes({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
@@ -452,9 +468,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.nce_weight and args.mining != "batch":
         raise SystemExit("--nce-weight needs --mining batch (the bank tuples have no in-batch negatives)")
-    for name in ("bank_every", "save_every"):
-        if getattr(args, name) < 1:
-            raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name, least in (("steps", 1), ("bank_every", 1), ("save_every", 1), ("threads", 1), ("max_points", 3),
+                        ("batch", 1)):
+        if getattr(args, name) < least:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
     held = held_out(args.hold_out)
     extra = [n for n in extra_worlds(args.extra_worlds) if n[:2] not in held]
     torch.set_num_threads(args.threads)
@@ -462,6 +479,15 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     cache, out = Path(args.cache), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    ck = None
+    if last.is_file():
+        ck = load_checkpoint(last, "--out's last.pt")
+        refuse_another_run(last, ck.get("args", {}), vars(args))
+        print(f"resumed at step {ck['step']}")
+    elif args.init and args.init != "none":
+        ck = load_checkpoint(Path(args.init), "--init")
+        print(f"initialised from {args.init}")
 
     seqs = [q for q in TRAIN_SEQS if q not in held] + extra
     maps = Pool(cache, args.maps, seqs)
@@ -479,14 +505,6 @@ def main(argv=None) -> int:
     head_lr = lr * (10.0 if args.stage == "finetune" else 1.0)
     base_lrs = [lr, head_lr]
     step, history = 0, []
-    last = out / "last.pt"
-    ck = None
-    if last.is_file():
-        ck = torch.load(last, weights_only=False)
-        print(f"resumed at step {ck['step']}")
-    elif args.init and args.init != "none":
-        ck = torch.load(args.init, weights_only=False)
-        print(f"initialised from {args.init}")
     config = dict(ck["config"]) if ck else {"fourier": args.fourier}
     if args.road_frame:
         config["canonical"] = False
@@ -553,6 +571,9 @@ def main(argv=None) -> int:
         else:
             loss = tuple_loss(model, bank_tuples(anchors, targets, rng, args.batch, order), anchors, targets, rng,
                               args.max_points, lazy=lazy)
+        if not torch.isfinite(loss):   # nothing is saved from here on: last.pt keeps the last finite weights
+            raise SystemExit(f"loss {float(loss)} at step {step + 1}: stopped before it reached the weights; "
+                             f"{last} holds the last save before it, if any. Check the clouds of {cache} and --lr")
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -24,7 +24,8 @@ Output: ``RUN/config.json``, ``RUN/log.jsonl`` (one line per logged step and per
 ``RUN/last.pt`` (model, optimizer, step, elapsed time, the sample generator's and torch's random states;
 ``--resume`` continues from it, and N steps then ``--resume --steps M`` give the weights of M steps in one run,
 bit for bit on one CPU thread; ``--reseed-on-resume`` reseeds instead, as the shipped GPC's resumed phase did)
-and ``RUN/best.pt`` (best validation chamfer). Single-threaded by default: the machines are shared.
+and ``RUN/best.pt`` (best validation chamfer). A ``RUN/last.pt`` without ``--resume`` is refused: a new run
+would overwrite it. Single-threaded by default: the machines are shared.
 
 The test twins 07 and 10 are refused in ``--data``, and in ``--val`` unless ``--watch-val`` says the validation
 is only watched (logged, no ``best.pt``): what the shipped GPC did, which exported ``last.pt``.
@@ -196,6 +197,22 @@ def build_model(config: dict) -> GPCAutoencoder:
     return GPCAutoencoder(encoder, decoder)
 
 
+def load_checkpoint(path: Path, what: str) -> dict:
+    """A train_gpc.py checkpoint (``model``, ``model_config``, ``step``...), or SystemExit naming ``what`` and the
+    file: a missing file, something torch cannot read, or another script's checkpoint."""
+    if not path.is_file():
+        raise SystemExit(f"{what} {path}: no such file")
+    try:
+        state = torch.load(path, weights_only=False, map_location="cpu")
+    except Exception as exc:   # pickle, zip or torch errors alike: not a checkpoint
+        raise SystemExit(f"{what} {path}: not a torch checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or not {"model", "model_config", "step"} <= set(state):
+        keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise SystemExit(f"{what} {path}: not a train_gpc.py checkpoint (needs model, model_config and step; "
+                         f"has {keys})")
+    return state
+
+
 @torch.no_grad()
 def validate(model: GPCAutoencoder, files: list[Path], cache: Path | None) -> dict:
     """Chamfer of the whole sub-maps ``files`` (pyramids cached under ``cache``; None: none written)."""
@@ -266,6 +283,15 @@ def main(argv=None) -> int:
                     help="cut raw sequences with LiDAR points within M of their scanner (default 50, as the shipped "
                          "GPC was trained; make_submaps.py folders are used as they were cut, see their DONE)")
     args = ap.parse_args(argv)
+    for name, value in (("steps", args.steps), ("minutes", args.minutes), ("variants", args.variants),
+                        ("save_every", args.save_every), ("log_every", args.log_every),
+                        ("val_every", args.val_every), ("threads", args.threads)):
+        if value is not None and not value > 0:
+            ap.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    if (args.out / "last.pt").is_file() and not args.resume:   # a new run would overwrite it at its first save
+        raise SystemExit(f"{args.out / 'last.pt'} exists: add --resume to go on from it, or choose another --out")
+    if args.out.exists() and not args.out.is_dir():
+        raise SystemExit(f"--out {args.out}: not a folder")
     refuse_test_sequences(args.data, args.val, args.watch_val)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
@@ -295,8 +321,10 @@ def main(argv=None) -> int:
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed, best = 0, 0.0, math.inf
     rng = np.random.default_rng(args.seed)   # the sample order; torch's generator draws the quantization noise
+    if args.resume and not (out / "last.pt").exists():
+        log.info("--resume: no %s yet, so the run starts at step 0", out / "last.pt")
     if args.resume and (out / "last.pt").exists():
-        state = torch.load(out / "last.pt", weights_only=False)
+        state = load_checkpoint(out / "last.pt", "--resume:")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         step, elapsed, best = state["step"], state["elapsed"], state.get("best", math.inf)

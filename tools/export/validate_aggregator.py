@@ -33,7 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import CloudSet  # noqa: E402
-from aggregator_model import Aggregator  # noqa: E402
+from aggregator_model import Aggregator, load_checkpoint  # noqa: E402
 from export_files import TEST_SEQUENCES  # noqa: E402
 from train_aggregator import embed  # noqa: E402
 
@@ -126,8 +126,8 @@ def main(argv=None) -> int:
     casts = load_casts(args.cache, args.seq, args.casts.split(",")) if args.casts else None
     bar = casts_scan_context(casts) if casts is not None else {}   # once: it does not depend on the checkpoint
     results = []
-    for path in args.checkpoints:
-        ck = torch.load(path, weights_only=False)
+    checkpoints = [load_checkpoint(Path(p), "checkpoint") for p in args.checkpoints]   # all read before any runs
+    for path, ck in zip(args.checkpoints, checkpoints):
         model = Aggregator(**ck["config"])
         model.load_state_dict(ck["model"])
         rec = {"checkpoint": str(path), "step": ck.get("step"), **validate(model, args.cache, args.seq, casts), **bar}
