@@ -202,6 +202,16 @@ def test_export_gpc_replaces_only_the_gpc_section_of_the_card(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]   # no staging folder left beside
 
 
+def test_export_gpc_takes_a_make_submaps_folder_for_parity_as_train_gpc_does(tmp_path):
+    import export_gpc
+
+    folder = _submap_folder(tmp_path / "S" / "05", "05", 0, n_submaps=3, config={"max_range": 80.0})
+    clouds = export_gpc.parity_clouds([str(folder)], limit=2)
+    assert len(clouds) == 2 and clouds[0].shape == (8500, 3)
+    np.testing.assert_array_equal(clouds[1], np.load(folder / "00001.npz")["points"])
+    assert export_gpc.clouds_from([str(folder)], 50.0) == "make_submaps.py sub-maps of 05 (cut at 80 m)"
+
+
 def test_a_failed_gpc_export_leaves_the_output_folder_as_it_was(tmp_path, monkeypatch):
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
@@ -717,6 +727,9 @@ def test_train_gpc_does_not_overwrite_a_run_without_resume(tmp_path):
     assert (tmp_path / "run" / "last.pt").read_bytes() == before
     with pytest.raises(SystemExit):   # argparse: exit 2, the message on stderr
         train_gpc.main(_gpc_args([data], tmp_path / "other", 0))
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(SystemExit, match="--cache .*afile: not a folder"):
+        train_gpc.main(_gpc_args([data], tmp_path / "other", 1)[:-2] + ["--cache", str(tmp_path / "afile")])
     (tmp_path / "junk.pt").write_text("junk")
     import export_gpc
 

@@ -183,6 +183,8 @@ def parity_clouds(sources: list[str], limit: int = 4, max_range: float = PARITY_
         path = Path(source)
         if path.suffix == ".npy":
             clouds.append(np.load(path).astype(np.float32)[:, :3])
+        elif (path / "DONE").is_file():   # a make_submaps.py folder, as train_gpc.py takes it: used as it was cut
+            clouds += [np.load(f)["points"].astype(np.float32)[:, :3] for f in sorted(path.glob("*.npz"))[:limit]]
         else:
             from voloc.kitti import load_sequence
             from voloc.mapbuild import SubmapConfig, submaps
@@ -190,7 +192,7 @@ def parity_clouds(sources: list[str], limit: int = 4, max_range: float = PARITY_
             clouds += [points for _, points in submaps(load_sequence(path), SubmapConfig(max_range=max_range))]
     if sources and not clouds:
         raise SystemExit(f"export_gpc: --parity {' '.join(map(str, sources))} gave no cloud (sequence folders "
-                         "with LiDAR scans, or .npy (N, 3) files)")
+                         "with LiDAR scans, make_submaps.py folders, or .npy (N, 3) files)")
     if not clouds:
         clouds = [example_cloud(1, 20000)]
     return clouds[:limit]
@@ -200,9 +202,13 @@ def clouds_from(sources: list[str], max_range: float) -> str:
     """What the parity clouds were, for the card: the .npy files, or the sequences' sub-maps and their range."""
     if not sources:
         return "a seeded synthetic scene"
-    seqs = [Path(p).name for p in sources if Path(p).suffix != ".npy"]
+    cut = [Path(p) for p in sources if Path(p).suffix != ".npy" and (Path(p) / "DONE").is_file()]
+    seqs = [Path(p).name for p in sources if Path(p).suffix != ".npy" and Path(p) not in cut]
     files = [Path(p).name for p in sources if Path(p).suffix == ".npy"]
-    return ", ".join(([f"sub-maps of {' '.join(seqs)} cut at {max_range:g} m"] if seqs else []) + files)
+    ranges = [json.loads((p / "DONE").read_text()).get("config", {}).get("max_range") for p in cut]
+    folders = [f"make_submaps.py sub-maps of {p.name}" + (f" (cut at {r:g} m)" if r else "")
+               for p, r in zip(cut, ranges)]
+    return ", ".join(([f"sub-maps of {' '.join(seqs)} cut at {max_range:g} m"] if seqs else []) + folders + files)
 
 
 def model_card(files: dict[str, Path], model: GPCAutoencoder, training: dict, report: dict) -> str:

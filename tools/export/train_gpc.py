@@ -290,8 +290,9 @@ def main(argv=None) -> int:
             ap.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
     if (args.out / "last.pt").is_file() and not args.resume:   # a new run would overwrite it at its first save
         raise SystemExit(f"{args.out / 'last.pt'} exists: add --resume to go on from it, or choose another --out")
-    if args.out.exists() and not args.out.is_dir():
-        raise SystemExit(f"--out {args.out}: not a folder")
+    for flag, folder in (("--out", args.out), ("--cache", args.cache)):
+        if folder is not None and folder.exists() and not folder.is_dir():
+            raise SystemExit(f"{flag} {folder}: not a folder")
     refuse_test_sequences(args.data, args.val, args.watch_val)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
