@@ -192,16 +192,8 @@ def count_parameters(model: nn.Module) -> int:
 
 
 def load_checkpoint(path: Path, what: str) -> dict:
-    """A train_aggregator.py checkpoint (``model``, ``config``, ``step``; ``export_aggregator.py --to-checkpoint``
-    writes one from an ONNX file), or SystemExit naming ``what`` and the file."""
-    if not path.is_file():
-        raise SystemExit(f"{what} {path}: no such file")
-    try:
-        ck = torch.load(path, weights_only=False, map_location="cpu")
-    except Exception as exc:   # pickle, zip or torch errors alike: not a checkpoint
-        raise SystemExit(f"{what} {path}: not a torch checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(ck, dict) or not {"model", "config", "step"} <= set(ck):
-        keys = sorted(ck) if isinstance(ck, dict) else type(ck).__name__
-        raise SystemExit(f"{what} {path}: not a train_aggregator.py checkpoint (needs model, config and step; "
-                         f"has {keys})")
-    return ck
+    """A train_aggregator.py checkpoint (``export_aggregator.py --to-checkpoint`` writes one from an ONNX file),
+    or SystemExit naming ``what`` and the file (``export_files.read_checkpoint``)."""
+    from export_files import read_checkpoint
+
+    return read_checkpoint(path, what, "train_aggregator.py", ("model", "config", "step"))

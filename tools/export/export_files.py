@@ -5,8 +5,8 @@ on; ``publish`` then renames each file into ``out`` (a failed check leaves ``out
 ``write_card_section`` replace one ``## `` section of a model card and keep the others; a replaced section's
 history (its ``### The previous model ...`` subsections) is kept, and a section that described another model file
 becomes the newest history entry, so shipping a model does not erase what the card said of the one before.
-``torch_bytes`` is a checkpoint as bytes, for ``voloc.atomic.write_atomic``. ``TEST_SEQUENCES`` are the
-benchmark's test twins.
+``torch_bytes`` is a checkpoint as bytes, for ``voloc.atomic.write_atomic``; ``read_checkpoint`` reads one back
+or says plainly why not. ``TEST_SEQUENCES`` are the benchmark's test twins.
 """
 
 from __future__ import annotations
@@ -116,6 +116,23 @@ def write_card_section(card: Path, heading: str, section: str, append: bool = Tr
     new = with_card_section(text, heading, section, append, model_file=model_file, history=history)
     write_atomic(dest or card, [new.encode()])
     return new
+
+
+def read_checkpoint(path: Path, what: str, made_by: str, needs: tuple[str, ...]) -> dict:
+    """A checkpoint that ``made_by`` (e.g. ``train_gpc.py``) writes, holding the keys ``needs``; else SystemExit
+    naming ``what`` (the flag) and the file: missing, not something torch can read, or another script's."""
+    import torch
+
+    if not path.is_file():
+        raise SystemExit(f"{what} {path}: no such file")
+    try:
+        state = torch.load(path, weights_only=False, map_location="cpu")
+    except Exception as exc:   # pickle, zip or torch errors alike: not a checkpoint
+        raise SystemExit(f"{what} {path}: not a torch checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or not set(needs) <= set(state):
+        keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise SystemExit(f"{what} {path}: not a {made_by} checkpoint (needs {', '.join(needs)}; has {keys})")
+    return state
 
 
 def torch_bytes(obj) -> bytes:

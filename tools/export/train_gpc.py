@@ -198,19 +198,10 @@ def build_model(config: dict) -> GPCAutoencoder:
 
 
 def load_checkpoint(path: Path, what: str) -> dict:
-    """A train_gpc.py checkpoint (``model``, ``model_config``, ``step``...), or SystemExit naming ``what`` and the
-    file: a missing file, something torch cannot read, or another script's checkpoint."""
-    if not path.is_file():
-        raise SystemExit(f"{what} {path}: no such file")
-    try:
-        state = torch.load(path, weights_only=False, map_location="cpu")
-    except Exception as exc:   # pickle, zip or torch errors alike: not a checkpoint
-        raise SystemExit(f"{what} {path}: not a torch checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(state, dict) or not {"model", "model_config", "step"} <= set(state):
-        keys = sorted(state) if isinstance(state, dict) else type(state).__name__
-        raise SystemExit(f"{what} {path}: not a train_gpc.py checkpoint (needs model, model_config and step; "
-                         f"has {keys})")
-    return state
+    """A train_gpc.py checkpoint, or SystemExit naming ``what`` and the file (``export_files.read_checkpoint``)."""
+    from export_files import read_checkpoint
+
+    return read_checkpoint(path, what, "train_gpc.py", ("model", "model_config", "step"))
 
 
 @torch.no_grad()
