@@ -203,6 +203,7 @@ def test_export_gpc_replaces_only_the_gpc_section_of_the_card(tmp_path):
 
 
 def test_export_gpc_takes_a_make_submaps_folder_for_parity_as_train_gpc_does(tmp_path):
+    pytest.importorskip("torch")   # export_gpc imports it
     import export_gpc
 
     folder = _submap_folder(tmp_path / "S" / "05", "05", 0, n_submaps=3, config={"max_range": 80.0})
