@@ -60,7 +60,8 @@ done
 [ -e "$DATA/aggcache80/eval" ] || [ -L "$DATA/aggcache80/eval" ] || ln -s "$DATA/aggcache/eval" "$DATA/aggcache80/eval"
 
 # 4. LiDAR pre-training, then the ablation rows (the last one is the shipped model)
-T="python $HERE/train_aggregator.py --cache $DATA/aggcache --hold-out 03 --places 16 --threads 2"
+TRAIN="python $HERE/train_aggregator.py --hold-out 03 --places 16 --threads 2"
+T="$TRAIN --cache $DATA/aggcache"
 FT="--lr 3e-4"                                       # fine-tuning learning rate (head 10x)
 $T --out "$DATA/runs/pretrain" --stage pretrain --steps "$PRETRAIN_STEPS" --fourier 6
 $T --out "$DATA/runs/base" --stage finetune --init none --fourier 6 --loss vtol --queries qraw --steps "$FINETUNE_STEPS" $FT
@@ -68,8 +69,7 @@ $T --out "$DATA/runs/tl" --stage finetune --init "$DATA/runs/pretrain/last.pt" -
 $T --out "$DATA/runs/tl_combined" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qraw --steps "$FINETUNE_STEPS" $FT
 $T --out "$DATA/runs/full" --stage finetune --init "$DATA/runs/pretrain/last.pt" --loss combined --queries qref --steps "$FINETUNE_STEPS" $FT
 # the shipped model since session 27 (98 min at two threads; its 80 m sub-maps: see the top of this script)
-T80="python $HERE/train_aggregator.py --cache $DATA/aggcache80 --hold-out 03 --places 16 --threads 2"
-$T80 --out "$DATA/runs/long" --stage finetune --init "$DATA/runs/full/last.pt" \
+$TRAIN --cache "$DATA/aggcache80" --out "$DATA/runs/long" --stage finetune --init "$DATA/runs/full/last.pt" \
   --loss combined --queries qref --steps "$LONG_STEPS" $FT
 
 # 5. export each row, build the test maps with it and run the benchmark (rows 1-3 use unrefined queries)

@@ -202,12 +202,17 @@ def clouds_from(sources: list[str], max_range: float) -> str:
     """What the parity clouds were, for the card: the .npy files, or the sequences' sub-maps and their range."""
     if not sources:
         return "a seeded synthetic scene"
-    cut = [Path(p) for p in sources if Path(p).suffix != ".npy" and (Path(p) / "DONE").is_file()]
-    seqs = [Path(p).name for p in sources if Path(p).suffix != ".npy" and Path(p) not in cut]
-    files = [Path(p).name for p in sources if Path(p).suffix == ".npy"]
-    ranges = [json.loads((p / "DONE").read_text()).get("config", {}).get("max_range") for p in cut]
-    folders = [f"make_submaps.py sub-maps of {p.name}" + (f" (cut at {r:g} m)" if r else "")
-               for p, r in zip(cut, ranges)]
+    from train_gpc import folder_done
+
+    seqs, folders, files = [], [], []
+    for source in map(Path, sources):
+        if source.suffix == ".npy":
+            files.append(source.name)
+        elif (source / "DONE").is_file():   # a make_submaps.py folder: the range its DONE says it was cut at
+            cut = ((folder_done(source) or {}).get("config") or {}).get("max_range")
+            folders.append(f"make_submaps.py sub-maps of {source.name}" + (f" (cut at {cut:g} m)" if cut else ""))
+        else:
+            seqs.append(source.name)
     return ", ".join(([f"sub-maps of {' '.join(seqs)} cut at {max_range:g} m"] if seqs else []) + folders + files)
 
 

@@ -313,8 +313,6 @@ def main(argv=None) -> int:
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed, best = 0, 0.0, math.inf
     rng = np.random.default_rng(args.seed)   # the sample order; torch's generator draws the quantization noise
-    if args.resume and not (out / "last.pt").exists():
-        log.info("--resume: no %s yet, so the run starts at step 0", out / "last.pt")
     if args.resume and (out / "last.pt").exists():
         state = load_checkpoint(out / "last.pt", "--resume:")
         model.load_state_dict(state["model"])
@@ -329,6 +327,8 @@ def main(argv=None) -> int:
                             "drawn from seed + step, which an uninterrupted run would not have drawn", out / "last.pt")
             rng = np.random.default_rng(args.seed + step)
         log.info("resumed at step %d (%.1f min trained)", step, elapsed / 60)
+    elif args.resume:
+        log.info("--resume: no %s yet, so the run starts at step 0", out / "last.pt")
 
     def save(name: str, extra: dict | None = None) -> None:
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
