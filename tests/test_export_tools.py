@@ -689,10 +689,46 @@ def test_train_aggregator_refuses_another_runs_checkpoint_and_what_is_not_one(tm
         with pytest.raises(SystemExit, match=f"--init {path}: {said}"):
             train_aggregator.main(["--cache", str(agg_cache), "--out", str(tmp_path / "new"), "--init", str(path),
                                    "--stage", "pretrain", "--steps", "2", "--places", "8", "--threads", "1"])
-    for flag, value in (("--steps", "0"), ("--max-points", "0"), ("--threads", "0")):
-        with pytest.raises(SystemExit, match=f"{flag} must be >= .*, got {value}"):
-            train_aggregator.main(["--cache", str(agg_cache), "--out", str(tmp_path / "new"), "--stage", "pretrain",
-                                   flag, value])
+
+
+_OUT_OF_RANGE = [   # (script, its arguments with TMP for a scratch folder, what it must say)
+    ("train_gpc", ["--data", "TMP/D", "--out", "TMP/O", "--crop", "-1"],
+     "--crop must be a finite number >= 0, got -1.0"),
+    ("train_gpc", ["--data", "TMP/D", "--out", "TMP/O", "--widths", "16", "0", "32"],
+     "--widths must be an integer >= 1, got 0"),
+    ("train_gpc", ["--data", "TMP/D", "--out", "TMP/O", "--lr", "nan"], "--lr must be a finite number > 0, got nan"),
+    ("train_gpc", ["--data", "TMP/D", "--out", "TMP/O", "--steps", "0"], "--steps must be an integer >= 1, got 0"),
+    ("train_aggregator", ["--cache", "TMP/C", "--out", "TMP/O", "--stage", "pretrain", "--places", "1"],
+     "--places must be an integer >= 2, got 1"),
+    ("train_aggregator", ["--cache", "TMP/C", "--out", "TMP/O", "--stage", "pretrain", "--feature-dropout", "1.5"],
+     "--feature-dropout must be a finite number in [0, 1], got 1.5"),
+    ("train_aggregator", ["--cache", "TMP/C", "--out", "TMP/O", "--stage", "pretrain", "--max-points", "2"],
+     "--max-points must be an integer >= 3, got 2"),
+    ("train_aggregator", ["--cache", "TMP/C", "--out", "TMP/O", "--stage", "pretrain", "--threads", "0"],
+     "--threads must be an integer >= 1, got 0"),
+    ("make_pseudo_queries", ["04", "--poses", "TMP/P", "--out", "TMP/O", "--grid-px", "0"],
+     "--grid-px must be an integer >= 1, got 0"),
+    ("make_pseudo_queries", ["04", "--poses", "TMP/P", "--out", "TMP/O", "--depth-noise", "-0.1"],
+     "--depth-noise must be a finite number >= 0, got -0.1"),
+    ("validate_aggregator", ["TMP/c.pt", "--cache", "TMP/C", "--threads", "0"], "--threads must be an integer >= 1"),
+    ("validate_verify", ["--case", "S", "M", "V", "--json", "TMP/o.json", "--every", "0"],
+     "--every must be an integer >= 1, got 0"),
+    ("validate_verify", ["--case", "S", "M", "V", "--json", "TMP/o.json", "--k", "10,x"],
+     "--k must be comma-separated whole numbers >= 1, got '10,x'"),
+]
+
+
+@pytest.mark.parametrize("script, argv, said", _OUT_OF_RANGE, ids=[f"{c[0]}{c[1][-2]}" for c in _OUT_OF_RANGE])
+def test_the_tools_refuse_a_number_out_of_range_naming_the_option_before_any_work(script, argv, said, tmp_path,
+                                                                                   capsys):
+    pytest.importorskip("torch" if script in ("train_gpc", "train_aggregator", "validate_aggregator") else "numpy")
+    if script == "make_pseudo_queries":
+        pytest.importorskip("embreex")
+    module = __import__(script)
+    with pytest.raises(SystemExit) as info:
+        module.main([a.replace("TMP", str(tmp_path)) for a in argv])
+    assert info.value.code == 2 and said in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())   # refused before anything was made
 
 
 def test_a_non_finite_loss_stops_training_before_the_weights_change(tmp_path, agg_cache, monkeypatch):

@@ -6,7 +6,8 @@ on; ``publish`` then renames each file into ``out`` (a failed check leaves ``out
 history (its ``### The previous model ...`` subsections) is kept, and a section that described another model file
 becomes the newest history entry, so shipping a model does not erase what the card said of the one before.
 ``torch_bytes`` is a checkpoint as bytes, for ``voloc.atomic.write_atomic``; ``read_checkpoint`` reads one back
-or says plainly why not. ``TEST_SEQUENCES`` are the benchmark's test twins.
+or says plainly why not; ``check_options`` refuses a numeric option out of its range. ``TEST_SEQUENCES`` are the
+benchmark's test twins.
 """
 
 from __future__ import annotations
@@ -116,6 +117,23 @@ def write_card_section(card: Path, heading: str, section: str, append: bool = Tr
     new = with_card_section(text, heading, section, append, model_file=model_file, history=history)
     write_atomic(dest or card, [new.encode()])
     return new
+
+
+def check_options(ap, args, rules: dict) -> None:
+    """``ap.error`` naming the first option whose value breaks its rule. ``rules`` maps an ``args`` name to
+    ``(integer, low, low_allowed[, high])`` as ``voloc.checks.check_number`` takes them (finite, >= low or > low,
+    <= high); an option not given (None) passes, a list option (``nargs``) is checked item by item."""
+    from voloc.checks import check_number
+    from voloc.errors import SettingError
+
+    for name, rule in rules.items():
+        values = getattr(args, name)
+        for value in values if isinstance(values, list) else [values]:
+            try:
+                if value is not None:
+                    check_number(f"--{name.replace('_', '-')}", value, *rule)
+            except SettingError as exc:
+                ap.error(str(exc))
 
 
 def read_checkpoint(path: Path, what: str, made_by: str, needs: tuple[str, ...]) -> dict:

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export_files import check_options
 from voloc.atomic import write_atomic, write_json
 from voloc.qpc import QPCConfig, refine, window_frames, window_starts
 from voloc.sim import world as W
@@ -188,6 +189,9 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", type=Path, default=None, help="make_queries.py output root: print each "
                     "sequence's real VO window statistics beside the pseudo ones")
     args = ap.parse_args(argv)
+    check_options(ap, args, {"step": (False, 0, False), "max_range": (False, 0, False), "cast": (True, 0, True),
+                             "keyframe_every": (True, 1, True), "grid_px": (True, 1, True),
+                             "depth_noise": (False, 0, True)})
     args.sequences = [f"{int(s):02d}" if s.isdigit() else s for s in args.sequences]  # as voloc sim twin
     missing = [str(args.poses / f"{s}.txt") for s in args.sequences if not (args.poses / f"{s}.txt").is_file()]
     if missing:

@@ -64,7 +64,7 @@ from aggregator_data import SUBMAP_KINDS, CloudSet  # noqa: E402
 from aggregator_model import Aggregator, count_parameters, load_checkpoint  # noqa: E402
 from aggregator_tuples import (NEG_M, info_nce, negative_mask, partners, pick_places,  # noqa: E402
                                quadruplet_loss, second_negative)
-from export_files import TEST_SEQUENCES, torch_bytes  # noqa: E402
+from export_files import TEST_SEQUENCES, check_options, torch_bytes  # noqa: E402
 from road_frame import to_road_frame  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
@@ -468,10 +468,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.nce_weight and args.mining != "batch":
         raise SystemExit("--nce-weight needs --mining batch (the bank tuples have no in-batch negatives)")
-    for name, least in (("steps", 1), ("bank_every", 1), ("save_every", 1), ("threads", 1), ("max_points", 3),
-                        ("batch", 1)):
-        if getattr(args, name) < least:
-            raise SystemExit(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
+    count, share = (True, 1, True), (False, 0, True, 1)
+    check_options(ap, args, {**dict.fromkeys(("steps", "bank_every", "save_every", "threads", "batch"), count),
+                             "places": (True, 2, True), "max_points": (True, 3, True), "fourier": (True, 0, True),
+                             "feature_dropout": share, "crop_anchors": share, "lr": (False, 0, False),
+                             "lazy_after": (True, -1, True), "nce_weight": (False, 0, True),
+                             "monitor_every": (True, 0, True), "road_jitter": (False, 0, True)})
     held = held_out(args.hold_out)
     extra = [n for n in extra_worlds(args.extra_worlds) if n[:2] not in held]
     torch.set_num_threads(args.threads)

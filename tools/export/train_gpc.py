@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from export_files import TEST_SEQUENCES, torch_bytes  # noqa: E402
+from export_files import TEST_SEQUENCES, check_options, torch_bytes  # noqa: E402
 from gpc_model import GPCAutoencoder, GPCDecoder, GPCEncoder, count_parameters  # noqa: E402
 
 from voloc.atomic import write_atomic, write_json  # noqa: E402
@@ -274,11 +274,12 @@ def main(argv=None) -> int:
                     help="cut raw sequences with LiDAR points within M of their scanner (default 50, as the shipped "
                          "GPC was trained; make_submaps.py folders are used as they were cut, see their DONE)")
     args = ap.parse_args(argv)
-    for name, value in (("steps", args.steps), ("minutes", args.minutes), ("variants", args.variants),
-                        ("save_every", args.save_every), ("log_every", args.log_every),
-                        ("val_every", args.val_every), ("threads", args.threads)):
-        if value is not None and not value > 0:
-            ap.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    count, positive, non_negative = (True, 1, True), (False, 0, False), (False, 0, True)
+    check_options(ap, args, {**dict.fromkeys(("steps", "variants", "save_every", "log_every", "val_every", "threads",
+                                              "widths", "decoder_width", "children"), count),
+                             **dict.fromkeys(("minutes", "lr", "lr_half_life", "max_range"), positive),
+                             **dict.fromkeys(("crop", "coarse_weight", "xyz_step"), non_negative),
+                             "feature_levels": (True, 0, True)})
     if (args.out / "last.pt").is_file() and not args.resume:   # a new run would overwrite it at its first save
         raise SystemExit(f"{args.out / 'last.pt'} exists: add --resume to go on from it, or choose another --out")
     for flag, folder in (("--out", args.out), ("--cache", args.cache)):

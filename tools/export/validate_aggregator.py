@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from aggregator_data import CloudSet  # noqa: E402
 from aggregator_model import Aggregator, load_checkpoint  # noqa: E402
-from export_files import TEST_SEQUENCES  # noqa: E402
+from export_files import TEST_SEQUENCES, check_options  # noqa: E402
 from train_aggregator import embed  # noqa: E402
 
 from voloc.aggregate import aggregator_input  # noqa: E402
@@ -118,6 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--casts", default=None, metavar="A,B", help="two cache kinds with two casts of the same pseudo "
                     "query windows: also measure the two-casts probe (see above)")
     args = ap.parse_args(argv)
+    check_options(ap, args, {"threads": (True, 1, True)})
     torch.set_num_threads(args.threads)
     if args.seq in TEST_SEQUENCES:
         raise SystemExit(f"--seq {args.seq} is a test twin: validate on the twin held out of training (03)")

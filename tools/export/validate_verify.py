@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from export_files import check_options
 from voloc.aggregate import PlaceEncoder
 from voloc.mapfile import MapFile
 from voloc.recall import recall_at_k
@@ -129,6 +130,13 @@ def main(argv=None) -> int:
                    "must have been built with its fp32 twin")
     p.add_argument("--json", required=True, metavar="OUT")
     args = p.parse_args(argv)
+    check_options(p, args, {"every": (True, 1, True)})
+    try:
+        ks = [int(k) for k in args.k.split(",")]
+    except ValueError:
+        ks = []
+    if not ks or min(ks) < 1:
+        p.error(f"--k must be comma-separated whole numbers >= 1, got {args.k!r}")
     try:
         variants = json.loads(args.variants)
         [VerifyConfig(**_config(v)) for v in variants]
@@ -141,7 +149,6 @@ def main(argv=None) -> int:
                      "is verified, --k sets the re-ranking depths, no screen is run): leave them out")
     if args.sequence and args.every != 1:
         sys.exit("--sequence chains consecutive windows: use it with --every 1")
-    ks = [int(k) for k in args.k.split(",")]
     rows = [r for case in args.case for r in evaluate(case, variants, ks, args.every, args.aggregator, args.sequence)]
     sums = {}
     for r in rows:
