@@ -129,9 +129,10 @@ def check_options(ap, args, rules: dict) -> None:
     for name, rule in rules.items():
         values = getattr(args, name)
         for value in values if isinstance(values, list) else [values]:
+            if value is None:
+                continue
             try:
-                if value is not None:
-                    check_number(f"--{name.replace('_', '-')}", value, *rule)
+                check_number(f"--{name.replace('_', '-')}", value, *rule)
             except SettingError as exc:
                 ap.error(str(exc))
 
