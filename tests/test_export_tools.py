@@ -715,13 +715,24 @@ _OUT_OF_RANGE = [   # (script, its arguments with TMP for a scratch folder, what
      "--every must be an integer >= 1, got 0"),
     ("validate_verify", ["--case", "S", "M", "V", "--json", "TMP/o.json", "--k", "10,x"],
      "--k must be comma-separated whole numbers >= 1, got '10,x'"),
+    ("make_queries", ["05", "--twins", "TMP/T", "--out", "TMP/O", "--step", "0"],
+     "--step must be a finite number > 0, got 0.0"),
+    ("make_queries", ["05", "--twins", "TMP/T", "--out", "TMP/O", "--step", "inf"],
+     "--step must be a finite number > 0, got inf"),
+    ("make_submaps", ["--poses", "TMP/P", "--out", "TMP/O", "--workers", "0"],
+     "--workers must be an integer >= 1, got 0"),
+    ("export_gpc", ["--random-init", "--out", "TMP/O", "--max-range", "-5"],
+     "--max-range must be a finite number > 0, got -5.0"),
+    ("aggregator_data", ["00", "--submaps", "TMP", "--queries", "TMP", "--out", "TMP/O", "--variants", "0"],
+     "--variants must be an integer >= 1, got 0"),
 ]
 
 
 @pytest.mark.parametrize("script, argv, said", _OUT_OF_RANGE, ids=[f"{c[0]}{c[1][-2]}" for c in _OUT_OF_RANGE])
 def test_the_tools_refuse_a_number_out_of_range_naming_the_option_before_any_work(script, argv, said, tmp_path,
                                                                                    capsys):
-    pytest.importorskip("torch" if script in ("train_gpc", "train_aggregator", "validate_aggregator") else "numpy")
+    pytest.importorskip("torch" if script in ("train_gpc", "train_aggregator", "validate_aggregator", "export_gpc")
+                        else "numpy")
     if script == "make_pseudo_queries":
         pytest.importorskip("embreex")
     module = __import__(script)
@@ -798,12 +809,8 @@ def test_the_data_scripts_check_every_name_before_the_first_long_step(tmp_path, 
     (tmp_path / "Q" / "05" / "DONE").write_text(json.dumps({"windows": 3, "step_m": 5.0}))
     with pytest.raises(SystemExit, match="cut every 5 m, not --step 20"):
         make_queries.main(["--twins", str(twins), "--out", str(tmp_path / "Q"), "--step", "20", "05"])
-    with pytest.raises(SystemExit):
-        make_queries.main(["--twins", str(twins), "--out", str(tmp_path / "Q"), "--step", "0", "05"])
-    assert "--step must be > 0 m, got 0" in capsys.readouterr().err
 
     for extra, said in ((["--kinds", "maps"], "--kinds maps: not one of map, view, qraw, qref"),
-                        (["--variants", "0"], "--variants must be >= 1, got 0"),
                         (["--kinds", "map", "--submaps", str(tmp_path / "none")], "--submaps .*none: no such folder")):
         argv = ["--submaps", str(tmp_path), "--queries", str(tmp_path), "--out", str(tmp_path / "C"), *extra, "00"]
         with pytest.raises(SystemExit):

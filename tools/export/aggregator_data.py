@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from export_files import check_options
+
 from voloc.aggregate import snap_to_map_grid
 from voloc.atomic import write_atomic
 from voloc.camview import ViewConfig, drive_neighbours, view_cloud
@@ -180,8 +182,7 @@ def main(argv=None) -> int:
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
     if unknown := [k for k in kinds if k not in KINDS]:
         ap.error(f"--kinds {','.join(unknown)}: not one of {', '.join(KINDS)}")
-    if args.variants < 1:
-        ap.error(f"--variants must be >= 1, got {args.variants}")
+    check_options(ap, args, {"variants": (True, 1, True)})
     for flag, folder, used in (("--submaps", args.submaps, set(kinds) & set(SUBMAP_KINDS)),
                                ("--queries", args.queries, set(kinds) - set(SUBMAP_KINDS))):
         if used and not Path(folder).is_dir():

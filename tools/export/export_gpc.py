@@ -38,7 +38,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from export_files import publish, staged, write_card_section  # noqa: E402
+from export_files import check_options, publish, staged, write_card_section  # noqa: E402
 from gpc_model import (DECODER_INPUTS, ENCODER_INPUTS, GPCAutoencoder, count_parameters,  # noqa: E402
                        pyramid_tensors)
 
@@ -262,8 +262,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-history", action="store_true", help="replace the card's GPC section whole; by default "
                     "its history is kept and, for a new gpc_encoder.onnx, the old text becomes its newest entry")
     args = ap.parse_args(argv)
-    if not args.max_range > 0:
-        ap.error(f"--max-range must be > 0 m, got {args.max_range:g}")
+    check_options(ap, args, {"max_range": (False, 0, False)})
     torch.set_num_threads(1)
 
     training: dict = {}

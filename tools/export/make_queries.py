@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from export_files import check_options
+
 from voloc.atomic import write_atomic
 from voloc.kitti import load_sequence
 from voloc.qpc import QPCConfig, build_qpc, refine, travelled_distance, window_starts
@@ -63,8 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--step", type=float, default=5.0, help="m of travel between window starts (default 5)")
     args = ap.parse_args(argv)
-    if not args.step > 0:
-        ap.error(f"--step must be > 0 m, got {args.step:g}")
+    check_options(ap, args, {"step": (False, 0, False)})
     twins = Path(args.twins)
     missing = [n for n in args.sequences if not (twins / "sequences" / n).is_dir()
                or not (twins / "poses" / f"{n}.txt").is_file()]

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from export_files import check_options
+
 from voloc.mapbuild import SubmapConfig, submaps_from_scans
 from voloc.sim.trajectory import kitti_twin_trajectory
 from voloc.sim.world import build_world
@@ -109,8 +111,7 @@ def main(argv=None) -> int:
         config = SubmapConfig(max_range=args.max_range)
     except ValueError as exc:
         ap.error(f"--max-range: {exc}")
-    if args.workers < 1:
-        ap.error(f"--workers must be >= 1, got {args.workers}")
+    check_options(ap, args, {"workers": (True, 1, True)})
     missing = [seq for seq in args.sequences if not (args.poses / f"{seq}.txt").is_file()]
     if missing:   # every name checked before the first cut, which takes minutes to hours
         have = sorted(p.stem for p in args.poses.glob("*.txt")) if args.poses.is_dir() else []
